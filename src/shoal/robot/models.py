@@ -1,0 +1,385 @@
+"""Motion models (SPEC 1.2): a command -> a change of pose over one decision step dt.
+
+Each model is one batched function over poses [..., N, 3] = (x m, y m, psi rad), with the
+per-robot limits of :class:`shoal.robot.spec.Limits` broadcast over the last batch dim N.
+Each declares two action encodings used everywhere in the project:
+
+* continuous: actions in [-1, 1]^2, mapped linearly onto the model's command box;
+* discrete: an integer index into the model's grid of commands.
+
+Out-of-range continuous actions are clamped to [-1, 1] and discrete indices to the grid; the
+models never produce a motion outside their limits, whatever the action.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import torch
+
+from shoal.robot.spec import PROTOTYPE, Limits
+
+# The data-driven model's command grid (P2's table): f in Hz, b in degrees.
+F_GRID_HZ = (0.5, 0.8, 1.0, 1.2)
+B_GRID_DEG = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
+F_RANGE_HZ = (0.5, 1.2)
+B_RANGE_DEG = (-30.0, 30.0)
+
+DATA_DIR = resources.files("shoal.robot") / "data"
+DEFAULT_TABLE = DATA_DIR / "p2_table.csv"
+DEFAULT_WEIGHTS = DATA_DIR / "fs_weights.pt"
+
+
+def wrap_angle(a: torch.Tensor) -> torch.Tensor:
+    """Wrap angles to [-pi, pi)."""
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+# --------------------------------------------------------------------------------------------
+# F_s: (f, b) -> (v, omega), a small MLP with a leading model dimension M so that many
+# networks (leave-one-out refits) train as one batched computation.
+# --------------------------------------------------------------------------------------------
+
+
+class DynamicsNet(torch.nn.Module):
+    """M independent MLPs 2 -> H -> H -> 2 (tanh), on normalised inputs and outputs.
+
+    Inputs f (Hz) and b (deg) are mapped to [-1, 1] over their admissible ranges; outputs are
+    scaled by ``out_scale`` = (m/s, rad/s) so the network works on O(1) numbers.
+    """
+
+    def __init__(self, n_models: int = 1, hidden: int = 32, seed: int = 0) -> None:
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        sizes = [(2, hidden), (hidden, hidden), (hidden, 2)]
+        self.weights = torch.nn.ParameterList()
+        self.biases = torch.nn.ParameterList()
+        for fan_in, fan_out in sizes:
+            bound = 1.0 / math.sqrt(fan_in)
+            w = (torch.rand(n_models, fan_in, fan_out, generator=g) * 2 - 1) * bound * 1.7
+            self.weights.append(torch.nn.Parameter(w))
+            self.biases.append(torch.nn.Parameter(torch.zeros(n_models, 1, fan_out)))
+        self.register_buffer("out_scale", torch.tensor([0.35, 1.2]))
+
+    @staticmethod
+    def normalise(f_hz: torch.Tensor, b_deg: torch.Tensor) -> torch.Tensor:
+        """(f Hz, b deg) [...] -> normalised inputs [..., 2] in [-1, 1] over the box."""
+        fn = (f_hz - 0.5 * (F_RANGE_HZ[0] + F_RANGE_HZ[1])) / (
+            0.5 * (F_RANGE_HZ[1] - F_RANGE_HZ[0])
+        )
+        bn = b_deg / B_RANGE_DEG[1]
+        return torch.stack([fn, bn], dim=-1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: [M, P, 2] normalised inputs -> [M, P, 2] (v m/s, omega rad/s)."""
+        h = x
+        n = len(self.weights)
+        for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.baddbmm(b, h, w)
+            if k < n - 1:
+                h = torch.tanh(h)
+        return h * self.out_scale
+
+
+class ForwardModel:
+    """The fitted F_s, ready for batched evaluation anywhere in the package.
+
+    Loads weights written by ``shoal fit-dynamics`` (a weights-only torch file). Evaluation is
+    ``(f Hz, b deg) [...] -> (v m/s, omega rad/s) [..., 2]``.
+    """
+
+    def __init__(self, net: DynamicsNet) -> None:
+        self.net = net.eval()
+        for p in self.net.parameters():
+            p.requires_grad_(False)
+
+    @staticmethod
+    def load(path: str | Path | None = None) -> ForwardModel:
+        """Load fitted weights (default: the shipped fit of P2's table)."""
+        src = DEFAULT_WEIGHTS if path is None else Path(path)
+        with resources.as_file(src) if path is None else _nullcontext(src) as p:
+            try:
+                blob = torch.load(p, map_location="cpu", weights_only=True)
+            except Exception as exc:  # corrupt or foreign file
+                raise ValueError(f"{p}: not a shoal dynamics weights file ({exc})") from exc
+        if not isinstance(blob, dict) or "state_dict" not in blob or "hidden" not in blob:
+            raise ValueError(f"{p}: not a shoal dynamics weights file (missing keys)")
+        net = DynamicsNet(n_models=1, hidden=int(blob["hidden"]))
+        net.load_state_dict(blob["state_dict"])
+        return ForwardModel(net)
+
+    def __call__(self, f_hz: torch.Tensor, b_deg: torch.Tensor) -> torch.Tensor:
+        f_hz = torch.as_tensor(f_hz, dtype=torch.float32)
+        b_deg = torch.as_tensor(b_deg, dtype=torch.float32)
+        shape = torch.broadcast_shapes(f_hz.shape, b_deg.shape)
+        x = DynamicsNet.normalise(f_hz.expand(shape), b_deg.expand(shape)).reshape(1, -1, 2)
+        return self.net(x.to(self.net.out_scale.device)).reshape(*shape, 2)
+
+
+class _nullcontext:
+    def __init__(self, value):
+        self.value = value
+
+    def __enter__(self):
+        return self.value
+
+    def __exit__(self, *exc):
+        return False
+
+
+_CACHED: dict[str, ForwardModel] = {}
+
+
+def default_forward_model() -> ForwardModel:
+    """The shipped F_s, loaded once per process."""
+    if "default" not in _CACHED:
+        _CACHED["default"] = ForwardModel.load()
+    return _CACHED["default"]
+
+
+# --------------------------------------------------------------------------------------------
+# Motion models
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TailBeatModel:
+    """P1's tail-beat kinematics (SPEC 1.2a), one step = one decision period dt.
+
+    Native action (dpsi rad, dd m) with |dpsi| <= min(pi/4, omega_max*dt) and
+    dd in [dd_min, v_max*dt]::
+
+        psi' = psi + dpsi
+        p'   = p + dd * [cos(psi'), sin(psi')]
+
+    Continuous actions a in [-1, 1]^2: dpsi = a0 * bound, dd = dd_min + (a1+1)/2 (dd_max-dd_min).
+    Discrete: a 5 x 3 grid, index k = 3*i + j, dpsi in {-1, -1/2, 0, 1/2, 1} * bound and
+    dd in {dd_min, midpoint, v_max*dt}.
+    """
+
+    dt: float = 1.0
+    v_max: float = PROTOTYPE.max_speed
+    name: str = "tailbeat"
+    n_discrete: int = 15
+    action_dim: int = 2
+
+    def bounds(self, limits: Limits) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-robot (dpsi bound rad, dd_min m, dd_max m), each [N]."""
+        dpsi_max = torch.clamp(limits.omega_max * self.dt, max=math.pi / 4)
+        dd_max = torch.full_like(limits.dd_min, self.v_max * self.dt)
+        dd_min = torch.minimum(limits.dd_min, dd_max)
+        return dpsi_max, dd_min, dd_max
+
+    def discrete_to_continuous(self, index: torch.Tensor) -> torch.Tensor:
+        """Grid index [...] (long) -> continuous action [..., 2] in [-1, 1]."""
+        k = index.long().clamp(0, self.n_discrete - 1)
+        i, j = k // 3, k % 3
+        return torch.stack([i.float() / 2 - 1, j.float() - 1], dim=-1)
+
+    def native(self, action: torch.Tensor, limits: Limits) -> tuple[torch.Tensor, torch.Tensor]:
+        """Continuous action [..., N, 2] -> (dpsi rad, dd m), each [..., N]."""
+        a = action.clamp(-1.0, 1.0)
+        dpsi_max, dd_min, dd_max = self.bounds(limits)
+        dpsi = a[..., 0] * dpsi_max
+        dd = dd_min + 0.5 * (a[..., 1] + 1.0) * (dd_max - dd_min)
+        return dpsi, dd
+
+    def step(
+        self,
+        pose: torch.Tensor,
+        action: torch.Tensor,
+        limits: Limits,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """pose [..., N, 3], action [..., N, 2] (continuous) or [..., N] (discrete index)."""
+        if not action.is_floating_point():
+            action = self.discrete_to_continuous(action)
+        dpsi, dd = self.native(action, limits)
+        psi = wrap_angle(pose[..., 2] + dpsi)
+        x = pose[..., 0] + dd * torch.cos(psi)
+        y = pose[..., 1] + dd * torch.sin(psi)
+        return torch.stack([x, y, psi], dim=-1)
+
+    def velocity_to_action(
+        self, v: torch.Tensor, omega: torch.Tensor, limits: Limits, discrete: bool = False
+    ) -> torch.Tensor:
+        """Requested (v m/s, omega rad/s) [..., N] -> the closest action of this model."""
+        dpsi_max, dd_min, dd_max = self.bounds(limits)
+        a0 = (omega * self.dt / dpsi_max).clamp(-1, 1)
+        a1 = (2 * (v * self.dt - dd_min) / (dd_max - dd_min) - 1).clamp(-1, 1)
+        cont = torch.stack([a0, a1], dim=-1)
+        if not discrete:
+            return cont
+        i = torch.round((a0 + 1) * 2).long()
+        j = torch.round(a1 + 1).long()
+        return 3 * i + j
+
+    def max_step_length(self, limits: Limits) -> torch.Tensor:
+        """Largest displacement of one step, [N] m."""
+        return self.bounds(limits)[2]
+
+
+@dataclass
+class DataDrivenModel:
+    """P2's data-driven CPG model (SPEC 1.2b): F_s(f, b) -> (v, omega), unicycle over dt.
+
+    v and omega are scaled by the robot's speed and yaw factors, then perturbed by Gaussian
+    noise (sigma_v m/s, sigma_omega rad/s) drawn from the caller's generator, and the pose
+    integrates with the midpoint heading::
+
+        psi' = psi + omega*dt,  p' = p + v*dt*[cos(psi + omega*dt/2), sin(psi + omega*dt/2)]
+
+    Continuous actions a in [-1, 1]^2 map to f = 0.85 + 0.35*a0 Hz and b = 30*a1 deg.
+    Discrete: index k = 7*i + j over f = F_GRID_HZ[i], b = B_GRID_DEG[j] (28 points).
+    """
+
+    dt: float = 0.5
+    sigma_v: float = 0.02
+    sigma_omega: float = 0.05
+    forward: ForwardModel | None = None
+    name: str = "datadriven"
+    n_discrete: int = 28
+    action_dim: int = 2
+
+    def __post_init__(self) -> None:
+        if self.forward is None:
+            self.forward = default_forward_model()
+        f = torch.tensor(F_GRID_HZ).repeat_interleave(len(B_GRID_DEG))
+        b = torch.tensor(B_GRID_DEG).repeat(len(F_GRID_HZ))
+        self._grid_fb = torch.stack([f, b], dim=-1)  # [28, 2]
+        self._grid_vw = self.forward(f, b)  # [28, 2], cached: discrete steps skip the MLP
+        self._inverse_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    @staticmethod
+    def action_to_command(action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Continuous action [..., 2] -> (f Hz, b deg), each [...]; actions are clamped."""
+        a = action.clamp(-1.0, 1.0)
+        f_mid = 0.5 * (F_RANGE_HZ[0] + F_RANGE_HZ[1])
+        f_half = 0.5 * (F_RANGE_HZ[1] - F_RANGE_HZ[0])
+        return f_mid + f_half * a[..., 0], B_RANGE_DEG[1] * a[..., 1]
+
+    @staticmethod
+    def command_to_action(f_hz: torch.Tensor, b_deg: torch.Tensor) -> torch.Tensor:
+        """(f Hz, b deg) [...] -> continuous action [..., 2] (inverse of action_to_command)."""
+        f_mid = 0.5 * (F_RANGE_HZ[0] + F_RANGE_HZ[1])
+        f_half = 0.5 * (F_RANGE_HZ[1] - F_RANGE_HZ[0])
+        return torch.stack([(f_hz - f_mid) / f_half, b_deg / B_RANGE_DEG[1]], dim=-1)
+
+    def discrete_to_command(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Grid index [...] -> (f Hz, b deg)."""
+        fb = self._grid_fb.to(index.device)[index.long().clamp(0, self.n_discrete - 1)]
+        return fb[..., 0], fb[..., 1]
+
+    def velocities(self, action: torch.Tensor, limits: Limits) -> torch.Tensor:
+        """Noise-free (v, omega) [..., N, 2] for continuous [..., N, 2] or discrete [..., N]."""
+        if action.is_floating_point():
+            f, b = self.action_to_command(action)
+            vw = self.forward(f, b).to(action.device)
+        else:
+            vw = self._grid_vw.to(action.device)[action.long().clamp(0, self.n_discrete - 1)]
+        scale = torch.stack([limits.speed_factor, limits.yaw_factor], dim=-1)
+        return vw * scale
+
+    def step(
+        self,
+        pose: torch.Tensor,
+        action: torch.Tensor,
+        limits: Limits,
+        generator: torch.Generator | None = None,
+        noise: bool = True,
+    ) -> torch.Tensor:
+        """pose [..., N, 3], action [..., N, 2] (continuous) or [..., N] (discrete index)."""
+        vw = self.velocities(action, limits)
+        v, w = vw[..., 0], vw[..., 1]
+        if noise and (self.sigma_v > 0 or self.sigma_omega > 0):
+            eps = torch.randn(vw.shape, generator=generator, device=pose.device)
+            v = v + self.sigma_v * eps[..., 0]
+            w = w + self.sigma_omega * eps[..., 1]
+        heading = pose[..., 2] + 0.5 * w * self.dt
+        x = pose[..., 0] + v * self.dt * torch.cos(heading)
+        y = pose[..., 1] + v * self.dt * torch.sin(heading)
+        psi = wrap_angle(pose[..., 2] + w * self.dt)
+        return torch.stack([x, y, psi], dim=-1)
+
+    def max_step_length(self, limits: Limits, noise_sigmas: float = 5.0) -> torch.Tensor:
+        """Largest displacement of one step, [N] m (fastest grid speed plus 5 sigma of noise)."""
+        v_top = self._dense_grid()[1][:, 0].max()
+        return (v_top * limits.speed_factor + noise_sigmas * self.sigma_v) * self.dt
+
+    # -- inverse of F_s, used by the backstepping tracker -------------------------------------
+
+    def _dense_grid(self, n_f: int = 36, n_b: int = 61) -> tuple[torch.Tensor, torch.Tensor]:
+        key = f"{n_f}x{n_b}"
+        if key not in self._inverse_cache:
+            f = torch.linspace(*F_RANGE_HZ, n_f)
+            b = torch.linspace(*B_RANGE_DEG, n_b)
+            ff, bb = torch.meshgrid(f, b, indexing="ij")
+            fb = torch.stack([ff.reshape(-1), bb.reshape(-1)], dim=-1)
+            self._inverse_cache[key] = (fb, self.forward(fb[:, 0], fb[:, 1]))
+        return self._inverse_cache[key]
+
+    def inverse(
+        self,
+        v: torch.Tensor,
+        omega: torch.Tensor,
+        limits: Limits | None = None,
+        weights: tuple[float, float] = (1.0 / 0.35, 1.0 / 1.2),
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Requested (v m/s, omega rad/s) [..., N] -> admissible (f Hz, b deg) [..., N].
+
+        Minimises the weighted distance ``(wv*(v_pred - v))^2 + (ww*(omega_pred - omega))^2``
+        between the robot's predicted velocities (after its speed/yaw factors) and the request
+        over the admissible box: a 36 x 61 grid search, then a 5 x 5 refinement around the best
+        cell (resolution 0.004 Hz x 0.2 deg).
+        """
+        shape = torch.broadcast_shapes(v.shape, omega.shape)
+        req = torch.stack([v.expand(shape), omega.expand(shape)], dim=-1)
+        if limits is not None:
+            scale = torch.stack([limits.speed_factor, limits.yaw_factor], dim=-1)
+            scale = scale.to(req.device).expand(*shape, 2)
+        else:
+            scale = torch.ones(*shape, 2, device=req.device)
+        w = torch.tensor(weights, device=req.device)
+        # Compare in unscaled F_s space: pred*scale ~ req  <=>  pred ~ req/scale, weight*scale.
+        target = (req / scale).reshape(-1, 2)
+        wt = (w * scale).reshape(-1, 2)
+        fb, vw = self._dense_grid()
+        fb, vw = fb.to(req.device), vw.to(req.device)
+        best = torch.empty(target.shape[0], 2, device=req.device)
+        chunk = 8192  # bounds memory at [chunk, 2196]
+        for s in range(0, target.shape[0], chunk):
+            t, ww = target[s : s + chunk], wt[s : s + chunk]
+            err = (((vw[None] - t[:, None]) * ww[:, None]) ** 2).sum(-1)
+            best[s : s + chunk] = fb[err.argmin(dim=1)]
+        # Local refinement on a 5x5 stencil spanning one coarse cell.
+        df = (F_RANGE_HZ[1] - F_RANGE_HZ[0]) / 35
+        db = (B_RANGE_DEG[1] - B_RANGE_DEG[0]) / 60
+        offs = torch.linspace(-0.5, 0.5, 5, device=req.device)
+        of, ob = torch.meshgrid(offs * df, offs * db, indexing="ij")
+        cand = best[:, None, :] + torch.stack([of.reshape(-1), ob.reshape(-1)], -1)[None]
+        cand[..., 0] = cand[..., 0].clamp(*F_RANGE_HZ)
+        cand[..., 1] = cand[..., 1].clamp(*B_RANGE_DEG)
+        pred = self.forward(cand[..., 0], cand[..., 1]).to(req.device)
+        err = (((pred - target[:, None]) * wt[:, None]) ** 2).sum(-1)
+        pick = cand[torch.arange(cand.shape[0]), err.argmin(dim=1)]
+        return pick[:, 0].reshape(shape), pick[:, 1].reshape(shape)
+
+    def velocity_to_action(
+        self, v: torch.Tensor, omega: torch.Tensor, limits: Limits, discrete: bool = False
+    ) -> torch.Tensor:
+        """Requested (v, omega) [..., N] -> continuous action [..., N, 2] or grid index [..., N]."""
+        if discrete:
+            scale = torch.stack([limits.speed_factor, limits.yaw_factor], dim=-1)
+            grid = self._grid_vw.to(v.device)  # [28, 2]
+            pred = grid * scale[..., None, :]  # [N, 28, 2] broadcast against [..., N]
+            req = torch.stack([v, omega], dim=-1)[..., None, :]
+            w = torch.tensor([1.0 / 0.35, 1.0 / 1.2], device=v.device)
+            return (((pred - req) * w) ** 2).sum(-1).argmin(-1)
+        f, b = self.inverse(v, omega, limits)
+        return self.command_to_action(f, b)
+
+
+MotionModel = TailBeatModel | DataDrivenModel

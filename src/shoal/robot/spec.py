@@ -1,0 +1,98 @@
+"""The robotic shark's physical figures and per-team agility, in one place.
+
+Every other module reads the prototype's numbers from :data:`PROTOTYPE`; nothing else
+hard-codes them. Units are SI (m, kg, s, rad) unless a field name says otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """Figures of the multi-joint robotic shark prototype (P1, Table 1)."""
+
+    length_m: float = 0.68
+    mass_kg: float = 3.05
+    controller: str = "STM32F407"
+    servo: str = "KingMax 4510s"
+    radio: str = "RF200"
+    imu: str = "JY901s"
+    max_speed_bl_s: float = 0.85  # body lengths per second
+    min_turn_radius_m: float = 0.15
+    n_joints: int = 3
+    tail_amplitude_deg: float = 35.0  # tail amplitude at 0.8 Hz (P1)
+
+    @property
+    def max_speed(self) -> float:
+        """Maximum forward speed in m/s (0.85 BL/s * 0.68 m = 0.578 m/s)."""
+        return self.max_speed_bl_s * self.length_m
+
+
+PROTOTYPE = RobotSpec()
+
+
+@dataclass(frozen=True)
+class Agility:
+    """Per-team motion limits.
+
+    Attributes:
+        omega_max: yaw-rate bound of the tail-beat kinematics, rad/s.
+        dd_min: minimum step length of the tail-beat kinematics, m.
+        turn_radius: turning radius the team is rated for, m (informational, see SPEC 1.2a).
+        speed_factor: multiplier on the data-driven model's forward speed v.
+        yaw_factor: multiplier on the data-driven model's yaw rate omega.
+    """
+
+    omega_max: float
+    dd_min: float
+    turn_radius: float
+    speed_factor: float = 1.0
+    yaw_factor: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("omega_max", "dd_min", "turn_radius", "speed_factor", "yaw_factor"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0:
+                raise ValueError(f"Agility.{name} must be a positive finite number, got {value!r}")
+
+
+PURSUER_AGILITY = Agility(omega_max=0.9, dd_min=0.15, turn_radius=0.20)
+EVADER_AGILITY = Agility(omega_max=1.2, dd_min=0.20, turn_radius=0.18, yaw_factor=1.33)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Per-robot agility as tensors, broadcastable against a batch of poses [..., N].
+
+    Built once per environment from one :class:`Agility` per agent, so the motion models
+    apply team-specific limits without any Python loop over robots.
+    """
+
+    omega_max: torch.Tensor  # [N] rad/s
+    dd_min: torch.Tensor  # [N] m
+    speed_factor: torch.Tensor  # [N]
+    yaw_factor: torch.Tensor  # [N]
+
+    @staticmethod
+    def from_agilities(agilities: list[Agility], device: str | torch.device = "cpu") -> Limits:
+        """Stack one Agility per robot into [N] tensors."""
+
+        def col(name: str) -> torch.Tensor:
+            return torch.tensor(
+                [getattr(a, name) for a in agilities], dtype=torch.float32, device=device
+            )
+
+        return Limits(col("omega_max"), col("dd_min"), col("speed_factor"), col("yaw_factor"))
+
+    def to(self, device: str | torch.device) -> Limits:
+        return Limits(
+            *(
+                t.to(device)
+                for t in (self.omega_max, self.dd_min, self.speed_factor, self.yaw_factor)
+            )
+        )
