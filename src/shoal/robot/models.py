@@ -193,8 +193,12 @@ class TailBeatModel:
         action: torch.Tensor,
         limits: Limits,
         generator: torch.Generator | None = None,
+        noise: bool = True,
     ) -> torch.Tensor:
-        """pose [..., N, 3], action [..., N, 2] (continuous) or [..., N] (discrete index)."""
+        """pose [..., N, 3], action [..., N, 2] (continuous) or [..., N] (discrete index).
+
+        The kinematics are deterministic; ``generator`` and ``noise`` exist for a uniform call.
+        """
         if not action.is_floating_point():
             action = self.discrete_to_continuous(action)
         dpsi, dd = self.native(action, limits)
@@ -220,6 +224,10 @@ class TailBeatModel:
     def max_step_length(self, limits: Limits) -> torch.Tensor:
         """Largest displacement of one step, [N] m."""
         return self.bounds(limits)[2]
+
+    def grid_action(self, index: torch.Tensor, discrete: bool) -> torch.Tensor:
+        """Grid index [...] -> the env action for that grid point (index or [..., 2])."""
+        return index.long() if discrete else self.discrete_to_continuous(index)
 
 
 @dataclass
@@ -272,6 +280,13 @@ class DataDrivenModel:
         """Grid index [...] -> (f Hz, b deg)."""
         fb = self._grid_fb.to(index.device)[index.long().clamp(0, self.n_discrete - 1)]
         return fb[..., 0], fb[..., 1]
+
+    def grid_action(self, index: torch.Tensor, discrete: bool) -> torch.Tensor:
+        """Grid index [...] -> the env action for that grid point (index or [..., 2])."""
+        if discrete:
+            return index.long()
+        f, b = self.discrete_to_command(index)
+        return self.command_to_action(f, b)
 
     def velocities(self, action: torch.Tensor, limits: Limits) -> torch.Tensor:
         """Noise-free (v, omega) [..., N, 2] for continuous [..., N, 2] or discrete [..., N]."""
