@@ -225,7 +225,7 @@ class ScenarioConfig:
     pursuer_omega_max: float = 0.9
     pursuer_dd_min: float = 0.15
     pursuer_turn_radius: float = 0.20
-    evader_speed_factor: float = 1.0
+    evader_speed_factor: float = 1.2
     evader_yaw_factor: float = 1.33
     evader_omega_max: float = 1.2
     evader_dd_min: float = 0.20

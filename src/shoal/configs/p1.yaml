@@ -7,6 +7,7 @@ observation: global
 reward: p1
 dt: 1.0
 max_steps: 60
+evader_speed_factor: 1.0
 capture_radius: 0.3
 spawn_min_separation: 2.0
 capture_bonus: 100.0

@@ -12,7 +12,7 @@ sensing_range: 2.5
 spawn_min_separation: 2.0
 sigma_v: 0.02
 sigma_omega: 0.05
-evader_speed_factor: 1.0
+evader_speed_factor: 1.2
 evader_yaw_factor: 1.33
 capture_bonus: 10.0
 capture_bonus_shared: false

@@ -293,11 +293,12 @@ class PursuitEnv:
         self.pose[mask] = self._spawn(n)
         self.steps[mask] = 0
 
-    def _observe(self) -> dict[str, torch.Tensor]:
+    def _observe(self, pose: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        pose = self.pose if pose is None else pose
         if self.cfg.observation == "global":
-            return global_observations(self.pose, self.n_pursuers)
+            return global_observations(pose, self.n_pursuers)
         return local_observations(
-            self.pose, self.n_pursuers, self.cfg.sensing_range, self.cfg.mask_evader
+            pose, self.n_pursuers, self.cfg.sensing_range, self.cfg.mask_evader
         )
 
     def observations(self) -> dict[str, torch.Tensor]:
@@ -384,7 +385,9 @@ class PursuitEnv:
             info["final_observation"] = {k: v.clone() for k, v in obs.items()}
             info["final_state"] = self.state()
             self._reset_envs(done)
-            obs = self._observe()
+            fresh = self._observe(self.pose[done])  # only the envs that reset
+            for k in obs:
+                obs[k][done] = fresh[k]
         self._obs = obs
         return obs, rewards, terminated, truncated, info
 

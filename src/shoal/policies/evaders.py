@@ -57,41 +57,53 @@ def flee(ctx, generator=None):
     return act
 
 
-def sampling(ctx, generator=None, horizon: int = 3, wall_margin: float = 0.35):
-    """Pick the grid command that maximises the minimum predicted distance to the pursuers.
+def sampling(
+    ctx,
+    generator=None,
+    first_steps: int = 1,
+    later_steps: int = 5,
+    wall_margin: float = 0.4,
+    wall_weight: float = 2.0,
+):
+    """Pick the command that maximises the minimum predicted distance to the pursuers.
 
-    Each of the model's grid commands is held for ``horizon`` steps (noise-free); pursuers are
-    predicted to close in straight at their top speed. Candidates that come within
-    ``wall_margin`` of a wall are penalised, so the evader does not corner itself.
+    Candidates are two-part plans: any grid command for ``first_steps`` steps, then one of the
+    model's fastest commands (one per steering setting) for ``later_steps`` steps, rolled out
+    noise-free. Pursuers are predicted to chase the evader's predicted position straight at
+    the model's top speed. Each step within ``wall_margin`` of a wall costs
+    ``wall_weight`` per metre of intrusion, so the evader does not corner itself. The first
+    command of the best plan is played (receding horizon).
     """
     model = ctx.model
     C = model.n_discrete
-    cand = torch.arange(C)
-    pursuer_speed = float(ctx.limits.speed_factor[0]) * 0.33  # top F_s speed ~0.336 m/s
+    fast = torch.tensor(model.fast_indices)
+    first = torch.arange(C).repeat_interleave(len(fast))
+    later = fast.repeat(C)
+    S = first.shape[0]
+    top_speed = float(model.max_step_length_nominal() / ctx.dt)
 
     def act(obs: torch.Tensor) -> torch.Tensor:
         E = obs.shape[0]
-        own, _, slots, mask = decode(ctx, obs)  # own [E,1,3], slots [E,1,K,2]
-        pose = own[:, 0, None, :].expand(E, C, 3)
-        idx = cand.to(obs.device)[None].expand(E, C)
-        lim = ctx.limits
-        wall_pen = torch.zeros(E, C, device=obs.device)
-        score = torch.full((E, C), float("inf"), device=obs.device)
-        p = slots[:, 0]  # [E, K, 2]
-        for h in range(1, horizon + 1):
-            pose = model.step(pose, idx, lim, noise=False)
-            step_len = pursuer_speed * ctx.dt * h
-            to_e = pose[:, :, None, :2] - p[:, None]  # [E, C, K, 2]
-            dist = to_e.norm(dim=-1)
-            closed = (dist - step_len).clamp(min=0.0)
-            closed = torch.where(mask[:, 0, None, :] > 0, closed, torch.full_like(closed, 1e3))
-            score = torch.minimum(score, closed.min(-1).values)
-            wd = wall_distances(pose[..., :2], ctx.pool).min(-1).values
-            wall_pen = wall_pen + (wall_margin - wd).clamp(min=0.0) * 4.0
-        # tie-break toward open water (the pool centre) to avoid corners
-        centre = pose[..., :2].norm(dim=-1) * 0.02
-        best = (score - wall_pen - centre).argmax(-1)  # [E]
-        return model.grid_action(best[:, None], ctx.discrete)
+        own, _, slots, mask = decode(ctx, obs)  # own [E, 1, 3], slots [E, 1, K, 2]
+        pose = own[:, 0, None, :].expand(E, S, 3)
+        chasers = slots[:, 0][:, None].expand(E, S, -1, 2)  # [E, S, K, 2]
+        visible = mask[:, 0, None, :] > 0
+        score = torch.full((E, S), float("inf"), device=obs.device)
+        penalty = torch.zeros(E, S, device=obs.device)
+        a1, a2 = first.to(obs.device)[None].expand(E, S), later.to(obs.device)[None].expand(E, S)
+        for h in range(first_steps + later_steps):
+            pose = model.step(pose, a1 if h < first_steps else a2, ctx.limits, noise=False)
+            gap = pose[:, :, None, :2] - chasers
+            dist = gap.norm(dim=-1).clamp(min=1e-6)
+            move = torch.clamp(dist, max=top_speed * ctx.dt)
+            chasers = chasers + gap / dist[..., None] * move[..., None]
+            dist = (pose[:, :, None, :2] - chasers).norm(dim=-1)
+            dist = torch.where(visible, dist, torch.full_like(dist, 1e3))
+            score = torch.minimum(score, dist.min(-1).values)
+            wall = wall_distances(pose[..., :2], ctx.pool).min(-1).values
+            penalty = penalty + (wall_margin - wall).clamp(min=0.0) * wall_weight
+        best = (score - penalty).argmax(-1)  # [E]
+        return model.grid_action(first.to(obs.device)[best][:, None], ctx.discrete)
 
     return act
 

@@ -28,6 +28,7 @@ B_GRID_DEG = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
 F_RANGE_HZ = (0.5, 1.2)
 B_RANGE_DEG = (-30.0, 30.0)
 
+INVERSE_WEIGHTS = (1.0 / 0.35, 1.0 / 1.2)  # (s/m, s/rad): the metric of "closest achievable"
 DATA_DIR = resources.files("shoal.robot") / "data"
 DEFAULT_TABLE = DATA_DIR / "p2_table.csv"
 DEFAULT_WEIGHTS = DATA_DIR / "fs_weights.pt"
@@ -150,7 +151,7 @@ class TailBeatModel:
     """P1's tail-beat kinematics (SPEC 1.2a), one step = one decision period dt.
 
     Native action (dpsi rad, dd m) with |dpsi| <= min(pi/4, omega_max*dt) and
-    dd in [dd_min, v_max*dt]::
+    dd in [dd_min, v_max*dt*speed_factor] (the team's speed factor scales the top speed)::
 
         psi' = psi + dpsi
         p'   = p + dd * [cos(psi'), sin(psi')]
@@ -165,11 +166,16 @@ class TailBeatModel:
     name: str = "tailbeat"
     n_discrete: int = 15
     action_dim: int = 2
+    fast_indices: tuple[int, ...] = (2, 5, 8, 11, 14)  # full step length, every heading change
+
+    def max_step_length_nominal(self) -> float:
+        """Largest step of a robot with speed factor 1, m."""
+        return self.v_max * self.dt
 
     def bounds(self, limits: Limits) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Per-robot (dpsi bound rad, dd_min m, dd_max m), each [N]."""
         dpsi_max = torch.clamp(limits.omega_max * self.dt, max=math.pi / 4)
-        dd_max = torch.full_like(limits.dd_min, self.v_max * self.dt)
+        dd_max = self.v_max * self.dt * limits.speed_factor
         dd_min = torch.minimum(limits.dd_min, dd_max)
         return dpsi_max, dd_min, dd_max
 
@@ -251,6 +257,11 @@ class DataDrivenModel:
     name: str = "datadriven"
     n_discrete: int = 28
     action_dim: int = 2
+    fast_indices: tuple[int, ...] = (14, 15, 16, 17, 18, 19, 20)  # f = 1.0 Hz, every bias
+
+    def max_step_length_nominal(self) -> float:
+        """Largest noise-free step of a robot with speed factor 1, m."""
+        return float(self._grid_vw[:, 0].max()) * self.dt
 
     def __post_init__(self) -> None:
         if self.forward is None:
@@ -336,51 +347,86 @@ class DataDrivenModel:
             self._inverse_cache[key] = (fb, self.forward(fb[:, 0], fb[:, 1]))
         return self._inverse_cache[key]
 
+    # Lookup table of the inverse over unscaled requests: v in V_SPAN m/s, omega in W_SPAN rad/s.
+    V_SPAN = (-0.3, 0.9)
+    W_SPAN = (-3.0, 3.0)
+    TABLE_SIZE = 513
+
+    def _inverse_table(self) -> torch.Tensor:
+        """[S, S, 2] (f Hz, b deg) minimising the weighted error for each table request.
+
+        Built once per model by an exact search over the dense 36 x 61 grid plus a 5 x 5
+        refinement (the error expands into one matrix product, so the build takes ~1 s).
+        """
+        if "table" not in self._inverse_cache:
+            S = self.TABLE_SIZE
+            v = torch.linspace(*self.V_SPAN, S)
+            w = torch.linspace(*self.W_SPAN, S)
+            vv, ww = torch.meshgrid(v, w, indexing="ij")
+            f, b = self._inverse_search(vv.reshape(-1), ww.reshape(-1))
+            self._inverse_cache["table"] = torch.stack([f, b], -1).reshape(S, S, 2)
+        return self._inverse_cache["table"]
+
+    def _inverse_search(
+        self, v: torch.Tensor, w: torch.Tensor, weights: tuple[float, float] = INVERSE_WEIGHTS
+    ):
+        """Exact grid search + refinement for unscaled requests v, w [M] -> (f, b) [M]."""
+        fb, vw = self._dense_grid()
+        wt = torch.tensor(weights)
+        target = torch.stack([v, w], -1) * wt  # [M, 2]
+        grid = vw * wt  # [G, 2]
+        best = torch.empty(target.shape[0], 2)
+        chunk = 65536
+        g2 = (grid**2).sum(-1)
+        for s in range(0, target.shape[0], chunk):
+            t = target[s : s + chunk]
+            err = g2[None] - 2 * t @ grid.T  # |t|^2 is constant per row
+            best[s : s + chunk] = fb[err.argmin(dim=1)]
+        df = (F_RANGE_HZ[1] - F_RANGE_HZ[0]) / 35
+        db = (B_RANGE_DEG[1] - B_RANGE_DEG[0]) / 60
+        offs = torch.linspace(-0.5, 0.5, 5)
+        of, ob = torch.meshgrid(offs * df, offs * db, indexing="ij")
+        stencil = torch.stack([of.reshape(-1), ob.reshape(-1)], -1)
+        out = torch.empty_like(best)
+        for s in range(0, target.shape[0], chunk):
+            cand = best[s : s + chunk, None, :] + stencil[None]
+            cand[..., 0] = cand[..., 0].clamp(*F_RANGE_HZ)
+            cand[..., 1] = cand[..., 1].clamp(*B_RANGE_DEG)
+            pred = self.forward(cand[..., 0], cand[..., 1]) * wt
+            err = ((pred - target[s : s + chunk, None]) ** 2).sum(-1)
+            out[s : s + chunk] = cand[torch.arange(cand.shape[0]), err.argmin(dim=1)]
+        return out[:, 0], out[:, 1]
+
     def inverse(
-        self,
-        v: torch.Tensor,
-        omega: torch.Tensor,
-        limits: Limits | None = None,
-        weights: tuple[float, float] = (1.0 / 0.35, 1.0 / 1.2),
+        self, v: torch.Tensor, omega: torch.Tensor, limits: Limits | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Requested (v m/s, omega rad/s) [..., N] -> admissible (f Hz, b deg) [..., N].
 
-        Minimises the weighted distance ``(wv*(v_pred - v))^2 + (ww*(omega_pred - omega))^2``
-        between the robot's predicted velocities (after its speed/yaw factors) and the request
-        over the admissible box: a 36 x 61 grid search, then a 5 x 5 refinement around the best
-        cell (resolution 0.004 Hz x 0.2 deg).
+        Returns the command whose predicted velocities (after the robot's speed/yaw factors)
+        are closest to the request in the weighted distance
+        ``((v_pred - v)/0.35)^2 + ((omega_pred - omega)/1.2)^2``, over the admissible box.
+        The answer is read from a precomputed 513 x 513 table over requests (nearest cell,
+        resolution 2.3 mm/s x 0.012 rad/s); requests outside the table's span are clamped to
+        it. One gather per call, so the tracker costs almost nothing on the env's hot path.
         """
         shape = torch.broadcast_shapes(v.shape, omega.shape)
-        req = torch.stack([v.expand(shape), omega.expand(shape)], dim=-1)
         if limits is not None:
-            scale = torch.stack([limits.speed_factor, limits.yaw_factor], dim=-1)
-            scale = scale.to(req.device).expand(*shape, 2)
+            sv = limits.speed_factor.to(v.device)
+            sw = limits.yaw_factor.to(v.device)
         else:
-            scale = torch.ones(*shape, 2, device=req.device)
-        w = torch.tensor(weights, device=req.device)
-        # Compare in unscaled F_s space: pred*scale ~ req  <=>  pred ~ req/scale, weight*scale.
-        target = (req / scale).reshape(-1, 2)
-        wt = (w * scale).reshape(-1, 2)
-        fb, vw = self._dense_grid()
-        fb, vw = fb.to(req.device), vw.to(req.device)
-        best = torch.empty(target.shape[0], 2, device=req.device)
-        chunk = 8192  # bounds memory at [chunk, 2196]
-        for s in range(0, target.shape[0], chunk):
-            t, ww = target[s : s + chunk], wt[s : s + chunk]
-            err = (((vw[None] - t[:, None]) * ww[:, None]) ** 2).sum(-1)
-            best[s : s + chunk] = fb[err.argmin(dim=1)]
-        # Local refinement on a 5x5 stencil spanning one coarse cell.
-        df = (F_RANGE_HZ[1] - F_RANGE_HZ[0]) / 35
-        db = (B_RANGE_DEG[1] - B_RANGE_DEG[0]) / 60
-        offs = torch.linspace(-0.5, 0.5, 5, device=req.device)
-        of, ob = torch.meshgrid(offs * df, offs * db, indexing="ij")
-        cand = best[:, None, :] + torch.stack([of.reshape(-1), ob.reshape(-1)], -1)[None]
-        cand[..., 0] = cand[..., 0].clamp(*F_RANGE_HZ)
-        cand[..., 1] = cand[..., 1].clamp(*B_RANGE_DEG)
-        pred = self.forward(cand[..., 0], cand[..., 1]).to(req.device)
-        err = (((pred - target[:, None]) * wt[:, None]) ** 2).sum(-1)
-        pick = cand[torch.arange(cand.shape[0]), err.argmin(dim=1)]
-        return pick[:, 0].reshape(shape), pick[:, 1].reshape(shape)
+            sv = sw = torch.ones((), device=v.device)
+        # pred*scale ~ req  <=>  pred ~ req/scale; the table is indexed by the unscaled request
+        # (an approximation of the scaled metric when factors differ from 1, exact otherwise).
+        vq = (v / sv).expand(shape)
+        wq = (omega / sw).expand(shape)
+        table = self._inverse_table().to(v.device)
+        S = self.TABLE_SIZE
+        iv = ((vq - self.V_SPAN[0]) / (self.V_SPAN[1] - self.V_SPAN[0]) * (S - 1)).round()
+        iw = ((wq - self.W_SPAN[0]) / (self.W_SPAN[1] - self.W_SPAN[0]) * (S - 1)).round()
+        iv = iv.clamp(0, S - 1).long()
+        iw = iw.clamp(0, S - 1).long()
+        fb = table[iv, iw]
+        return fb[..., 0], fb[..., 1]
 
     def velocity_to_action(
         self, v: torch.Tensor, omega: torch.Tensor, limits: Limits, discrete: bool = False
@@ -391,7 +437,7 @@ class DataDrivenModel:
             grid = self._grid_vw.to(v.device)  # [28, 2]
             pred = grid * scale[..., None, :]  # [N, 28, 2] broadcast against [..., N]
             req = torch.stack([v, omega], dim=-1)[..., None, :]
-            w = torch.tensor([1.0 / 0.35, 1.0 / 1.2], device=v.device)
+            w = torch.tensor(INVERSE_WEIGHTS, device=v.device)
             return (((pred - req) * w) ** 2).sum(-1).argmin(-1)
         f, b = self.inverse(v, omega, limits)
         return self.command_to_action(f, b)

@@ -1,0 +1,240 @@
+"""PettingZoo ``ParallelEnv`` adapter over one :class:`~shoal.env.core.PursuitEnv` (SPEC 2).
+
+The adapter wraps a core env with ``num_envs=1`` and translates between PettingZoo's per-agent
+dicts of numpy values and the core's batch-first torch tensors [1, agents, ...].
+
+Agents
+------
+``pursuer_0`` .. ``pursuer_{P-1}`` (core indices 0..P-1) and, with ``evader="agent"``,
+``evader_0`` (core index P). Otherwise the evader is played by the named scripted evader
+(``"flee"``, ``"sampling"``, ``"random"``, ``"stationary"``, ... as accepted by
+:func:`~shoal.env.core.make_env`) or by a callable from evader observations [E, 1, De] to
+evader actions ([E, 1, 2] continuous, [E, 1] discrete).
+
+Spaces
+------
+* observation: ``Box(float32, (D,))`` with D = ``core.obs_dim(team)``; the bounds are
+  +-max(pool diagonal, pi) (plus a hair for float rounding), which holds every component
+  (positions m, distances m, angles rad, cos/sin) since positions are clamped to the pool.
+* action: continuous ``Box(-1, 1, (2,), float32)`` (mapped onto the model's command box by the
+  core); discrete (scenario override ``actions="discrete"``) ``Discrete(model.n_discrete)``.
+* state: ``Box(float32, (4N,))``: (x m, y m, cos psi, sin psi) of every robot.
+
+Episodes
+--------
+``step`` returns (obs, rewards, terminations, truncations, infos), one entry per live agent.
+Every agent's info holds ``pose`` = [x m, y m, psi rad] (np.float32, shape (3,)) after the
+step, ``captured`` (bool: some pursuer is within the capture radius), ``left_pool`` (bool: this
+robot's move would have left the pool) and ``steps`` (decisions so far in the episode).
+All agents end together (capture terminates, ``max_steps`` truncates); after that step
+``agents`` is ``[]`` and the returned observations are the episode's last ones (not the core's
+auto-reset ones). ``state()`` then still reports the last state until the next ``reset``.
+
+Seeding
+-------
+``reset(seed=s)`` reseeds the core (spawns, motion noise, the scripted evader), so equal seeds
+give equal trajectories under equal actions. ``reset()`` without a seed uses the ``seed``
+given to :func:`parallel_env` on the first reset (the core's default seed 0 if that is None
+too) and continues the random streams afterwards.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from shoal.env.core import Policy, PursuitEnv, make_env
+
+__all__ = ["ShoalParallelEnv", "parallel_env"]
+
+
+def _np32(x: torch.Tensor) -> np.ndarray:
+    return x.detach().cpu().numpy().astype(np.float32, copy=True)
+
+
+class ShoalParallelEnv(ParallelEnv):
+    """PettingZoo parallel API over a single :class:`PursuitEnv`; see the module docstring."""
+
+    metadata = {"name": "shoal_pursuit_v1", "render_modes": [], "is_parallelizable": True}
+
+    def __init__(self, core: PursuitEnv, seed: int | None = None) -> None:
+        if core.num_envs != 1:
+            raise ValueError(f"the PettingZoo adapter wraps one env, got num_envs={core.num_envs}")
+        self.core = core
+        self.render_mode = None
+        self._seed = seed
+        self._first_reset = True
+        P = core.n_pursuers
+        self._pursuers = [f"pursuer_{i}" for i in range(P)]
+        self.controls_evader = core.controls_evader
+        self.possible_agents = self._pursuers + (["evader_0"] if self.controls_evader else [])
+        self.agents: list[str] = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}  # core agent index
+
+        half = core.half.detach().cpu().numpy().astype(np.float64)
+        diag = float(2 * np.linalg.norm(half))
+        bound = np.float32(max(diag, math.pi) + 1e-3)
+        sbound = np.float32(max(float(half.max()), 1.0) + 1e-3)
+
+        def obs_box(team: str) -> spaces.Box:
+            return spaces.Box(-bound, bound, (core.obs_dim(team),), np.float32)
+
+        def act_space() -> spaces.Space:
+            if core.discrete:
+                return spaces.Discrete(core.model.n_discrete)
+            return spaces.Box(-1.0, 1.0, (core.model.action_dim,), np.float32)
+
+        self.observation_spaces = {
+            a: obs_box("evader" if a == "evader_0" else "pursuer") for a in self.possible_agents
+        }
+        self.action_spaces = {a: act_space() for a in self.possible_agents}
+        self.state_space = spaces.Box(-sbound, sbound, (core.state_dim,), np.float32)
+        self._state: np.ndarray | None = None
+
+    # -- spaces -----------------------------------------------------------------------------
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self.action_spaces[agent]
+
+    # -- conversion -------------------------------------------------------------------------
+
+    def _obs_dict(self, obs: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        p = _np32(obs["pursuer"][0])  # [P, Dp]
+        out = {a: p[i] for i, a in enumerate(self._pursuers)}
+        if self.controls_evader:
+            out["evader_0"] = _np32(obs["evader"][0, 0])
+        return out
+
+    def _infos(self, pose: torch.Tensor, captured: bool, left=None, steps: int = 0) -> dict:
+        pose_np = _np32(pose[0])  # [N, 3]
+        left_np = np.zeros(len(pose_np), bool) if left is None else left[0].cpu().numpy()
+        return {
+            a: {
+                "pose": pose_np[i].copy(),
+                "captured": captured,
+                "left_pool": bool(left_np[i]),
+                "steps": steps,
+            }
+            for a, i in self._index.items()
+        }
+
+    def _action(self, agent: str, a: Any):
+        """One agent's action -> np array (2,) float32 (continuous) or int (discrete)."""
+        if self.core.discrete:
+            arr = np.asarray(a)
+            n = self.core.model.n_discrete
+            if arr.size != 1 or not np.issubdtype(arr.dtype, np.integer):
+                if arr.size == 1 and np.issubdtype(arr.dtype, np.floating) and arr == arr.round():
+                    arr = arr.astype(np.int64)
+                else:
+                    raise ValueError(f"{agent}: discrete action must be one integer, got {a!r}")
+            k = int(arr.reshape(()))
+            if not 0 <= k < n:
+                raise ValueError(f"{agent}: discrete action {k} outside [0, {n})")
+            return k
+        arr = np.asarray(a, dtype=np.float32)
+        want = self.action_spaces[agent].shape
+        if arr.shape != want:
+            raise ValueError(f"{agent}: action must have shape {want}, got {arr.shape}")
+        if not np.isfinite(arr).all():
+            raise ValueError(f"{agent}: action is not finite: {arr}")
+        return arr
+
+    # -- API --------------------------------------------------------------------------------
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+        """Start an episode. Returns (observations {agent: [D] float32}, infos {agent: dict})."""
+        if seed is None and self._first_reset:
+            seed = self._seed
+        self._first_reset = False
+        obs, info = self.core.reset(seed=seed)
+        self.agents = list(self.possible_agents)
+        self._state = None
+        return self._obs_dict(obs), self._infos(info["pose"], False)
+
+    def step(self, actions: dict[str, Any]):
+        """Advance one decision step (dt s) with one action per live agent.
+
+        Returns (obs {agent: [D] float32}, rewards {agent: float}, terminations {agent: bool},
+        truncations {agent: bool}, infos {agent: dict}).
+        """
+        if not self.agents:
+            raise RuntimeError("no live agents: call reset() before step()")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"missing actions for agent(s): {', '.join(missing)}")
+        unknown = [a for a in actions if a not in self._index]
+        if unknown:
+            raise ValueError(
+                f"actions for unknown agent(s): {', '.join(map(str, unknown))}; "
+                f"agents are {', '.join(self.possible_agents)}"
+            )
+        acts = [self._action(a, actions[a]) for a in self._pursuers]
+        dtype = torch.long if self.core.discrete else torch.float32
+        dev = self.core.device
+        a_p = torch.as_tensor(np.stack(acts), dtype=dtype, device=dev)[None]  # [1, P, ...]
+        if self.controls_evader:
+            a_e = torch.as_tensor(
+                np.asarray(self._action("evader_0", actions["evader_0"])), dtype=dtype, device=dev
+            )
+            core_actions: Any = {"pursuer": a_p, "evader": a_e.reshape(1, 1, *a_e.shape)}
+        else:
+            core_actions = a_p
+
+        obs, rew, term, trunc, info = self.core.step(core_actions)
+        terminated, truncated = bool(term[0]), bool(trunc[0])
+        if terminated or truncated:
+            obs = info["final_observation"]  # the core already auto-reset this env
+            self._state = _np32(info["final_state"][0])
+        rew_np = rew[0].detach().cpu().numpy()
+        agents = self.agents
+        out_obs = {a: o for a, o in self._obs_dict(obs).items() if a in agents}
+        rewards = {a: float(rew_np[self._index[a]]) for a in agents}
+        terminations = dict.fromkeys(agents, terminated)
+        truncations = dict.fromkeys(agents, truncated)
+        all_infos = self._infos(
+            info["pose"], bool(info["captured"][0]), info["left_pool"], int(info["steps"][0])
+        )
+        infos = {a: all_infos[a] for a in agents}
+        if terminated or truncated:
+            self.agents = []
+        return out_obs, rewards, terminations, truncations, infos
+
+    def state(self) -> np.ndarray:
+        """Global state [4N] float32 (x m, y m, cos psi, sin psi per robot)."""
+        if self._state is not None:  # the episode ended: its last state
+            return self._state
+        return _np32(self.core.state()[0])
+
+    def render(self) -> None:
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+def parallel_env(
+    scenario: str = "p2",
+    evader: str | Policy = "flee",
+    seed: int | None = None,
+    **overrides: Any,
+) -> ShoalParallelEnv:
+    """A PettingZoo ``ParallelEnv`` for ``scenario`` (``p1``, ``p2``, a YAML path or a config).
+
+    ``evader``: a scripted evader's name, a callable (evader observations [E, 1, De] ->
+    actions), or ``"agent"`` to make ``evader_0`` a PettingZoo agent. ``seed`` seeds the first
+    ``reset()`` that is given none. ``overrides`` are scenario fields (e.g. ``max_steps=50``,
+    ``actions="discrete"``), validated by :func:`~shoal.env.core.make_env`.
+    """
+    core = make_env(scenario, num_envs=1, evader=evader, **overrides)
+    return ShoalParallelEnv(core, seed=seed)

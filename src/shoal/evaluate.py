@@ -1,0 +1,142 @@
+"""Episodes, metrics and intervals (SPEC 5), shared by simulate, eval, train and bench.
+
+Each of the requested episodes runs in its own env slot of one batch, so every slot plays
+exactly one episode from its reset: no bias toward short episodes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import torch
+from tqdm.auto import tqdm
+
+from shoal.env.core import PursuitEnv
+
+MAX_BATCH = 4096
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval for a binomial proportion."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@dataclass
+class Trajectory:
+    """One recorded episode: poses [T+1, N, 3] (m, m, rad), actions [T, N, ...], dt s."""
+
+    poses: torch.Tensor
+    actions: torch.Tensor
+    captured: bool
+    dt: float
+    n_pursuers: int
+    pool: tuple[float, float]
+    capture_radius: float
+    model: str
+
+
+@dataclass
+class EvalResult:
+    episodes: int
+    success_rate: float
+    success_rate_ci: tuple[float, float]
+    mean_success_steps: float | None
+    mean_capture_time_s: float | None
+    successes: int = 0
+    trajectory: Trajectory | None = field(default=None, repr=False)
+
+    def summary(self) -> dict:
+        d = asdict(self)
+        d.pop("trajectory")
+        d["success_rate_ci"] = list(self.success_rate_ci)
+        return d
+
+    def line(self) -> str:
+        lo, hi = self.success_rate_ci
+        steps = "n/a" if self.mean_success_steps is None else f"{self.mean_success_steps:.1f}"
+        t = "n/a" if self.mean_capture_time_s is None else f"{self.mean_capture_time_s:.1f} s"
+        return (
+            f"success {self.success_rate:.1%} [{lo:.1%}, {hi:.1%}] over {self.episodes} "
+            f"episodes, mean success steps {steps}, mean capture time {t}"
+        )
+
+
+def run_episodes(
+    env_factory: Callable[[int], PursuitEnv],
+    pursuers: Callable[[PursuitEnv], Callable[[torch.Tensor], torch.Tensor]],
+    episodes: int,
+    seed: int = 0,
+    record: bool = True,
+    progress: bool = True,
+    desc: str = "episodes",
+) -> EvalResult:
+    """Play ``episodes`` episodes and measure them.
+
+    env_factory(num_envs) builds a fresh env; pursuers(env) returns the team's policy for it
+    (observations [E, P, D] -> actions). With ``record``, the first episode of the first
+    batch (env slot 0) is kept as a :class:`Trajectory`. Deterministic for a seed.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    successes, steps_sum, done_count = 0, 0, 0
+    traj: Trajectory | None = None
+    bar = tqdm(total=episodes, desc=desc, disable=not progress, leave=False)
+    batch_idx = 0
+    with torch.no_grad():
+        while done_count < episodes:
+            n = min(MAX_BATCH, episodes - done_count)
+            env = env_factory(n)
+            policy = pursuers(env)
+            obs, _ = env.reset(seed=seed + 7919 * batch_idx)
+            finished = torch.zeros(n, dtype=torch.bool)
+            succ = torch.zeros(n, dtype=torch.bool)
+            steps = torch.zeros(n, dtype=torch.long)
+            keep = record and batch_idx == 0
+            poses, acts = [env.pose[0].clone()], []
+            while not bool(finished.all()):
+                action = policy(obs["pursuer"])
+                obs, _, term, trunc, info = env.step(action)
+                end = (term | trunc).cpu() & ~finished
+                succ |= term.cpu() & end
+                steps[end] = info["steps"].cpu()[end]
+                if keep and not bool(finished[0]):
+                    poses.append(info["pose"][0].clone())
+                    acts.append(info["actions"][0].clone())
+                newly = int(end.sum())
+                finished |= end
+                bar.update(newly)
+            if keep:
+                traj = Trajectory(
+                    torch.stack(poses),
+                    torch.stack(acts),
+                    bool(succ[0]),
+                    env.cfg.dt,
+                    env.n_pursuers,
+                    tuple(env.cfg.pool),
+                    env.cfg.capture_radius,
+                    env.cfg.model,
+                )
+            successes += int(succ.sum())
+            steps_sum += int(steps[succ].sum())
+            done_count += n
+            dt = env.cfg.dt
+            batch_idx += 1
+    bar.close()
+    mean_steps = steps_sum / successes if successes else None
+    return EvalResult(
+        episodes=episodes,
+        success_rate=successes / episodes,
+        success_rate_ci=wilson_interval(successes, episodes),
+        mean_success_steps=mean_steps,
+        mean_capture_time_s=None if mean_steps is None else mean_steps * dt,
+        successes=successes,
+        trajectory=traj,
+    )

@@ -1,0 +1,279 @@
+"""The PettingZoo adapter (SPEC 2): official API/seed tests plus the adapter's own contract."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from pettingzoo.utils.conversions import parallel_to_aec
+
+with warnings.catch_warnings():  # pettingzoo.test imports its deprecated classic envs
+    warnings.simplefilter("ignore", DeprecationWarning)
+    from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, state_test
+
+from shoal.env.pettingzoo import parallel_env
+
+SCENARIOS = ["p1", "p2"]
+MODES = ["flee", "agent"]
+N_PURSUERS = {"p1": 2, "p2": 3}
+MAX_STEPS = {"p1": 60, "p2": 120}  # configs/p1.yaml, configs/p2.yaml
+N_DISCRETE = {"p1": 15, "p2": 28}  # tailbeat, datadriven grids
+
+
+def names(scenario: str, evader: str) -> list[str]:
+    agents = [f"pursuer_{i}" for i in range(N_PURSUERS[scenario])]
+    return agents + (["evader_0"] if evader == "agent" else [])
+
+
+def run_episode(env, seed: int, action_seed: int = 0):
+    """Reset with ``seed`` and play seeded random actions to the end; returns the step tuples."""
+    obs, infos = env.reset(seed=seed)
+    for i, a in enumerate(env.possible_agents):
+        env.action_space(a).seed(action_seed + i)
+    out = [(obs, infos)]
+    while env.agents:
+        actions = {a: env.action_space(a).sample() for a in env.agents}
+        out.append(env.step(actions))
+    return out
+
+
+@pytest.mark.parametrize("evader", MODES)
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_parallel_api(scenario, evader):
+    # defaults (full max_steps): two whole episodes fit in the 1000 cycles
+    env = parallel_env(scenario, evader=evader)
+    parallel_api_test(env, num_cycles=1000)
+    assert env.possible_agents == names(scenario, evader)
+
+
+@pytest.mark.parametrize("evader", MODES)
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_parallel_seed(scenario, evader):
+    parallel_seed_test(lambda: parallel_env(scenario, evader=evader, max_steps=40))
+
+
+@pytest.mark.filterwarnings("ignore:Agents have different observation space sizes")
+@pytest.mark.filterwarnings("ignore:Observations are different shapes")
+@pytest.mark.parametrize("evader", MODES)
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_aec_conversion_and_state(scenario, evader):
+    # the AEC api_test also checks that every observation lies in its observation space
+    api_test(parallel_to_aec(parallel_env(scenario, evader=evader, max_steps=40)), num_cycles=100)
+    state_test(
+        parallel_to_aec(parallel_env(scenario, evader=evader, max_steps=40)),
+        parallel_env(scenario, evader=evader, max_steps=40),
+    )
+
+
+@pytest.mark.parametrize("evader", MODES)
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_whole_episode_reproducible(scenario, evader):
+    # parallel_seed_test stops after one step; compare whole episodes here
+    kw = dict(evader=evader, max_steps=40)
+    a = run_episode(parallel_env(scenario, **kw), seed=7)
+    b = run_episode(parallel_env(scenario, **kw), seed=7)
+    assert len(a) == len(b) > 1
+    for ta, tb in zip(a, b, strict=True):
+        for da, db in zip(ta, tb, strict=True):
+            assert da.keys() == db.keys()
+            for k in da:
+                if isinstance(da[k], dict):
+                    for key in da[k]:
+                        np.testing.assert_array_equal(da[k][key], db[k][key])
+                else:
+                    np.testing.assert_array_equal(da[k], db[k])
+    c = run_episode(parallel_env(scenario, **kw), seed=8)
+    assert not np.array_equal(a[0][0]["pursuer_0"], c[0][0]["pursuer_0"])
+    # the same env reset with the same seed replays the episode
+    env = parallel_env(scenario, **kw)
+    run_episode(env, seed=3)
+    first = run_episode(env, seed=7)
+    np.testing.assert_array_equal(first[-1][0]["pursuer_0"], a[-1][0]["pursuer_0"])
+
+
+def test_constructor_seed_used_on_first_reset():
+    o1, _ = parallel_env("p2", seed=5).reset()
+    o2, _ = parallel_env("p2").reset(seed=5)
+    o3, _ = parallel_env("p2", seed=6).reset()
+    np.testing.assert_array_equal(o1["pursuer_0"], o2["pursuer_0"])
+    assert not np.array_equal(o1["pursuer_0"], o3["pursuer_0"])
+
+
+@pytest.mark.parametrize("evader", MODES)
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_agents_spaces_and_infos(scenario, evader):
+    env = parallel_env(scenario, evader=evader)
+    expected = names(scenario, evader)
+    assert env.possible_agents == expected
+    assert env.metadata["name"] == "shoal_pursuit_v1"
+    assert env.metadata["is_parallelizable"] is True
+    assert env.max_num_agents == len(expected)
+    obs, infos = env.reset(seed=0)
+    assert env.agents == expected and env.num_agents == len(expected)
+    for a in expected:
+        team = "evader" if a == "evader_0" else "pursuer"
+        osp, asp = env.observation_space(a), env.action_space(a)
+        assert osp is env.observation_space(a) and asp is env.action_space(a)
+        assert isinstance(osp, spaces.Box) and osp.dtype == np.float32
+        assert osp.shape == (env.core.obs_dim(team),)
+        assert isinstance(asp, spaces.Box) and asp.shape == (2,) and asp.dtype == np.float32
+        assert np.all(asp.low == -1) and np.all(asp.high == 1)
+        assert obs[a].dtype == np.float32 and obs[a] in osp
+        assert infos[a]["pose"].shape == (3,) and infos[a]["captured"] is False
+    state = env.state()
+    assert state.dtype == np.float32 and state.shape == (4 * (N_PURSUERS[scenario] + 1),)
+    assert state in env.state_space
+    assert env.render() is None
+
+    obs, rew, term, trunc, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+    for d in (obs, rew, term, trunc, infos):
+        assert set(d) == set(expected)
+    for a in expected:
+        assert isinstance(rew[a], float) and np.isfinite(rew[a])
+        assert isinstance(term[a], bool) and isinstance(trunc[a], bool)
+        assert {"pose", "captured"} <= set(infos[a])
+        assert infos[a]["pose"].shape == (3,) and infos[a]["pose"].dtype == np.float32
+        assert isinstance(infos[a]["captured"], bool)
+        assert obs[a] in env.observation_space(a)
+    env.close()
+
+
+@pytest.mark.parametrize("evader", MODES)
+def test_pose_info_matches_global_observation(evader):
+    # p1's global observation starts with the robot's own pose: every step, including the last
+    # (whose observation must be the pre-auto-reset one), obs[:3] equals info["pose"].
+    env = parallel_env("p1", evader=evader, max_steps=30)
+    steps = run_episode(env, seed=1)
+    _, _, term, trunc, last = steps[-1]
+    assert term["pursuer_0"] or (trunc["pursuer_0"] and len(steps) == 31)
+    for obs, *_, infos in steps:
+        assert obs.keys() == infos.keys()
+        for a in obs:
+            np.testing.assert_allclose(obs[a][:3], infos[a]["pose"], atol=1e-6)
+    # state() after the end is the last state, not the auto-reset one
+    rows = env.state().reshape(-1, 4)
+    for i, a in enumerate(last):
+        x, y, psi = last[a]["pose"]
+        np.testing.assert_allclose(rows[i], [x, y, np.cos(psi), np.sin(psi)], atol=1e-6)
+    assert env.state() in env.state_space
+
+
+@pytest.mark.parametrize("evader", MODES)
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_full_episode_defaults_ends(scenario, evader):
+    env = parallel_env(scenario, evader=evader)
+    env.reset(seed=11)
+    for i, a in enumerate(env.possible_agents):
+        env.action_space(a).seed(i)
+    n = 0
+    while env.agents:
+        obs, rew, term, trunc, infos = env.step(
+            {a: env.action_space(a).sample() for a in env.agents}
+        )
+        n += 1
+        assert n <= MAX_STEPS[scenario]
+        for a in obs:
+            assert obs[a] in env.observation_space(a)
+    assert env.agents == []
+    t, tr = term["pursuer_0"], trunc["pursuer_0"]
+    assert t != tr  # exactly one of the two
+    assert all(v == t for v in term.values()) and all(v == tr for v in trunc.values())
+    captured = infos["pursuer_0"]["captured"]
+    assert captured == t
+    if tr:
+        assert n == MAX_STEPS[scenario]
+    assert infos["pursuer_0"]["steps"] == n
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({})
+
+
+def test_capture_terminates():
+    # a huge capture radius captures on the first step
+    env = parallel_env("p2", capture_radius=10.0)
+    env.reset(seed=0)
+    _, rew, term, trunc, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+    assert all(term.values()) and not any(trunc.values())
+    assert infos["pursuer_0"]["captured"] is True
+    assert env.agents == []
+    assert rew["pursuer_0"] > 0  # p2 capture reward (+10) dominates
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_truncation_at_max_steps(scenario):
+    # spawns are ~2 m apart, robots move < 0.6 m per step: a 1 cm capture radius is not reached
+    env = parallel_env(scenario, evader="agent", max_steps=3, capture_radius=0.01)
+    env.reset(seed=0)
+    for i, a in enumerate(env.possible_agents):
+        env.action_space(a).seed(i)
+    for k in range(3):
+        assert env.agents == names(scenario, "agent")
+        _, _, term, trunc, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+        assert not any(term.values())
+        assert all(trunc.values()) == (k == 2)
+        assert infos["evader_0"]["steps"] == k + 1
+    assert env.agents == []
+    assert infos["pursuer_0"]["captured"] is False
+
+
+@pytest.mark.parametrize("evader", MODES)
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_discrete_actions(scenario, evader):
+    env = parallel_env(scenario, evader=evader, actions="discrete", max_steps=40)
+    for a in env.possible_agents:
+        sp = env.action_space(a)
+        assert isinstance(sp, spaces.Discrete) and sp.n == N_DISCRETE[scenario]
+    parallel_api_test(env, num_cycles=1000)
+    env.reset(seed=0)
+    env.step({a: np.int64(3) for a in env.agents})  # numpy ints accepted
+    env.step(dict.fromkeys(env.agents, 27 if scenario == "p2" else 14))
+    with pytest.raises(ValueError, match="pursuer_0"):
+        env.step(dict.fromkeys(env.agents, N_DISCRETE[scenario]))
+
+
+def test_custom_callable_evader():
+    calls = []
+
+    def still(obs: torch.Tensor) -> torch.Tensor:
+        calls.append(tuple(obs.shape))
+        return torch.zeros(obs.shape[0], 1, 2)
+
+    env = parallel_env("p2", evader=still, max_steps=5)
+    assert env.possible_agents == ["pursuer_0", "pursuer_1", "pursuer_2"]
+    env.reset(seed=0)
+    n = 0
+    while env.agents:
+        env.step({a: np.zeros(2, np.float32) for a in env.agents})
+        n += 1
+    assert calls == [(1, 1, env.core.obs_dim("evader"))] * n
+
+
+@pytest.mark.parametrize("evader", ["sampling", "random", "stationary"])
+def test_named_scripted_evaders(evader):
+    env = parallel_env("p2", evader=evader, max_steps=10)
+    assert "evader_0" not in env.possible_agents
+    parallel_api_test(env, num_cycles=30)
+
+
+def test_bad_actions_raise():
+    env = parallel_env("p2", evader="agent")
+    env.reset(seed=0)
+    good = {a: np.zeros(2, np.float32) for a in env.agents}
+    with pytest.raises(ValueError, match="evader_0"):
+        env.step({a: v for a, v in good.items() if a != "evader_0"})
+    with pytest.raises(ValueError, match="pursuer_1"):
+        env.step({a: v for a, v in good.items() if a != "pursuer_1"})
+    with pytest.raises(ValueError, match="pursuer_7"):
+        env.step({**good, "pursuer_7": np.zeros(2)})
+    with pytest.raises(ValueError, match="pursuer_2.*shape"):
+        env.step({**good, "pursuer_2": np.zeros(3)})
+    with pytest.raises(ValueError, match="finite"):
+        env.step({**good, "pursuer_0": np.array([np.nan, 0.0])})
+    env.step(good)  # still usable after rejected steps
+    assert env.agents == names("p2", "agent")
+    scripted = parallel_env("p2")
+    scripted.reset(seed=0)
+    with pytest.raises(ValueError, match="evader_0"):
+        scripted.step({**{a: np.zeros(2) for a in scripted.agents}, "evader_0": np.zeros(2)})
