@@ -1,11 +1,21 @@
-"""The ``shoal`` command line."""
+"""The ``shoal`` command line: simulate, calibrate, fit-dynamics.
+
+Every command validates its input first; bad input (an unknown option value, a scenario
+override naming an unknown key, a malformed ``key=value``) prints one line
+``shoal: error: ...`` on stderr and exits with status 2 before any work starts.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 EXIT_BAD_INPUT = 2
 
@@ -57,9 +67,410 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------------
+# shared: validated scenario + scripted teams for run_episodes
+# --------------------------------------------------------------------------------------------
+
+
+class _BadInput(Exception):
+    """A user error found while setting up a command (exit status 2, one-line message)."""
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _overrides(items: list[str] | None) -> dict[str, Any]:
+    """``key=value`` words -> scenario overrides (values parsed as YAML scalars)."""
+    from shoal.config import ConfigError, parse_overrides
+
+    try:
+        return parse_overrides(items)
+    except ConfigError as exc:
+        raise _BadInput(_one_line(exc)) from exc
+
+
+def _env_factory(
+    scenario: str, evader: str, overrides: dict[str, Any], device: str = "cpu"
+) -> Callable[[int], Any]:
+    """``factory(num_envs)`` for :func:`shoal.evaluate.run_episodes`, validated up front.
+
+    Builds one env right away, so an unknown override key or evader fails before any work.
+    One env is kept per batch size: run_episodes reseeds and resets every slot of the env it
+    gets, so a reused env gives exactly the numbers of a fresh one without rebuilding the
+    motion model (the data-driven model's tracker table costs seconds per instance).
+    """
+    from shoal.config import ConfigError
+    from shoal.env.core import make_env
+
+    def build(n: int):
+        return make_env(scenario, num_envs=n, device=device, evader=evader, **overrides)
+
+    try:
+        probe = build(1)
+    except (ConfigError, ValueError) as exc:
+        raise _BadInput(_one_line(exc)) from exc
+    cache: dict[int, Any] = {1: probe}
+
+    def factory(n: int):
+        if n not in cache:
+            cache[n] = build(n)
+        return cache[n]
+
+    return factory
+
+
+def _check_team(name: str) -> None:
+    from shoal.policies import PURSUERS
+
+    if name not in PURSUERS:
+        raise _BadInput(f"unknown pursuer team {name!r}; choose one of {', '.join(PURSUERS)}")
+
+
+def _team(name: str, seed: int) -> Callable[[Any], Callable]:
+    """``pursuers(env)`` for run_episodes: the named scripted team, its generator seeded."""
+    import torch
+
+    from shoal.policies import make_pursuers
+
+    def pursuers(env):
+        g = torch.Generator(device=env.device).manual_seed(seed)
+        return make_pursuers(name, env.context("pursuer"), generator=g)
+
+    return pursuers
+
+
+def _format_overrides(overrides: dict[str, Any]) -> str:
+    return " ".join(
+        f"{k}={json.dumps(v) if isinstance(v, str) else v}" for k, v in overrides.items()
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# simulate
+# --------------------------------------------------------------------------------------------
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """Batched episodes of one scripted team against one evader: summary.json + pictures."""
+    from shoal.evaluate import run_episodes
+
+    if args.episodes < 1:
+        return _fail(f"--episodes must be >= 1, got {args.episodes}")
+    try:
+        overrides = _overrides(args.overrides)
+        _check_team(args.pursuers)
+        factory = _env_factory(args.scenario, args.evader, overrides, args.device)
+    except _BadInput as exc:
+        return _fail(str(exc))
+    env = factory(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    result = run_episodes(
+        factory,
+        _team(args.pursuers, args.seed),
+        args.episodes,
+        seed=args.seed,
+        record=True,
+        progress=not args.no_progress,
+        desc=f"{args.pursuers} vs {args.evader}",
+    )
+    wall = time.perf_counter() - t0
+    summary = {
+        "scenario": args.scenario,
+        "pursuers": args.pursuers,
+        "evader": args.evader,
+        "seed": args.seed,
+        "overrides": overrides,
+        "n_pursuers": env.n_pursuers,
+        "max_steps": env.cfg.max_steps,
+        "dt_s": env.cfg.dt,
+        **result.summary(),
+        "wall_s": round(wall, 3),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    title = f"{args.scenario}: {args.pursuers} x{env.n_pursuers} vs {args.evader}"
+    if result.trajectory is not None:
+        from shoal.plots import animate_episode, plot_trajectory
+
+        plot_trajectory(result.trajectory, out / "trajectory.png", title=title)
+        if not args.no_gif:
+            animate_episode(result.trajectory, out / "episode.gif", title=title)
+    print(f"{title}: {result.line()} ({wall:.1f} s) -> {out}/")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# calibrate
+# --------------------------------------------------------------------------------------------
+
+CALIBRATION_TITLE = "# Calibration of the scripted baselines"
+
+
+@dataclass(frozen=True)
+class CalibrationRow:
+    """One row of the calibration table: a scripted team of ``n_pursuers`` pursuers."""
+
+    team: str
+    n_pursuers: int
+    extra: tuple[tuple[str, Any], ...] = ()  # overrides on top of the scenario's (pp1 row)
+
+    @property
+    def label(self) -> str:
+        return f"{self.team} x{self.n_pursuers}"
+
+
+def calibration_rows(n_pursuers: int) -> list[CalibrationRow]:
+    """Every scripted team at the scenario's team size, then one pure-pursuit pursuer."""
+    from shoal.policies import PURSUERS
+
+    rows = [CalibrationRow(t, n_pursuers) for t in PURSUERS]
+    rows.append(CalibrationRow("pure-pursuit", 1, (("n_pursuers", 1),)))
+    return rows
+
+
+def _cell(r) -> str:
+    lo, hi = r.success_rate_ci
+    steps = "-" if r.mean_success_steps is None else f"{r.mean_success_steps:.1f}"
+    return f"{100 * r.success_rate:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] / {steps}"
+
+
+def _targets(results: dict, rows: list[CalibrationRow], evaders: list[str]) -> list[str]:
+    """SPEC 2's calibration targets against ``sampling``, checked on the measured table."""
+    if "sampling" not in evaders:
+        return []
+    team = rows[0].n_pursuers
+
+    def rate(team_name: str, n: int, evader: str) -> float | None:
+        for row in rows:
+            if row.team == team_name and row.n_pursuers == n:
+                return results[(row, evader)].success_rate
+        return None
+
+    def mark(ok: bool) -> str:
+        return "met" if ok else "**not met**"
+
+    out = []
+    pp1, ppn = rate("pure-pursuit", 1, "sampling"), rate("pure-pursuit", team, "sampling")
+    out.append(
+        f"- one pure-pursuit pursuer vs sampling <= 30 %: {100 * pp1:.1f} % ({mark(pp1 <= 0.30)})"
+    )
+    if team != 1:
+        out.append(
+            f"- {team} pure-pursuit pursuers vs sampling in 30-70 %: {100 * ppn:.1f} % "
+            f"({mark(0.30 <= ppn <= 0.70)})"
+        )
+    coop = {t: rate(t, team, "sampling") for t in ("voronoi", "encircle")}
+    coop = {t: v for t, v in coop.items() if v is not None}
+    if coop:
+        best = max(coop, key=coop.get)
+        gap = 100 * (coop[best] - ppn)
+        each = ", ".join(f"{t} {100 * v:.1f} %" for t, v in coop.items())
+        out.append(
+            f"- a cooperative team >= 10 points above {team} pure-pursuit pursuers: {each}; "
+            f"best {best} {gap:+.1f} points ({mark(gap >= 10)})"
+        )
+    if "stationary" in evaders:
+        caught = {
+            row.label: results[(row, "stationary")].success_rate
+            for row in rows
+            if row.team != "random"
+        }
+        missed = {k: v for k, v in caught.items() if v < 1.0}
+        detail = (
+            "every non-random team 100 %"
+            if not missed
+            else "missed by " + ", ".join(f"{k} ({100 * v:.1f} %)" for k, v in missed.items())
+        )
+        out.append(f"- stationary evader always caught: {detail} ({mark(not missed)})")
+    return out
+
+
+def calibration_section(
+    heading: str,
+    cfg,
+    results: dict,
+    rows: list[CalibrationRow],
+    evaders: list[str],
+    episodes: int,
+    seed: int,
+    command: str,
+    wall_s: float,
+) -> str:
+    """The markdown of one scenario's section (starting with its ``## heading`` line)."""
+    lines = [
+        f"## {heading}",
+        "",
+        f"Generated by `{command}` ({episodes} episodes per cell, seed {seed}, "
+        f"{wall_s:.0f} s wall-clock). Scenario: model `{cfg.model}`, {cfg.actions} actions, "
+        f"{cfg.observation} observations, dt {cfg.dt:g} s, max_steps {cfg.max_steps} "
+        f"({cfg.max_steps * cfg.dt:g} s), capture radius {cfg.capture_radius:g} m, "
+        f"evader speed x{cfg.evader_speed_factor:g} / yaw x{cfg.evader_yaw_factor:g}, "
+        f"spawn separation {cfg.spawn_min_separation:g} m.",
+        "",
+        "Each cell: capture success % [95 % Wilson interval] / mean steps to capture over the "
+        "successful episodes.",
+        "",
+        "| pursuers | " + " | ".join(evaders) + " |",
+        "|---|" + "---|" * len(evaders),
+    ]
+    for row in rows:
+        cells = " | ".join(_cell(results[(row, ev)]) for ev in evaders)
+        lines.append(f"| {row.label} | {cells} |")
+    targets = _targets(results, rows, evaders)
+    if targets:
+        lines += ["", "Calibration targets (SPEC 2, against `sampling`):", "", *targets]
+    return "\n".join(lines) + "\n"
+
+
+_HEADING = re.compile(r"^## (.+?)\s*$")
+
+
+def replace_section(text: str, heading: str, section: str) -> str:
+    """``text`` with its ``## heading`` section (up to the next ``## `` line) set to ``section``.
+
+    A missing section is appended at the end; a missing or empty document gets a title first.
+    Everything outside that one section is kept byte for byte.
+    """
+    if not text.strip():
+        return f"{CALIBRATION_TITLE}\n\n{section}"
+    lines = text.splitlines(keepends=True)
+    start = next(
+        (i for i, ln in enumerate(lines) if (m := _HEADING.match(ln)) and m.group(1) == heading),
+        None,
+    )
+    if not section.endswith("\n"):
+        section += "\n"
+    if start is None:
+        sep = "" if text.endswith("\n\n") else ("\n" if text.endswith("\n") else "\n\n")
+        return text + sep + section
+    end = next((j for j in range(start + 1, len(lines)) if lines[j].startswith("## ")), len(lines))
+    tail = "".join(lines[end:])
+    return "".join(lines[:start]) + section + ("\n" + tail if tail else "")
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """Every scripted team against every scripted evader; one markdown section per scenario."""
+    from tqdm.auto import tqdm
+
+    from shoal.evaluate import run_episodes
+    from shoal.policies import EVADERS
+
+    if args.episodes < 1:
+        return _fail(f"--episodes must be >= 1, got {args.episodes}")
+    evaders = list(EVADERS)
+    try:
+        overrides = _overrides(args.overrides)
+        base = _env_factory(args.scenario, evaders[0], overrides, args.device)
+    except _BadInput as exc:
+        return _fail(str(exc))
+    cfg = base(1).cfg
+    rows = calibration_rows(cfg.n_pursuers)
+    heading = args.scenario + (f" ({_format_overrides(overrides)})" if overrides else "")
+    out = Path(args.out)
+    factories: dict[tuple, Callable[[int], Any]] = {(evaders[0], ()): base}
+    results: dict = {}
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(rows) * len(evaders), desc=f"calibrate {heading}", unit="cell")
+    try:
+        for evader in evaders:
+            for row in rows:
+                key = (evader, row.extra)
+                if key not in factories:  # one env per (evader, team size): see _env_factory
+                    factories[key] = _env_factory(
+                        args.scenario, evader, {**overrides, **dict(row.extra)}, args.device
+                    )
+                bar.set_postfix_str(f"{row.label} vs {evader}")
+                results[(row, evader)] = run_episodes(
+                    factories[key],
+                    _team(row.team, args.seed),
+                    args.episodes,
+                    seed=args.seed,
+                    record=False,
+                    progress=False,
+                )
+                bar.update(1)
+    except _BadInput as exc:
+        return _fail(str(exc))
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    words = ["shoal calibrate", f"--scenario {args.scenario}", f"--episodes {args.episodes}"]
+    if args.seed:
+        words.append(f"--seed {args.seed}")
+    if overrides:
+        words.append(_format_overrides(overrides))
+    section = calibration_section(
+        heading, cfg, results, rows, evaders, args.episodes, args.seed, " ".join(words), wall
+    )
+    old = out.read_text() if out.is_file() else ""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(replace_section(old, heading, section))
+    tmp.replace(out)
+    print(section, end="")
+    print(f"calibrated {len(results)} cells x {args.episodes} episodes in {wall:.1f} s -> {out}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# parser
+# --------------------------------------------------------------------------------------------
+
+
+def _add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="p2", help="scenario name (p1, p2) or YAML path")
+    p.add_argument("--episodes", type=int, default=200, help="episodes (per cell for calibrate)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default 1: the env's tensors are small, so thread hand-offs "
+        "cost more than they save, most of all on a busy machine; results do not depend on it)",
+    )
+    p.add_argument(
+        "overrides",
+        nargs="*",
+        metavar="key=value",
+        help="scenario fields, e.g. n_pursuers=1 max_steps=200 (unknown keys fail)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="shoal", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser(
+        "simulate",
+        help="run a scripted team against an evader: summary.json, trajectory.png, episode.gif",
+    )
+    _add_scenario_args(p)
+    p.add_argument(
+        "--pursuers",
+        default="voronoi",
+        help="scripted pursuer team: random, pure-pursuit, pronav, voronoi, encircle",
+    )
+    p.add_argument("--evader", default="flee", help="evader: stationary, random, flee, sampling")
+    p.add_argument("--out", default="runs/simulate", help="output folder")
+    p.add_argument("--no-gif", action="store_true", help="skip the episode animation")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser(
+        "calibrate",
+        help="table of every scripted team against every scripted evader into a markdown file",
+    )
+    _add_scenario_args(p)
+    p.add_argument(
+        "--out",
+        default="docs/calibration.md",
+        help="markdown file; only this scenario's section is replaced",
+    )
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("fit-dynamics", help="fit the data-driven dynamics F_s to motion trials")
     p.add_argument("--data", help="CSV with columns f_hz,b_deg,v,omega (default: P2's table)")
@@ -76,11 +487,23 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    threads = getattr(args, "threads", None)
+    if threads is not None and threads < 1:
+        return _fail(f"--threads must be >= 1, got {threads}")
+    previous = None
+    if threads is not None:
+        import torch
+
+        previous = torch.get_num_threads()
+        torch.set_num_threads(threads)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:  # main() is also called in-process (tests)
+            torch.set_num_threads(previous)
 
 
 if __name__ == "__main__":

@@ -285,3 +285,68 @@ def load_scenario(
         data = deep_merge(data, nest(overrides))
         source = f"{source} (with overrides)"
     return from_dict(ScenarioConfig, data, source)
+
+
+# --------------------------------------------------------------------------------------------
+# Experiments (training runs)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AlgoSection:
+    name: str = "mhsa"
+    params: dict[str, Any] = field(default_factory=dict)  # validated by the algorithm's Config
+
+
+@dataclass(frozen=True)
+class TrainSection:
+    total_episodes: int = 3000
+    num_envs: int = 32
+    batch_size: int = 512
+    buffer_size: int = 200_000
+    warmup_steps: int = 2000  # transitions collected before the first update
+    updates_per_step: int = 1  # gradient updates per batched env step
+    eval_every: int = 250  # training episodes between evaluations
+    eval_episodes: int = 100
+    curriculum: bool = True
+    time_limit_s: float | None = None  # stop (and checkpoint) after this much training time
+    threads: int = 1  # torch threads; 1 is fastest for these small networks on 2 cores
+    team: Literal["pursuer", "evader"] = "pursuer"
+    opponent_run: str | None = None  # evader training: run folder of the learned pursuers
+
+
+@dataclass(frozen=True)
+class EvalSection:
+    episodes: int = 200
+    evaders: list[str] = field(default_factory=lambda: ["flee", "sampling"])
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    name: str = "p2_mhsa"
+    seed: int = 0
+    scenario: str = "p2"
+    scenario_overrides: dict[str, Any] = field(default_factory=dict)
+    evader: str = "flee"  # the opponent during training (pursuer team) / ignored for evader
+    algo: AlgoSection = field(default_factory=AlgoSection)
+    train: TrainSection = field(default_factory=TrainSection)
+    eval: EvalSection = field(default_factory=EvalSection)
+
+
+def load_experiment(path: str | Path | None, overrides: dict[str, Any] | None = None
+                    ) -> ExperimentConfig:
+    """An experiment from YAML (default: configs/experiments/p2_mhsa.yaml) plus overrides."""
+    if path is None:
+        path = CONFIG_DIR / "experiments" / "p2_mhsa.yaml"
+        data, source = yaml.safe_load(path.read_text()) or {}, "configs/experiments/p2_mhsa.yaml"
+    else:
+        p = Path(path)
+        if not p.exists() and (CONFIG_DIR / "experiments" / f"{path}.yaml").is_file():
+            p = Path(str(CONFIG_DIR / "experiments" / f"{path}.yaml"))
+        data, source = load_yaml(p), str(path)
+    if overrides:
+        data = deep_merge(data, nest(overrides))
+        source = f"{source} (with overrides)"
+    cfg = from_dict(ExperimentConfig, data, source)
+    load_scenario(cfg.scenario, cfg.scenario_overrides)  # validate the scenario part now
+    return cfg

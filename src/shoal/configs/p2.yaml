@@ -23,3 +23,4 @@ curriculum:
   stages:
     - {name: wide-net, capture_radius: 0.6, evader_speed_factor: 0.6, evader_yaw_factor: 1.0, spawn_min_separation: 1.0}
     - {name: closing, capture_radius: 0.45, evader_speed_factor: 0.8, evader_yaw_factor: 1.15, spawn_min_separation: 1.5}
+    - {name: near-full, capture_radius: 0.35, evader_speed_factor: 1.0, evader_yaw_factor: 1.33, spawn_min_separation: 2.0}

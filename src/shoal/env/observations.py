@@ -56,6 +56,191 @@ class LocalLayout:
         return s, t, slots, mask
 
 
+# -- fast builders ----------------------------------------------------------------------------
+# The builders work on "E-last" tensors [feature, agent, E] (env index innermost, contiguous),
+# where torch's elementwise kernels run vectorized whatever the number of agents; the
+# batch-first results come from one transposing copy at the end. Broadcasts over the tiny
+# trailing dims of [E, N, N, 2] (the obvious formulation, kept in
+# ``_local_observations_reference``) run ~30x slower per element on CPU.
+#
+# local_observations also keeps its scratch tensors, with every view it needs, in a small
+# per-shape cache (``_LocalPlan``): a call is then ~35 kernel launches writing through out=,
+# which matters at one env where each torch op costs a few microseconds. The returned
+# tensors are always fresh copies, never the scratch.
+
+_INDEX_CACHE: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+_PLAN_CACHE: dict[tuple, _LocalPlan] = {}
+_PLAN_CACHE_SIZE = 64  # one plan per batch size seen (auto-resets observe varying subsets)
+
+
+def _local_pairs(n_pursuers: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(observer, observed) agent indices [M] of every pair a local observation needs.
+
+    Order: P pursuer->evader pairs (pursuer i at i); then the teammate slots, slot-major
+    (pair P + k P + i: pursuer i's k-th teammate, teammates in agent order); then the
+    evader's P pairs (evader->pursuer j at P + P (P-1) + j).
+    """
+    key = ("local", n_pursuers, device)
+    if key not in _INDEX_CACHE:
+        P = n_pursuers
+        src, dst = list(range(P)), [P] * P
+        for k in range(P - 1):
+            for i in range(P):
+                src.append(i)
+                dst.append(k if k < i else k + 1)
+        src += [P] * P
+        dst += list(range(P))
+        _INDEX_CACHE[key] = (
+            torch.tensor(src, dtype=torch.long, device=device),
+            torch.tensor(dst, dtype=torch.long, device=device),
+        )
+    return _INDEX_CACHE[key]
+
+
+def _global_pairs(n_agents: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(observer, observed) indices [N (N-1)]: pair i (N-1) + k is robot i's k-th other."""
+    key = ("global", n_agents, device)
+    if key not in _INDEX_CACHE:
+        N = n_agents
+        src = [i for i in range(N) for j in range(N) if j != i]
+        dst = [j for i in range(N) for j in range(N) if j != i]
+        _INDEX_CACHE[key] = (
+            torch.tensor(src, dtype=torch.long, device=device),
+            torch.tensor(dst, dtype=torch.long, device=device),
+        )
+    return _INDEX_CACHE[key]
+
+
+def _distance(dx: torch.Tensor, dy: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """sqrt(dx^2 + dy^2) into ``out``, as ``norm`` of [dx, dy] (hypot is ~10x slower)."""
+    torch.mul(dx, dx, out=out)
+    out.addcmul_(dy, dy)
+    return out.sqrt_()
+
+
+class _LocalPlan:
+    """Scratch tensors and views of local_observations for one (E, N, dtype, device, mask)."""
+
+    def __init__(self, E: int, N: int, dtype, device, mask_evader: bool) -> None:
+        P, K = N - 1, N - 2
+        self.src, self.dst = _local_pairs(P, device)
+        M = self.src.shape[0]
+        new = dict(dtype=dtype, device=device)
+        # q [5, N, E]: psi, x, y, cos psi, sin psi of every robot
+        q = self.q = torch.empty(5, N, E, **new)
+        self.q_psi, self.q_xy, self.q_c, self.q_s, self.q3 = q[0], q[1:3], q[3], q[4], q[:3]
+        # pair features [5, M, E]: robot-frame dx, dy, distance, cos/sin relative heading
+        a = self.a = torch.empty(5, M, E, **new)  # observers' q
+        b = self.b = torch.empty(3, M, E, **new)  # observed robots' psi, x, y
+        d = self.d = torch.empty(2, M, E, **new)  # world-frame offsets
+        rot = self.rot = torch.empty(2, 2, M, E, **new)  # (c dx, c dy), (s dx, s dy)
+        f = self.f = torch.empty(5, M, E, **new)
+        self.rel = torch.empty(M, E, **new)
+        self.a_xy, self.a_cs, self.a_psi, self.b_xy, self.b_psi = a[1:3], a[3:, None], a[0], b[1:], b[0]
+        self.d0, self.d1, self.d_b = d[0], d[1], d[None]
+        self.r00, self.r01, self.r10, self.r11 = rot[0, 0], rot[0, 1], rot[1, 0], rot[1, 1]
+        self.f0, self.f1, self.f2, self.f3, self.f4 = f[0], f[1], f[2], f[3], f[4]
+        # pursuers [P, Dp, E]: self, evader (+ visible flag), teammate slots, slot mask
+        k0 = SELF_DIM + TARGET_DIM
+        po = self.po = torch.empty(P, LocalLayout(K).dim, E, **new)
+        self.po_own, self.q_own_p = po[:, :SELF_DIM], q[1:, :P].transpose(0, 1)
+        self.po_target, self.f_target = po[:, SELF_DIM : SELF_DIM + 5], f[:, :P].transpose(0, 1)
+        self.po_vis, self.po_vis_b, self.f_target_dist = po[:, 9], po[:, 9, None], f[2, :P]
+        if not mask_evader:
+            self.po_vis.fill_(1.0)
+        mates = f[:, P : P + K * P]
+        self.po_mask = po[:, k0 + K * SLOT_DIM :]  # [P, K, E]
+        self.po_mask_b = self.po_mask[:, :, None]
+        self.f_mates_dist = mates[2].view(K, P, E).transpose(0, 1)
+        self.f_mates = mates.view(SLOT_DIM, K, P, E).permute(2, 1, 0, 3)
+        self.po_slots = po[:, k0 : k0 + K * SLOT_DIM].view(P, K, SLOT_DIM, E)
+        self.po_flat = po.view(-1, E).t()
+        # evader [De, E]: self, nearest pursuer (visible), every pursuer, all-ones mask
+        eo = self.eo = torch.ones(LocalLayout(P).dim, E, **new)
+        seen = f[:, P + K * P :]  # [5, P, E]
+        self.eo_own, self.q_own_e = eo[:SELF_DIM], q[1:, P]
+        self.eo_slots = eo[k0 : k0 + SLOT_DIM * P].view(P, SLOT_DIM, E)
+        self.seen_t = seen.transpose(0, 1)
+        self.eo_target = eo[SELF_DIM : SELF_DIM + 5]
+        self.seen = [seen[:, j] for j in range(P)]
+        self.seen_dist = [seen[2, j] for j in range(P)]
+        self.closer = torch.empty(E, dtype=torch.bool, device=device)
+        self.best = torch.empty(E, **new)
+        self.eo_flat = eo.t()
+        self.shape_p = (E, P, po.shape[1])
+        self.shape_e = (E, 1, eo.shape[0])
+
+
+def _local_plan(E: int, N: int, dtype, device, mask_evader: bool) -> _LocalPlan:
+    key = (E, N, dtype, device, mask_evader)
+    plan = _PLAN_CACHE.pop(key, None)
+    if plan is None:
+        plan = _LocalPlan(E, N, dtype, device, mask_evader)
+        if len(_PLAN_CACHE) >= _PLAN_CACHE_SIZE:
+            del _PLAN_CACHE[next(iter(_PLAN_CACHE))]  # the least recently used
+    _PLAN_CACHE[key] = plan
+    return plan
+
+
+def local_observations(
+    pose: torch.Tensor, n_pursuers: int, sensing_range: float, mask_evader: bool = False
+) -> dict[str, torch.Tensor]:
+    """Local observations for both teams: {"pursuer": [E, P, Dp], "evader": [E, 1, De]}."""
+    E, N, _ = pose.shape
+    if N != n_pursuers + 1:
+        raise ValueError(f"poses of {N} robots for {n_pursuers} pursuers and one evader")
+    if pose.requires_grad and torch.is_grad_enabled():  # out= kernels do not record autograd
+        return _local_observations_reference(pose, n_pursuers, sensing_range, mask_evader)
+    pl = _local_plan(E, N, pose.dtype, pose.device, mask_evader)
+    P = n_pursuers
+    pt = pose.permute(2, 1, 0)  # [3, N, E] view
+    pl.q_psi.copy_(pt[2])
+    pl.q_xy.copy_(pt[:2])
+    torch.cos(pl.q_psi, out=pl.q_c)
+    torch.sin(pl.q_psi, out=pl.q_s)
+    torch.index_select(pl.q, 1, pl.src, out=pl.a)
+    torch.index_select(pl.q3, 1, pl.dst, out=pl.b)
+    torch.sub(pl.b_xy, pl.a_xy, out=pl.d)
+    torch.mul(pl.a_cs, pl.d_b, out=pl.rot)
+    torch.add(pl.r00, pl.r11, out=pl.f0)  # c dx + s dy
+    torch.sub(pl.r01, pl.r10, out=pl.f1)  # c dy - s dx
+    _distance(pl.d0, pl.d1, out=pl.f2)
+    torch.sub(pl.b_psi, pl.a_psi, out=pl.rel)
+    torch.cos(pl.rel, out=pl.f3)
+    torch.sin(pl.rel, out=pl.f4)
+    # pursuers
+    pl.po_own.copy_(pl.q_own_p)
+    if mask_evader:
+        torch.le(pl.f_target_dist, sensing_range, out=pl.po_vis)
+        torch.mul(pl.f_target, pl.po_vis_b, out=pl.po_target)
+    else:
+        pl.po_target.copy_(pl.f_target)
+    if P > 1:
+        torch.le(pl.f_mates_dist, sensing_range, out=pl.po_mask)
+        torch.mul(pl.f_mates, pl.po_mask_b, out=pl.po_slots)
+    # evader; its target is the nearest pursuer, the first on ties (as argmin), found by a
+    # running minimum: argmin over a short leading dim is ~20x slower than these few ops
+    pl.eo_own.copy_(pl.q_own_e)
+    pl.eo_slots.copy_(pl.seen_t)
+    dist, seen, best, closer, target = pl.seen_dist, pl.seen, pl.best, pl.closer, pl.eo_target
+    if P == 1:
+        target.copy_(seen[0])
+    else:
+        torch.lt(dist[1], dist[0], out=closer)
+        torch.where(closer[None], seen[1], seen[0], out=target)
+        if P > 2:
+            torch.minimum(dist[0], dist[1], out=best)
+        for j in range(2, P):
+            torch.lt(dist[j], best, out=closer)
+            torch.where(closer[None], seen[j], target, out=target)
+            if j < P - 1:
+                torch.minimum(best, dist[j], out=best)
+    return {
+        "pursuer": pl.po_flat.clone(memory_format=torch.contiguous_format).view(pl.shape_p),
+        "evader": pl.eo_flat.clone(memory_format=torch.contiguous_format).view(pl.shape_e),
+    }
+
+
 def _relative(pose: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
     """Features of ``other`` [E, A, B, 3] seen from ``pose`` [E, A, 1, 3] -> [E, A, B, 5]."""
     d = other[..., :2] - pose[..., :2]
@@ -67,10 +252,14 @@ def _relative(pose: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
     return torch.stack([fx, fy, dist, torch.cos(rel), torch.sin(rel)], dim=-1)
 
 
-def local_observations(
+def _local_observations_reference(
     pose: torch.Tensor, n_pursuers: int, sensing_range: float, mask_evader: bool = False
 ) -> dict[str, torch.Tensor]:
-    """Local observations for both teams: {"pursuer": [E, P, Dp], "evader": [E, 1, De]}."""
+    """The plain batch-first formulation of :func:`local_observations` (equal to ~1e-6).
+
+    Slow on CPU, but differentiable: used when ``pose`` requires grad, and as the reference
+    the fast path is checked against.
+    """
     E, N, _ = pose.shape
     P = n_pursuers
     own = torch.cat([pose[..., :2], torch.cos(pose[..., 2:3]), torch.sin(pose[..., 2:3])], -1)
@@ -105,20 +294,30 @@ def local_observations(
 def global_observations(pose: torch.Tensor, n_pursuers: int) -> dict[str, torch.Tensor]:
     """P1's global observations: {"pursuer": [E, P, 3+2M], "evader": [E, 1, 3+2M]}, M = N-1."""
     E, N, _ = pose.shape
-    d = pose[:, None, :, :2] - pose[:, :, None, :2]  # [E, i, j, 2]
-    dist = d.norm(dim=-1)
-    bearing = wrap_angle(torch.atan2(d[..., 1], d[..., 0]) - pose[:, :, None, 2])
-    off = ~torch.eye(N, dtype=torch.bool, device=pose.device)
-    dist = dist[:, off].reshape(E, N, N - 1)
-    bearing = bearing[:, off].reshape(E, N, N - 1)
-    obs = torch.cat([pose, dist, bearing], -1)
+    M = N - 1
+    src, dst = _global_pairs(N, pose.device)
+    pt = pose.permute(2, 1, 0)  # [3, N, E]
+    a = pt.index_select(1, src).view(3, N, M, E)
+    d = pt[:2].index_select(1, dst).view(2, N, M, E) - a[:2]
+    o = torch.empty(N, 3 + 2 * M, E, dtype=pose.dtype, device=pose.device)
+    o[:, :3].copy_(pt.transpose(0, 1))
+    _distance(d[0], d[1], out=o[:, 3 : 3 + M])
+    bearing = o[:, 3 + M :]
+    torch.atan2(d[1], d[0], out=bearing)
+    bearing -= a[2]
+    bearing.copy_(wrap_angle(bearing))
+    obs = o.view(-1, E).t().clone(memory_format=torch.contiguous_format).view(E, N, -1)
     return {"pursuer": obs[:, :n_pursuers], "evader": obs[:, n_pursuers:]}
 
 
 def global_state(pose: torch.Tensor) -> torch.Tensor:
     """Centralized state [E, 4N] from poses [E, N, 3]."""
-    feats = torch.cat([pose[..., :2], torch.cos(pose[..., 2:3]), torch.sin(pose[..., 2:3])], -1)
-    return feats.flatten(1)
+    E, N, _ = pose.shape
+    feats = torch.empty(E, N, 4, dtype=pose.dtype, device=pose.device)
+    feats[..., :2] = pose[..., :2]
+    torch.cos(pose[..., 2], out=feats[..., 2])
+    torch.sin(pose[..., 2], out=feats[..., 3])
+    return feats.view(E, 4 * N)
 
 
 def decode_positions(obs: torch.Tensor, kind: str, n_slots: int):

@@ -1,0 +1,302 @@
+"""MADDPG (P1): deterministic per-agent actors, one centralized critic per agent.
+
+Centralized training, decentralized execution, after Lowe et al. (2017). Agent i has its own
+deterministic actor mu_i(o_i), which sees only its own observation, and its own critic
+Q_i(s, a_1..a_N) on the global state s and every agent's action (training only). Both are
+stacks of N independent MLPs evaluated in one batched matmul (:class:`BatchedMLP`), so nothing
+loops over agents or envs.
+
+Critic (per agent i, on a replay batch; s' / o' the next state / observations):
+
+    y_i = c r_i + gamma (1 - done) Q'_i(s', mu'_1(o'_1), .., mu'_N(o'_N))     (c = reward_scale)
+    L_c = mean_b sum_i (Q_i(s, a_1..a_N) - y_i)^2 / N
+
+Actor (deterministic policy gradient; agent i's own action from its current actor, the
+others' from the batch -- all N terms at once with an identity mask over the joint action):
+
+    a^(i)_j = mu_j(o_j) if j == i else a_j
+    L_a = mean_b sum_i [ -Q_i(s, a^(i)) + lambda |u_i|^2 ]       (u_i: actor pre-activation)
+
+Agent i's parameters only reach its own term, so the sum is N independent losses. Gradients
+are clipped per agent (the norm over agent i's slice of every parameter). Target networks
+follow by soft updates theta' <- (1 - tau) theta' + tau theta.
+
+Continuous actions: mu_i(o) = tanh(u) in [-1, 1]^A; exploration adds Gaussian noise
+sigma_t N(0, I), clamped to [-1, 1], with sigma_t decaying linearly from ``noise_std`` to
+``noise_final`` over ``noise_decay_updates`` updates (0: constant).
+
+Discrete actions: the actor gives logits u; acting samples argmax(u + g), g ~ Gumbel(0, 1)
+(exploration; a sample of softmax(u)) or takes argmax(u) (mode). The actor loss uses the
+straight-through Gumbel-softmax: forward one_hot(argmax(u + g)), backward through
+softmax((u + g) / T). Critics read one-hot actions; the target action is one_hot(argmax u').
+
+Global (P1) observations [x, y, psi, d_1..d_M, theta_1..theta_M] carry raw angles; with
+``angle_features`` the actor reads (cos, sin) of psi and of every bearing instead, so that
+its input is continuous across +-pi. All random draws come from the learner's own generator.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from shoal.algos.base import TeamSpec
+from shoal.algos.buffers import Batch
+from shoal.algos.nets import BatchedMLP, one_hot_or_value, soft_update
+
+
+def angle_features(obs: torch.Tensor) -> torch.Tensor:
+    """Global obs [..., 3 + 2M] -> [..., 4 + 3M]: psi and the bearings as (cos, sin)."""
+    m = (obs.shape[-1] - 3) // 2
+    xy, psi, dist, bearing = obs[..., :2], obs[..., 2:3], obs[..., 3 : 3 + m], obs[..., 3 + m :]
+    return torch.cat(
+        [xy, torch.cos(psi), torch.sin(psi), dist, torch.cos(bearing), torch.sin(bearing)], -1
+    )
+
+
+def gumbel(like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """Standard Gumbel noise -log(-log U), shaped and placed like ``like``."""
+    u = torch.rand(like.shape, generator=generator).clamp(1e-10, 1.0 - 1e-7)
+    return -torch.log(-torch.log(u)).to(like.device)
+
+
+def clip_grad_per_agent(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
+    """Clip each agent's gradient (slice [k] of every [N, ...] parameter) to ``max_norm``.
+
+    Returns the per-agent norms [N] before clipping.
+    """
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(())
+    norms = torch.stack([g.flatten(1).pow(2).sum(1) for g in grads]).sum(0).sqrt()
+    coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
+    return norms
+
+
+class MADDPGActor(nn.Module):
+    """N deterministic actors, one per agent: obs [..., N, D] -> raw output [..., N, A].
+
+    The agent dimension must be the second-to-last one ([E, N, D] or [N, D]): agent k's
+    observation goes through agent k's network.
+    """
+
+    def __init__(self, spec: TeamSpec, hidden: int, use_angle_features: bool) -> None:
+        super().__init__()
+        self.n_agents = spec.n_agents
+        self.obs_dim = spec.obs_dim
+        self.discrete = spec.discrete
+        self.n_actions = spec.n_actions
+        self.use_angle_features = use_angle_features and spec.obs_kind == "global"
+        m = (spec.obs_dim - 3) // 2
+        n_in = 4 + 3 * m if self.use_angle_features else spec.obs_dim
+        self.net = BatchedMLP(spec.n_agents, [n_in, hidden, hidden, spec.n_actions])
+        last = self.net.layers[-1]
+        with torch.no_grad():  # start near the centre of the action box / uniform logits
+            last.weight.uniform_(-3e-3, 3e-3)
+            last.bias.uniform_(-3e-3, 3e-3)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Pre-activation u: tanh(u) is the continuous action, u the discrete logits."""
+        *lead, n, d = obs.shape
+        if n != self.n_agents or d != self.obs_dim:
+            raise ValueError(
+                f"MADDPG actor: expected observations [..., {self.n_agents}, "
+                f"{self.obs_dim}], got {list(obs.shape)}"
+            )
+        x = obs.reshape(-1, n, d).transpose(0, 1)  # [N, B, D]
+        if self.use_angle_features:
+            x = angle_features(x)
+        out = self.net(x)  # [N, B, A]
+        return out.transpose(0, 1).reshape(*lead, n, self.n_actions)
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action: argmax index [..., N] or tanh(u) [..., N, A]."""
+        u = self(obs)
+        return u.argmax(-1) if self.discrete else torch.tanh(u)
+
+
+class CentralCritics(nn.Module):
+    """N critics Q_i(s, a_1..a_N): state [B, S], joint actions -> Q [B, N].
+
+    ``actions`` is one joint action for every critic, [B, N, A], or one per critic,
+    [B, N (critic i), N (agent j), A] (the actor update's masked joint actions).
+    """
+
+    def __init__(self, spec: TeamSpec, hidden: int) -> None:
+        super().__init__()
+        self.n_agents = spec.n_agents
+        n_in = spec.state_dim + spec.n_agents * spec.n_actions
+        self.net = BatchedMLP(spec.n_agents, [n_in, hidden, hidden, 1])
+
+    def forward(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        B, N = state.shape[0], self.n_agents
+        if actions.dim() == 3:
+            actions = actions[:, None].expand(B, N, *actions.shape[1:])
+        x = torch.cat([state[:, None].expand(B, N, state.shape[-1]), actions.flatten(2)], -1)
+        return self.net(x.transpose(0, 1)).squeeze(-1).transpose(0, 1)
+
+
+class MADDPG:
+    """MADDPG learner for one team (separate parameters per agent)."""
+
+    name = "maddpg"
+
+    @dataclass(frozen=True)
+    class Config:
+        hidden: int = 64
+        lr_actor: float = 1e-3
+        lr_critic: float = 1e-3
+        gamma: float = 0.95
+        tau: float = 0.01
+        noise_std: float = 0.3  # exploration noise at the start (continuous actions)
+        noise_final: float = 0.05
+        noise_decay_updates: int = 20_000  # linear decay length; 0 keeps noise_std
+        gumbel_temperature: float = 1.0
+        grad_clip: float = 10.0
+        reward_scale: float = 0.1  # p1's +100 capture bonus is large
+        action_reg: float = 1e-3  # lambda on the actor pre-activation u^2
+        angle_features: bool = True  # global obs: actors read cos/sin of the angles
+
+        def __post_init__(self) -> None:
+            if self.gumbel_temperature <= 0:
+                raise ValueError("gumbel_temperature must be > 0")
+            if self.noise_std < 0 or self.noise_final < 0 or self.noise_decay_updates < 0:
+                raise ValueError("noise_std, noise_final and noise_decay_updates must be >= 0")
+
+    def __init__(self, spec: TeamSpec, cfg: Config, seed: int = 0) -> None:
+        self.spec = spec
+        self.cfg = cfg
+        torch.manual_seed(seed)  # parameter initialisation only
+        self.actor = MADDPGActor(spec, cfg.hidden, cfg.angle_features)
+        self.critic = CentralCritics(spec, cfg.hidden)
+        self.target_actor = copy.deepcopy(self.actor)
+        self.target_critic = copy.deepcopy(self.critic)
+        for p in [*self.target_actor.parameters(), *self.target_critic.parameters()]:
+            p.requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
+        self.gen = torch.Generator().manual_seed(seed + 1)
+        self.updates = 0
+
+    # -- acting -------------------------------------------------------------------------------
+
+    def noise_std(self) -> float:
+        """Current exploration std sigma_t (linear decay over updates)."""
+        c = self.cfg
+        if c.noise_decay_updates == 0:
+            return c.noise_std
+        frac = min(1.0, self.updates / c.noise_decay_updates)
+        return c.noise_std + frac * (c.noise_final - c.noise_std)
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, explore: bool = True) -> torch.Tensor:
+        """obs [E, P, D] -> actions [E, P] (discrete) or [E, P, A] in [-1, 1]."""
+        if not explore:
+            return self.actor.mode(obs)
+        u = self.actor(obs)
+        if self.spec.discrete:
+            return (u + gumbel(u, self.gen)).argmax(-1)
+        noise = torch.randn(u.shape, generator=self.gen).to(u.device) * self.noise_std()
+        return (torch.tanh(u) + noise).clamp(-1.0, 1.0)
+
+    def policy_action(
+        self, actor: MADDPGActor, obs: torch.Tensor, differentiable: bool
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Critic-ready actions [B, N, A] of ``actor`` and its pre-activation u.
+
+        Continuous: tanh(u). Discrete: straight-through Gumbel-softmax (``differentiable``)
+        or one_hot(argmax u) (targets).
+        """
+        u = actor(obs)
+        if not self.spec.discrete:
+            return torch.tanh(u), u
+        if not differentiable:
+            return F.one_hot(u.argmax(-1), self.spec.n_actions).float(), u
+        soft = F.softmax((u + gumbel(u, self.gen)) / self.cfg.gumbel_temperature, -1)
+        hard = F.one_hot(soft.argmax(-1), self.spec.n_actions).float()
+        return hard - soft.detach() + soft, u
+
+    # -- learning -----------------------------------------------------------------------------
+
+    def critic_target(self, batch: Batch) -> torch.Tensor:
+        """y [B, N] = c r + gamma (1 - done) Q'(s', mu'(o'))."""
+        c = self.cfg
+        with torch.no_grad():
+            a_next, _ = self.policy_action(self.target_actor, batch.next_obs, False)
+            q_next = self.target_critic(batch.next_state, a_next)
+            return c.reward_scale * batch.rewards + c.gamma * (1 - batch.done[:, None]) * q_next
+
+    def masked_joint_actions(self, batch_actions: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
+        """[B, N, A] batch actions, [B, N, A] own actions -> [B, N (critic i), N (agent j), A]
+        with agent i's own action on the diagonal and the batch's elsewhere."""
+        N = own.shape[1]
+        eye = torch.eye(N, dtype=torch.bool, device=own.device)[None, :, :, None]
+        return torch.where(eye, own[:, None], batch_actions[:, None])
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        c = self.cfg
+        a_batch = one_hot_or_value(batch.actions, self.spec.n_actions, self.spec.discrete)
+
+        y = self.critic_target(batch)
+        q = self.critic(batch.state, a_batch)
+        critic_loss = F.mse_loss(q, y)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        clip_grad_per_agent(list(self.critic.parameters()), c.grad_clip)
+        self.critic_opt.step()
+
+        own, u = self.policy_action(self.actor, batch.obs, True)
+        q_pi = self.critic(batch.state, self.masked_joint_actions(a_batch, own))  # [B, N]
+        reg = (u**2).mean(-1)
+        actor_loss = (-q_pi + c.action_reg * reg).mean(0).sum()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        clip_grad_per_agent(list(self.actor.parameters()), c.grad_clip)
+        self.actor_opt.step()
+        self.critic_opt.zero_grad(set_to_none=True)  # drop the actor loss's critic grads
+
+        soft_update(self.target_critic, self.critic, c.tau)
+        soft_update(self.target_actor, self.actor, c.tau)
+        self.updates += 1
+        return {
+            "critic_loss": critic_loss.item(),
+            "actor_loss": actor_loss.item() / q.shape[1],
+            "q_mean": q.mean().item(),
+            "noise_std": self.noise_std(),
+        }
+
+    # -- checkpointing ------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        # deep copies: optimiser state holds live tensors (Adam's step counter is updated in
+        # place), so a shallow state_dict would keep changing after it was taken
+        return copy.deepcopy(
+            {
+                "actor": self.actor.state_dict(),
+                "critic": self.critic.state_dict(),
+                "target_actor": self.target_actor.state_dict(),
+                "target_critic": self.target_critic.state_dict(),
+                "actor_opt": self.actor_opt.state_dict(),
+                "critic_opt": self.critic_opt.state_dict(),
+                "gen": self.gen.get_state(),
+                "updates": self.updates,
+            }
+        )
+
+    def load_state_dict(self, state: dict) -> None:
+        # the optimisers would otherwise adopt (and keep updating) the given step tensors
+        state = copy.deepcopy(state)
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.target_actor.load_state_dict(state["target_actor"])
+        self.target_critic.load_state_dict(state["target_critic"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.gen.set_state(state["gen"])
+        self.updates = int(state["updates"])

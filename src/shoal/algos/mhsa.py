@@ -1,0 +1,257 @@
+"""MARL-MHSA (P2): soft actor-critic with a multi-head self-attention centralized critic.
+
+Centralized training, decentralized execution. Every pursuer's actor sees only its own
+local observation (mean embedding over visible teammates). The critic, used only in training,
+scores agent i's action by letting i's observation encoding attend over the other agents'
+(observation, action) encodings:
+
+    s_i = enc(o_i)                       # observation-only encoding (the query side)
+    e_j = g(enc(o_j), a_j)               # observation-action encoding of agent j
+    per head h: alpha_ij = softmax_{j != i}(q_h(s_i) . k_h(e_j) / sqrt(d))
+                x_i^h    = sum_{j != i} alpha_ij v_h(e_j)
+    Q_i(o, a) = f(s_i, [x_i^1 .. x_i^H])[a_i]    (discrete: one value per own action)
+
+Encoders and heads are shared by all agents, so one critic serves any number of pursuers.
+The critic loss adds ``attn_reg`` x mean(logit^2) (attention-logit regularisation).
+
+Actor update (entropy-regularised, with the counterfactual baseline), a_-i ~ pi:
+    discrete:   b_i = sum_a pi(a | o_i) Q_i(o, (a, a_-i)), exact from the all-action head;
+                loss = sum_a pi(a | o_i) (alpha log pi(a | o_i) - (Q_i(o, (a, a_-i)) - b_i))
+                (the expectation over the own action taken exactly: lowest variance)
+    continuous: b_i = mean_k Q_i(o, (a_k, a_-i)), a_k ~ pi(. | o_i), a sampled estimate;
+                loss = E[ log pi(a_i | o_i) (alpha log pi(a_i | o_i) - (Q_i(o, a) - b_i)) ]
+                with the bracket held fixed (score-function gradient)
+
+Critic target: y_i = r_i + gamma (1 - done) (Q'_i(o', a') - alpha log pi'(a'_i | o'_i)),
+a' ~ pi' (target actor). Target networks follow by soft updates (tau).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from shoal.algos.base import TeamSpec
+from shoal.algos.buffers import Batch
+from shoal.algos.nets import Actor, ObsEncoder, mlp, one_hot_or_value, soft_update
+
+
+def attention(query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor):
+    """Multi-head attention over the *other* agents.
+
+    query [B, N, H, d], keys/values [B, N, H, d] -> (out [B, N, H, d], weights [B, H, N, N],
+    logits [B, H, N, N]). weights[b, h, i, j] is agent i's attention on agent j; the diagonal
+    is excluded (weight 0) and each row sums to 1 when N > 1 (all zeros when N = 1).
+    """
+    B, N, H, d = query.shape
+    q = query.permute(0, 2, 1, 3)  # [B, H, N, d]
+    k = keys.permute(0, 2, 1, 3)
+    v = values.permute(0, 2, 1, 3)
+    logits = q @ k.transpose(-1, -2) / math.sqrt(d)  # [B, H, N, N]
+    if N == 1:
+        w = torch.zeros_like(logits)
+        return torch.zeros_like(query), w, logits
+    eye = torch.eye(N, dtype=torch.bool, device=query.device)
+    w = torch.softmax(logits.masked_fill(eye, float("-inf")), dim=-1)
+    out = (w @ v).permute(0, 2, 1, 3)  # [B, N, H, d]
+    return out, w, logits.masked_fill(eye, 0.0)
+
+
+class AttentionCritic(nn.Module):
+    """Shared attention critic: Q for every agent at once, [B, N] (or [B, N, A])."""
+
+    def __init__(self, spec: TeamSpec, hidden: int, heads: int) -> None:
+        super().__init__()
+        if hidden % heads:
+            raise ValueError(f"hidden ({hidden}) must be divisible by heads ({heads})")
+        self.spec = spec
+        self.heads = heads
+        self.enc = ObsEncoder(spec.obs_kind, spec.obs_dim, spec.n_slots, hidden)
+        self.sa = mlp([hidden + spec.n_actions, hidden], out_act=True)
+        self.q_proj = nn.Linear(hidden, hidden, bias=False)
+        self.k_proj = nn.Linear(hidden, hidden, bias=False)
+        self.v_proj = nn.Sequential(nn.Linear(hidden, hidden), nn.LeakyReLU())
+        out = spec.n_actions if spec.discrete else 1
+        extra = 0 if spec.discrete else spec.n_actions
+        self.head = mlp([2 * hidden + extra, hidden, out])
+        self.last_weights: torch.Tensor | None = None
+
+    def others(self, s: torch.Tensor, e: torch.Tensor):
+        """Context x_i from the other agents: s, e [B, N, h] -> (x [B, N, h], reg scalar)."""
+        B, N, h = s.shape
+        H, d = self.heads, h // self.heads
+        q = self.q_proj(s).reshape(B, N, H, d)
+        k = self.k_proj(e).reshape(B, N, H, d)
+        v = self.v_proj(e).reshape(B, N, H, d)
+        out, w, logits = attention(q, k, v)
+        self.last_weights = w.detach()
+        reg = (logits**2).mean() if N > 1 else logits.sum() * 0
+        return out.reshape(B, N, h), reg
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor):
+        """obs [B, N, D], actions [B, N] or [B, N, A] ->
+        (Q of the taken actions [B, N], all-action Q [B, N, A] or None, regulariser)."""
+        s = self.enc(obs)
+        a_in = one_hot_or_value(actions, self.spec.n_actions, self.spec.discrete)
+        e = self.sa(torch.cat([s, a_in], -1))
+        x, reg = self.others(s, e)
+        if self.spec.discrete:
+            q_all = self.head(torch.cat([s, x], -1))
+            return q_all.gather(-1, actions.long()[..., None]).squeeze(-1), q_all, reg
+        q = self.head(torch.cat([s, x, a_in], -1)).squeeze(-1)
+        return q, None, reg
+
+    def q_with_own_actions(self, obs: torch.Tensor, actions: torch.Tensor,
+                           own: torch.Tensor) -> torch.Tensor:
+        """Continuous: Q_i(o, (own_i, a_-i)) for own [K, B, N, A] -> [K, B, N]."""
+        s = self.enc(obs)
+        a_in = one_hot_or_value(actions, self.spec.n_actions, self.spec.discrete)
+        x, _ = self.others(s, self.sa(torch.cat([s, a_in], -1)))
+        K = own.shape[0]
+        feats = torch.cat([s.expand(K, *s.shape), x.expand(K, *x.shape), own], -1)
+        return self.head(feats).squeeze(-1)
+
+
+class MARLMHSA:
+    """MARL-MHSA learner for one team (parameters shared across its agents)."""
+
+    name = "mhsa"
+    critic_cls = AttentionCritic
+
+    @dataclass(frozen=True)
+    class Config:
+        hidden: int = 64
+        heads: int = 4
+        attn_reg: float = 1e-3  # lambda, attention-logit regularisation
+        gamma: float = 0.95
+        tau: float = 0.01
+        lr_actor: float = 1e-3
+        lr_critic: float = 1e-3
+        alpha: float = 0.02  # entropy temperature
+        grad_clip: float = 10.0
+        baseline_samples: int = 8  # continuous actions: samples of the sampled baseline
+        reward_scale: float = 1.0
+
+    def __init__(self, spec: TeamSpec, cfg: Config, seed: int = 0) -> None:
+        self.spec = spec
+        self.cfg = cfg
+        torch.manual_seed(seed)  # parameter initialisation only
+        h = cfg.hidden
+        self.actor = Actor(ObsEncoder(spec.obs_kind, spec.obs_dim, spec.n_slots, h),
+                           spec.n_actions, spec.discrete)
+        self.critic = self._make_critic()
+        self.target_actor = copy.deepcopy(self.actor)
+        self.target_critic = copy.deepcopy(self.critic)
+        for p in [*self.target_actor.parameters(), *self.target_critic.parameters()]:
+            p.requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
+        self.gen = torch.Generator().manual_seed(seed + 1)
+        self.updates = 0
+
+    def _make_critic(self) -> nn.Module:
+        return self.critic_cls(self.spec, self.cfg.hidden, self.cfg.heads)
+
+    # -- acting -------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, explore: bool = True) -> torch.Tensor:
+        """obs [E, P, D] -> actions [E, P] (discrete) or [E, P, A] in [-1, 1]."""
+        if explore:
+            return self.actor.sample(obs, self.gen)[0]
+        return self.actor.mode(obs)
+
+    # -- learning -----------------------------------------------------------------------------
+
+    def critic_target(self, batch: Batch) -> torch.Tensor:
+        """y [B, N] = r + gamma (1 - done) (Q'(o', a') - alpha log pi'(a' | o'))."""
+        c = self.cfg
+        with torch.no_grad():
+            a_next, logp_next, _, _ = self.target_actor.sample(batch.next_obs, self.gen)
+            q_next, _, _ = self.target_critic(batch.next_obs, a_next)
+            soft = q_next - c.alpha * logp_next
+            return c.reward_scale * batch.rewards + c.gamma * (1 - batch.done[:, None]) * soft
+
+    def baseline_advantage(self, obs: torch.Tensor, actions: torch.Tensor):
+        """Counterfactual advantage A_i = Q_i(o, a) - b_i [B, N] (no gradient)."""
+        with torch.no_grad():
+            q, q_all, _ = self.critic(obs, actions)
+            if self.spec.discrete:
+                probs = F.softmax(self.actor(obs), -1)
+                baseline = (probs * q_all).sum(-1)
+            else:
+                K = self.cfg.baseline_samples
+                own, _, _, _ = self.actor.sample(obs.expand(K, *obs.shape), self.gen)
+                baseline = self.critic.q_with_own_actions(obs, actions, own).mean(0)
+        return q - baseline
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        c = self.cfg
+        y = self.critic_target(batch)
+        q, _, reg = self.critic(batch.obs, batch.actions)
+        critic_loss = F.mse_loss(q, y) + c.attn_reg * reg
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip)
+        self.critic_opt.step()
+
+        # actor: every agent's action resampled from the current policies
+        a, logp, _, _ = self.actor.sample(batch.obs, self.gen)
+        if self.spec.discrete:
+            # all-actions form: the expectation over a_i ~ pi(. | o_i) is taken exactly, with
+            # the counterfactual advantage Q_i(o, (a, a_-i)) - b_i for every own action a
+            with torch.no_grad():
+                _, q_all, _ = self.critic(batch.obs, a)
+            logits = self.actor(batch.obs)
+            logp_all = F.log_softmax(logits, -1)
+            probs = logp_all.exp()
+            baseline = (probs * q_all).sum(-1, keepdim=True).detach()
+            adv_all = q_all - baseline
+            actor_loss = (probs * (c.alpha * logp_all - adv_all)).sum(-1).mean()
+            actor_loss = actor_loss + 1e-3 * (logits**2).mean()
+            logp = (probs * logp_all).sum(-1)  # -entropy, for logging
+        else:
+            adv = self.baseline_advantage(batch.obs, a.detach())
+            actor_loss = (logp * (c.alpha * logp - adv).detach()).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
+        self.actor_opt.step()
+
+        soft_update(self.target_critic, self.critic, c.tau)
+        soft_update(self.target_actor, self.actor, c.tau)
+        self.updates += 1
+        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(),
+                "q_mean": q.mean().item(), "entropy": -logp.mean().item(),
+                "attn_reg": reg.item()}
+
+    # -- checkpointing ------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        # deep copies: optimiser state holds live tensors (Adam's step counter is updated in
+        # place), so a shallow state_dict would keep changing after it was taken
+        return copy.deepcopy({
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "target_actor": self.target_actor.state_dict(),
+            "target_critic": self.target_critic.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "gen": self.gen.get_state(),
+            "updates": self.updates,
+        })
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.target_actor.load_state_dict(state["target_actor"])
+        self.target_critic.load_state_dict(state["target_critic"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.gen.set_state(state["gen"])
+        self.updates = int(state["updates"])

@@ -1,0 +1,51 @@
+"""Run logs: a CSV always, TensorBoard events when the package is importable."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any
+
+
+class RunLogger:
+    """Appends rows to metrics.csv and scalars to TensorBoard (run_dir/tensorboard)."""
+
+    def __init__(self, run_dir: str | Path, fields: list[str]) -> None:
+        self.path = Path(run_dir) / "metrics.csv"
+        self.fields = fields
+        new = not self.path.exists()
+        self._fh = self.path.open("a", newline="")
+        self._csv = csv.DictWriter(self._fh, fieldnames=fields, extrasaction="ignore")
+        if new:
+            self._csv.writeheader()
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(Path(run_dir) / "tensorboard"))
+        except Exception:  # tensorboard missing: CSV still works
+            self.tb = None
+
+    def log(self, row: dict[str, Any], step: int) -> None:
+        self._csv.writerow(row)
+        self._fh.flush()
+        if self.tb is not None:
+            for k, v in row.items():
+                if isinstance(v, int | float) and k != "episodes":
+                    self.tb.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        self._fh.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def read_metrics(run_dir: str | Path) -> list[dict[str, float]]:
+    """metrics.csv rows as floats (empty cells dropped)."""
+    path = Path(run_dir) / "metrics.csv"
+    if not path.exists():
+        return []
+    with path.open() as fh:
+        rows = []
+        for row in csv.DictReader(fh):
+            rows.append({k: float(v) for k, v in row.items() if v not in ("", None)})
+        return rows

@@ -1,0 +1,138 @@
+"""MARL-MHSA and its no-attention ablation: attention, baseline, targets, invariances."""
+
+import math
+
+import pytest
+import torch
+
+from shoal.algos.ac import ActorCritic
+from shoal.algos.base import TeamSpec
+from shoal.algos.buffers import Batch
+from shoal.algos.mhsa import MARLMHSA, attention
+from shoal.env.core import make_env
+
+
+def spec_for(n_agents=3, discrete=True, **overrides):
+    env = make_env("p2", n_pursuers=n_agents, actions="discrete" if discrete else "continuous",
+                   **overrides)
+    return TeamSpec.from_env(env), env
+
+
+def batch_from_env(env, B=16, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    e = make_env("p2", num_envs=B, n_pursuers=env.n_pursuers, actions=env.cfg.actions)
+    obs, _ = e.reset(seed=seed)
+    act = e.sample_actions()
+    nxt, rew, term, _, _ = e.step(act)
+    return Batch(obs["pursuer"], e.state(), act, rew[:, : e.n_pursuers], nxt["pursuer"],
+                 e.state(), (torch.rand(B, generator=g) < 0.3).float())
+
+
+def test_attention_weights_sum_to_one_and_exclude_self():
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(5, 4, 2, 8, generator=g) for _ in range(3))
+    out, w, _ = attention(q, k, v)
+    assert w.shape == (5, 2, 4, 4)
+    torch.testing.assert_close(w.sum(-1), torch.ones(5, 2, 4))
+    assert torch.all(torch.diagonal(w, dim1=-2, dim2=-1) == 0)
+    # the output is the weighted sum of the *other* agents' values
+    manual = torch.einsum("bhij,bjhd->bihd", w, v)
+    torch.testing.assert_close(out, manual)
+    # analytic case: identical keys -> uniform weights 1/(N-1) over the others
+    k_same = torch.ones(1, 4, 1, 8)
+    _, w2, _ = attention(torch.randn(1, 4, 1, 8, generator=g), k_same, k_same)
+    torch.testing.assert_close(w2[0, 0], (1 - torch.eye(4)) / 3)
+    # a single agent attends to nothing
+    out1, w1, _ = attention(q[:, :1], k[:, :1], v[:, :1])
+    assert torch.all(out1 == 0) and torch.all(w1 == 0)
+
+
+def test_counterfactual_baseline_matches_its_definition():
+    spec, env = spec_for()
+    algo = MARLMHSA(spec, MARLMHSA.Config(), seed=0)
+    b = batch_from_env(env)
+    adv = algo.baseline_advantage(b.obs, b.actions)
+    with torch.no_grad():
+        q, q_all, _ = algo.critic(b.obs, b.actions)
+        probs = torch.softmax(algo.actor(b.obs), -1)
+        # b_i = sum_a pi(a | o_i) Q_i(o, (a, a_-i)), evaluated one own action at a time
+        manual = torch.zeros_like(q)
+        for a in range(spec.n_actions):
+            acts = b.actions.clone()
+            for i in range(spec.n_agents):
+                acts_i = acts.clone()
+                acts_i[:, i] = a
+                qa, _, _ = algo.critic(b.obs, acts_i)
+                manual[:, i] += probs[:, i, a] * qa[:, i]
+    torch.testing.assert_close(adv, q - manual, atol=1e-5, rtol=1e-5)
+
+
+def test_critic_target_on_analytic_case():
+    spec, env = spec_for()
+    cfg = MARLMHSA.Config(gamma=0.9, alpha=0.0)
+    algo = MARLMHSA(spec, cfg, seed=0)
+    # zero the target critic's last layer: Q' = bias = 1.5 everywhere
+    last = algo.target_critic.head[-1]
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.constant_(last.bias, 1.5)
+    b = batch_from_env(env)
+    y = algo.critic_target(b)
+    expected = b.rewards + 0.9 * (1 - b.done[:, None]) * 1.5
+    torch.testing.assert_close(y, expected)
+    # a constant reward of 1 forever: the fixed point of y = 1 + gamma y is 1/(1-gamma)
+    v = 0.0
+    for _ in range(400):
+        v = 1 + 0.9 * v
+    assert v == pytest.approx(1 / (1 - 0.9))
+
+
+def test_one_critic_serves_any_number_of_agents():
+    spec3, env3 = spec_for(3)
+    algo = MARLMHSA(spec3, MARLMHSA.Config(), seed=0)
+    spec5, env5 = spec_for(5)
+    b5 = batch_from_env(env5)
+    with pytest.raises(RuntimeError):
+        ActorCritic(spec3, ActorCritic.Config(), 0).critic(b5.obs, b5.actions)
+    # attention critic and mean-embedding actor built for 3 agents run on 5 (shared encoders)
+    spec5_local = TeamSpec(5, spec5.obs_dim, spec5.state_dim, "local", spec5.n_slots, True, 28)
+    algo5 = MARLMHSA(spec5_local, MARLMHSA.Config(), seed=0)
+    algo5.critic.load_state_dict(algo.critic.state_dict())
+    algo5.actor.load_state_dict(algo.actor.state_dict())
+    q, q_all, _ = algo5.critic(b5.obs, b5.actions)
+    assert q.shape == (16, 5) and q_all.shape == (16, 5, 28)
+    # permuting the teammates' order leaves each agent's Q unchanged (permutation invariance)
+    perm = torch.tensor([0, 2, 1, 4, 3])
+    q_perm, _, _ = algo5.critic(b5.obs[:, perm], b5.actions[:, perm])
+    torch.testing.assert_close(q_perm, q[:, perm], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("cls", [MARLMHSA, ActorCritic])
+@pytest.mark.parametrize("discrete", [True, False])
+def test_update_reduces_critic_loss_and_is_finite(cls, discrete):
+    spec, env = spec_for(3, discrete)
+    algo = cls(spec, cls.Config(lr_critic=3e-3), seed=0)
+    b = batch_from_env(env, B=64)
+    first = algo.update(b)
+    for _ in range(60):
+        last = algo.update(b)
+    assert all(math.isfinite(v) for v in last.values())
+    assert last["critic_loss"] < first["critic_loss"]
+    act = algo.act(b.obs, explore=True)
+    if discrete:
+        assert act.dtype == torch.long and int(act.min()) >= 0 and int(act.max()) < 28
+    else:
+        assert act.shape == (64, 3, 2) and float(act.abs().max()) <= 1.0
+
+
+def test_state_dict_round_trip_gives_identical_actions_and_updates():
+    spec, env = spec_for()
+    a = MARLMHSA(spec, MARLMHSA.Config(), seed=0)
+    b = batch_from_env(env)
+    a.update(b)
+    state = a.state_dict()
+    c = MARLMHSA(spec, MARLMHSA.Config(), seed=123)
+    c.load_state_dict(state)
+    assert torch.equal(a.act(b.obs, explore=False), c.act(b.obs, explore=False))
+    assert torch.equal(a.act(b.obs, explore=True), c.act(b.obs, explore=True))
+    la, lc = a.update(b), c.update(b)
+    assert la == lc

@@ -1,0 +1,123 @@
+"""Training: resume exactness, checkpoints, divergence handling, a short run that learns."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from shoal.checkpoint import CheckpointError, load_checkpoint
+from shoal.config import load_experiment
+from shoal.evaluate import run_episodes
+from shoal.policies import make_pursuers
+from shoal.policy import load_policy
+from shoal.train import Trainer, TrainingDiverged, episodes_to_convergence, resume_trainer
+
+TINY = {
+    "scenario_overrides": {"actions": "discrete", "max_steps": 15,
+                           "curriculum": {"window": 4, "threshold": 0.1}},
+    "train": {"num_envs": 4, "warmup_steps": 48, "batch_size": 32, "buffer_size": 4000,
+              "eval_every": 8, "eval_episodes": 4, "total_episodes": 100000},
+    "algo": {"params": {"hidden": 16, "heads": 2}},
+}
+
+
+def tiny(**extra):
+    from shoal.config import deep_merge
+
+    return load_experiment(None, deep_merge(TINY, extra) if extra else TINY)
+
+
+def params(trainer):
+    sd = trainer.algo.state_dict()
+    return {f"{net}.{k}": v for net in ("actor", "critic", "target_actor", "target_critic")
+            for k, v in sd[net].items()}
+
+
+def test_resumed_run_matches_uninterrupted_run_bitwise(tmp_path):
+    full = Trainer(tiny(), tmp_path / "full", progress=False)
+    full.run(max_iterations=60)
+    part = Trainer(tiny(), tmp_path / "part", progress=False)
+    part.run(max_iterations=25)
+    resumed = resume_trainer(tmp_path / "part", progress=False)
+    resumed.run(max_iterations=35)
+    assert resumed.episodes == full.episodes and resumed.env_steps == full.env_steps
+    assert resumed.curriculum.stage == full.curriculum.stage
+    assert full.algo.updates > 0
+    a, b = params(full), params(resumed)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    # the checkpoint is weights-only loadable and carries the curriculum stage
+    blob = torch.load(tmp_path / "part" / "checkpoints" / "last.pt", weights_only=True)
+    assert blob["curriculum"]["stage"] == resumed.curriculum.stage
+
+
+def test_corrupt_or_truncated_checkpoint_is_a_clear_error_and_overwrites_nothing(tmp_path):
+    tr = Trainer(tiny(), tmp_path / "run", progress=False)
+    tr.run(max_iterations=5)
+    last = tmp_path / "run" / "checkpoints" / "last.pt"
+    data = last.read_bytes()
+    last.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        resume_trainer(tmp_path / "run")
+    assert last.read_bytes() == data[: len(data) // 2]
+    last.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError):
+        load_checkpoint(last)
+    with pytest.raises(CheckpointError, match="not found"):
+        resume_trainer(tmp_path / "nowhere")
+
+
+def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
+    tr = Trainer(tiny(), tmp_path / "run", progress=False)
+    tr.run(max_iterations=20)
+    last = tmp_path / "run" / "checkpoints" / "last.pt"
+    good = last.read_bytes()
+    monkeypatch.setattr(tr.algo, "update", lambda batch: {"critic_loss": math.nan})
+    with pytest.raises(TrainingDiverged, match="non-finite"):
+        tr.run(max_iterations=20)
+    assert last.read_bytes() == good
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    tr = Trainer(tiny(), tmp_path / "run", progress=False)
+    tr.run(max_iterations=30)
+    policy = load_policy(tmp_path / "run")
+    obs = tr.env.observations()["pursuer"]
+    assert torch.equal(policy(obs), tr.algo.actor.mode(obs))
+    # and through the PettingZoo adapter's observation dict
+    from shoal.env.pettingzoo import parallel_env
+
+    pz = parallel_env("p2", actions="discrete", max_steps=15)
+    observations, _ = pz.reset(seed=3)
+    actions = policy.act(observations)
+    assert set(actions) == {"pursuer_0", "pursuer_1", "pursuer_2"}
+    stacked = torch.as_tensor(np.stack([observations[f"pursuer_{i}"] for i in range(3)]))
+    assert [actions[f"pursuer_{i}"] for i in range(3)] == tr.algo.actor.mode(stacked).tolist()
+    pz.step(actions)
+
+
+def test_episodes_to_convergence():
+    rows = [{"episodes": e, "success_rate": s}
+            for e, s in [(100, 0.1), (200, 0.9), (300, 0.5), (400, 0.86), (500, 0.9), (600, 0.88)]]
+    # S_final = (0.86 + 0.9 + 0.88) / 3 = 0.88; every eval from 400 on is >= 0.83
+    assert episodes_to_convergence(rows) == 400
+    assert episodes_to_convergence([]) is None
+
+
+@pytest.mark.slow
+def test_short_training_run_beats_a_random_team(tmp_path):
+    cfg = load_experiment(None, {"train": {"total_episodes": 300, "eval_every": 300,
+                                           "eval_episodes": 50}})
+    tr = Trainer(cfg, tmp_path / "run", progress=False)
+    tr.run()
+    learned = tr.evaluate("flee", 100, seed=1)
+    scenario = tr.scenario
+    from shoal.env.core import PursuitEnv
+
+    rand = run_episodes(lambda n: PursuitEnv(scenario, num_envs=n, evader="flee"),
+                        lambda env: make_pursuers("random", env.context("pursuer"),
+                                                  torch.Generator().manual_seed(0)),
+                        100, seed=1, record=False, progress=False)
+    assert learned.success_rate >= rand.success_rate + 0.1
