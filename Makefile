@@ -15,16 +15,21 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev,deploy]"
 	touch $@
 
+# The main job: train the default MARL-MHSA team (~10 min on 2 cores), evaluate, render.
 demo: setup
-	$(VENV)/bin/shoal fit-dynamics --out $(OUT)/fs_weights.pt --report $(OUT)/fit_report.json --plot $(OUT)/fit.png
-	@echo "report: $(OUT)/fit_report.json  plot: $(OUT)/fit.png"
+	rm -rf $(OUT)  # the demo's own folder: each demo is a fresh run
+	OMP_NUM_THREADS=1 $(VENV)/bin/shoal train p2_mhsa --out $(OUT)
+	OMP_NUM_THREADS=1 $(VENV)/bin/shoal eval $(OUT) --evader sampling --json $(OUT)/eval_sampling.json
+	OMP_NUM_THREADS=1 $(VENV)/bin/shoal render $(OUT)
+	@echo "report: $(OUT)/eval.json  curves: $(OUT)/learning_curve.png $(OUT)/success_vs_wallclock.png"
+	@echo "pictures: $(OUT)/trajectory.png $(OUT)/episode.gif"
 
 lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
 test: lint
-	$(PY) -m pytest
+	OMP_NUM_THREADS=1 $(PY) -m pytest
 
 format: setup
 	$(VENV)/bin/ruff format .

@@ -68,9 +68,9 @@ def test_simulate_is_deterministic_and_no_gif_skips_the_animation(tmp_path):
     runs = []
     for name in ("a", "b"):
         out = tmp_path / name
-        argv = ["simulate", "--scenario", "p1", "--pursuers", "pure-pursuit", "--evader"]
-        rc = main([*argv, "sampling", "--episodes", "40", "--seed", "3", "--out", str(out),
-                   "--no-gif", "--no-progress", "max_steps=30"])  # fmt: skip
+        argv = ["simulate", "--scenario", "p1", "--pursuers", "pure-pursuit"]
+        argv += ["--evader", "sampling", "--episodes", "40", "--seed", "3", "--out", str(out)]
+        rc = main([*argv, "--no-gif", "--no-progress", "max_steps=30"])
         assert rc == 0
         assert (out / "trajectory.png").is_file() and not (out / "episode.gif").exists()
         s = json.loads((out / "summary.json").read_text())

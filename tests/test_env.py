@@ -265,17 +265,15 @@ def test_p2_rewards_on_hand_placed_positions():
     # pursuers at |p| = 1.0, 1.75, 2.2 m around an evader at the origin
     pos = torch.tensor([[[1.0, 0.0], [0.0, 1.75], [-2.2, 0.0], [0.0, 0.0]]])
     d = pos[:, :3].norm(dim=-1)
-    args = dict(capture_radius=0.3, capture_bonus=10.0, capture_bonus_shared=False)
-    none = torch.tensor([False])
-    r = compute_rewards("p2", pos, d, none, torch.zeros(1, 4, dtype=torch.bool), 3, **args,
-                        alpha=0.15, beta=10.0)  # fmt: skip
+    kw = dict(capture_radius=0.3, capture_bonus=10.0, capture_bonus_shared=False, alpha=0.15)
+    stay = torch.zeros(1, 4, dtype=torch.bool)  # nobody left the pool
+    r = compute_rewards("p2", pos, d, torch.tensor([False]), stay, 3, beta=10.0, **kw)
     expect = [-0.15, -0.15 * 1.75 - 0.5, -0.15 * 2.2 - math.exp(0.4), 0.15 * 1.0]
     assert torch.allclose(r[0], torch.tensor(expect), atol=1e-5)
     # capture: only the pursuer within R_c gets the bonus in p2
     pos[0, 0] = torch.tensor([0.2, 0.0])
     d = pos[:, :3].norm(dim=-1)
-    r = compute_rewards("p2", pos, d, torch.tensor([True]), torch.zeros(1, 4, dtype=torch.bool),
-                        3, **args, alpha=0.15, beta=10.0)  # fmt: skip
+    r = compute_rewards("p2", pos, d, torch.tensor([True]), stay, 3, beta=10.0, **kw)
     assert r[0, 0].item() == pytest.approx(10 - 0.15 * 0.2, abs=1e-5)
     assert r[0, 1].item() == pytest.approx(expect[1], abs=1e-5)
     assert r[0, 3].item() == pytest.approx(-10 + 0.15 * 0.2, abs=1e-5)

@@ -13,8 +13,9 @@ from shoal.env.core import make_env
 
 
 def spec_for(n_agents=3, discrete=True, **overrides):
-    env = make_env("p2", n_pursuers=n_agents, actions="discrete" if discrete else "continuous",
-                   **overrides)
+    env = make_env(
+        "p2", n_pursuers=n_agents, actions="discrete" if discrete else "continuous", **overrides
+    )
     return TeamSpec.from_env(env), env
 
 
@@ -24,8 +25,15 @@ def batch_from_env(env, B=16, seed=0):
     obs, _ = e.reset(seed=seed)
     act = e.sample_actions()
     nxt, rew, term, _, _ = e.step(act)
-    return Batch(obs["pursuer"], e.state(), act, rew[:, : e.n_pursuers], nxt["pursuer"],
-                 e.state(), (torch.rand(B, generator=g) < 0.3).float())
+    return Batch(
+        obs["pursuer"],
+        e.state(),
+        act,
+        rew[:, : e.n_pursuers],
+        nxt["pursuer"],
+        e.state(),
+        (torch.rand(B, generator=g) < 0.3).float(),
+    )
 
 
 def test_attention_weights_sum_to_one_and_exclude_self():

@@ -14,10 +14,20 @@ from shoal.policy import load_policy
 from shoal.train import Trainer, TrainingDiverged, episodes_to_convergence, resume_trainer
 
 TINY = {
-    "scenario_overrides": {"actions": "discrete", "max_steps": 15,
-                           "curriculum": {"window": 4, "threshold": 0.1}},
-    "train": {"num_envs": 4, "warmup_steps": 48, "batch_size": 32, "buffer_size": 4000,
-              "eval_every": 8, "eval_episodes": 4, "total_episodes": 100000},
+    "scenario_overrides": {
+        "actions": "discrete",
+        "max_steps": 15,
+        "curriculum": {"window": 4, "threshold": 0.1},
+    },
+    "train": {
+        "num_envs": 4,
+        "warmup_steps": 48,
+        "batch_size": 32,
+        "buffer_size": 4000,
+        "eval_every": 8,
+        "eval_episodes": 4,
+        "total_episodes": 100000,
+    },
     "algo": {"params": {"hidden": 16, "heads": 2}},
 }
 
@@ -30,8 +40,11 @@ def tiny(**extra):
 
 def params(trainer):
     sd = trainer.algo.state_dict()
-    return {f"{net}.{k}": v for net in ("actor", "critic", "target_actor", "target_critic")
-            for k, v in sd[net].items()}
+    return {
+        f"{net}.{k}": v
+        for net in ("actor", "critic", "target_actor", "target_critic")
+        for k, v in sd[net].items()
+    }
 
 
 def test_resumed_run_matches_uninterrupted_run_bitwise(tmp_path):
@@ -99,8 +112,10 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
 
 
 def test_episodes_to_convergence():
-    rows = [{"episodes": e, "success_rate": s}
-            for e, s in [(100, 0.1), (200, 0.9), (300, 0.5), (400, 0.86), (500, 0.9), (600, 0.88)]]
+    rows = [
+        {"episodes": e, "success_rate": s}
+        for e, s in [(100, 0.1), (200, 0.9), (300, 0.5), (400, 0.86), (500, 0.9), (600, 0.88)]
+    ]
     # S_final = (0.86 + 0.9 + 0.88) / 3 = 0.88; every eval from 400 on is >= 0.83
     assert episodes_to_convergence(rows) == 400
     assert episodes_to_convergence([]) is None
@@ -108,16 +123,23 @@ def test_episodes_to_convergence():
 
 @pytest.mark.slow
 def test_short_training_run_beats_a_random_team(tmp_path):
-    cfg = load_experiment(None, {"train": {"total_episodes": 300, "eval_every": 300,
-                                           "eval_episodes": 50}})
+    cfg = load_experiment(
+        None, {"train": {"total_episodes": 300, "eval_every": 300, "eval_episodes": 50}}
+    )
     tr = Trainer(cfg, tmp_path / "run", progress=False)
     tr.run()
     learned = tr.evaluate("flee", 100, seed=1)
     scenario = tr.scenario
     from shoal.env.core import PursuitEnv
 
-    rand = run_episodes(lambda n: PursuitEnv(scenario, num_envs=n, evader="flee"),
-                        lambda env: make_pursuers("random", env.context("pursuer"),
-                                                  torch.Generator().manual_seed(0)),
-                        100, seed=1, record=False, progress=False)
+    rand = run_episodes(
+        lambda n: PursuitEnv(scenario, num_envs=n, evader="flee"),
+        lambda env: make_pursuers(
+            "random", env.context("pursuer"), torch.Generator().manual_seed(0)
+        ),
+        100,
+        seed=1,
+        record=False,
+        progress=False,
+    )
     assert learned.success_rate >= rand.success_rate + 0.1

@@ -39,11 +39,14 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({type(exc).__name__}: "
-                              f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc
+        raise CheckpointError(
+            f"{path}: corrupt or truncated checkpoint ({type(exc).__name__}: "
+            f"{str(exc).splitlines()[0] if str(exc) else ''})"
+        ) from exc
     if not isinstance(blob, dict) or "schema" not in blob:
         raise CheckpointError(f"{path}: not a shoal checkpoint")
     if blob["schema"] != SCHEMA_VERSION:
-        raise CheckpointError(f"{path}: checkpoint schema {blob['schema']}, "
-                              f"this shoal reads schema {SCHEMA_VERSION}")
+        raise CheckpointError(
+            f"{path}: checkpoint schema {blob['schema']}, this shoal reads schema {SCHEMA_VERSION}"
+        )
     return blob

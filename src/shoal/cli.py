@@ -1,4 +1,4 @@
-"""The ``shoal`` command line: simulate, calibrate, fit-dynamics.
+"""The ``shoal`` command line: train, eval, render, simulate, calibrate, fit-dynamics.
 
 Every command validates its input first; bad input (an unknown option value, a scenario
 override naming an unknown key, a malformed ``key=value``) prints one line
@@ -141,9 +141,10 @@ def _team(name: str, seed: int) -> Callable[[Any], Callable]:
     return pursuers
 
 
-def _format_overrides(overrides: dict[str, Any]) -> str:
+def _format_overrides(items: list[str] | None) -> str:
+    """The override words as the user typed them (whitespace around ``=`` dropped)."""
     return " ".join(
-        f"{k}={json.dumps(v) if isinstance(v, str) else v}" for k, v in overrides.items()
+        f"{k.strip()}={v.strip()}" for k, _, v in (w.partition("=") for w in items or [])
     )
 
 
@@ -368,7 +369,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     cfg = base(1).cfg
     rows = calibration_rows(cfg.n_pursuers)
-    heading = args.scenario + (f" ({_format_overrides(overrides)})" if overrides else "")
+    heading = args.scenario + (f" ({_format_overrides(args.overrides)})" if overrides else "")
     out = Path(args.out)
     factories: dict[tuple, Callable[[int], Any]] = {(evaders[0], ()): base}
     results: dict = {}
@@ -401,7 +402,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.seed:
         words.append(f"--seed {args.seed}")
     if overrides:
-        words.append(_format_overrides(overrides))
+        words.append(_format_overrides(args.overrides))
     section = calibration_section(
         heading, cfg, results, rows, evaders, args.episodes, args.seed, " ".join(words), wall
     )
@@ -440,9 +441,184 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _print_eval(name: str, summary: dict) -> None:
+    lo, hi = summary["success_rate_ci"]
+    steps = summary["mean_success_steps"]
+    t = summary["mean_capture_time_s"]
+    print(
+        f"  vs {name:<12} success {summary['success_rate']:.1%} [{lo:.1%}, {hi:.1%}]  "
+        f"mean success steps {'n/a' if steps is None else f'{steps:.1f}'}  "
+        f"mean capture time {'n/a' if t is None else f'{t:.1f} s'}"
+    )
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from shoal.checkpoint import CheckpointError
+    from shoal.config import ConfigError, load_experiment, parse_overrides
+    from shoal.train import Trainer, TrainingDiverged, finish_run, new_run_dir, resume_trainer
+
+    try:
+        if args.resume:
+            if args.config or args.overrides:
+                return _fail("--resume takes no config or overrides (the run's own are used)")
+            trainer = resume_trainer(args.resume)
+            print(
+                f"resuming {args.resume} at episode {trainer.episodes} "
+                f"(stage {trainer.curriculum.name})"
+            )
+        else:
+            cfg = load_experiment(args.config, parse_overrides(args.overrides))
+            run_dir = Path(args.out) if args.out else new_run_dir(cfg)
+            if (run_dir / "checkpoints" / "last.pt").exists():
+                return _fail(
+                    f"{run_dir} already holds a run; use --resume {run_dir} or another --out"
+                )
+            trainer = Trainer(cfg, run_dir)
+            print(
+                f"training {cfg.name} ({cfg.algo.name} on {cfg.scenario}, seed {cfg.seed}) "
+                f"-> {run_dir}"
+            )
+    except (ConfigError, CheckpointError, ValueError) as exc:
+        return _fail(str(exc))
+    try:
+        summary = trainer.run()
+    except TrainingDiverged as exc:
+        return _fail(str(exc))
+    print(
+        f"{summary['status']}: {summary['episodes']} episodes, {summary['updates']} updates, "
+        f"{summary['wall_s']:.0f} s, stage {summary['stage']}"
+    )
+    if summary["status"] == "interrupted":
+        print(f"checkpoint saved; continue with: shoal train --resume {trainer.run_dir}")
+        return 0
+    results = finish_run(trainer)
+    for name, s in results["evaders"].items():
+        if "error" in s:
+            print(f"  vs {name:<12} skipped: {s['error']}")
+        else:
+            _print_eval(name, s)
+    print(f"episodes to convergence: {results['episodes_to_convergence']}")
+    print(
+        f"run folder: {trainer.run_dir} (eval.json, metrics.csv, learning_curve.png, checkpoints/)"
+    )
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from shoal.checkpoint import CheckpointError
+    from shoal.config import ConfigError, load_scenario, parse_overrides
+    from shoal.env.core import PursuitEnv
+    from shoal.evaluate import run_episodes
+    from shoal.policy import load_policy
+
+    try:
+        policy = load_policy(args.run)
+        cfg = policy.cfg
+        scenario = load_scenario(
+            cfg.scenario, {**cfg.scenario_overrides, **parse_overrides(args.overrides)}
+        )
+        evader = args.evader or cfg.evader
+        res = run_episodes(
+            lambda n: PursuitEnv(scenario, num_envs=n, evader=evader),
+            policy.team_policy,
+            args.episodes,
+            seed=args.seed,
+            record=False,
+        )
+    except (CheckpointError, ConfigError, ValueError) as exc:
+        return _fail(str(exc))
+    summary = {"run": str(args.run), "evader": evader, "seed": args.seed, **res.summary()}
+    print(f"{args.run} vs {evader}: {res.line()}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from shoal.checkpoint import CheckpointError
+    from shoal.config import load_scenario
+    from shoal.env.core import PursuitEnv
+    from shoal.evaluate import run_episodes
+    from shoal.plots import animate_episode, plot_trajectory
+    from shoal.policy import load_policy
+
+    try:
+        policy = load_policy(args.run)
+    except CheckpointError as exc:
+        return _fail(str(exc))
+    cfg = policy.cfg
+    scenario = load_scenario(cfg.scenario, cfg.scenario_overrides)
+    evader = args.evader or cfg.evader
+    res = run_episodes(
+        lambda n: PursuitEnv(scenario, num_envs=n, evader=evader),
+        policy.team_policy,
+        1,
+        seed=args.seed,
+        record=True,
+        progress=False,
+    )
+    out = Path(args.out) if args.out else Path(args.run)
+    png = plot_trajectory(
+        res.trajectory, out / "trajectory.png", title=f"{cfg.name} vs {evader} (seed {args.seed})"
+    )
+    gif = animate_episode(res.trajectory, out / "episode.gif")
+    print(f"trajectory: {png}\nanimation:  {gif}")
+    return 0
+
+
+def cmd_export_evader(args: argparse.Namespace) -> int:
+    from shoal.checkpoint import CheckpointError
+    from shoal.policies.learned import ADVERSARIAL, export_evader
+
+    try:
+        out = export_evader(args.run, args.out or str(ADVERSARIAL))
+    except (CheckpointError, ValueError, KeyError) as exc:
+        return _fail(str(exc))
+    print(f"evader actor -> {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="shoal", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="train a team: shoal train CONFIG [key=value ...] [--out DIR]")
+    p.add_argument(
+        "config",
+        nargs="?",
+        default=None,
+        help="experiment YAML or name in configs/experiments (default: p2_mhsa)",
+    )
+    p.add_argument(
+        "overrides",
+        nargs="*",
+        help="experiment fields, e.g. seed=1 train.total_episodes=2000 (unknown keys fail)",
+    )
+    p.add_argument("--out", help="run folder (default: runs/<name>-s<seed>-<time>)")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a trained run: success with interval, steps")
+    p.add_argument("run", help="run folder")
+    p.add_argument("overrides", nargs="*", help="scenario fields for the evaluation")
+    p.add_argument("--evader", help="evader to play (default: the run's training evader)")
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", help="write the summary to this JSON file")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("render", help="trajectory picture and animation of a trained team")
+    p.add_argument("run", help="run folder")
+    p.add_argument("--evader", help="evader to play (default: the run's training evader)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="output folder (default: the run folder)")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("export-evader", help="ship an evader run's actor as a weights file")
+    p.add_argument("run", help="evader training run folder")
+    p.add_argument("--out", help="weights file (default: the package's adversarial.pt)")
+    p.set_defaults(func=cmd_export_evader)
 
     p = sub.add_parser(
         "simulate",

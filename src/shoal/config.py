@@ -235,6 +235,9 @@ class ScenarioConfig:
     capture_bonus_shared: bool = False
     alpha: float = 0.15
     beta: float = 10.0
+    # Multiplier on the p2 boundary term r_sub (and on beta for p1). 1.0 is the paper's
+    # reward; the flagship training config lowers it (docs/learning.md says why).
+    boundary_weight: float = 1.0
     area_radius: float = 2.0  # P2's operational area |p| < 2 m
     area_soft_radius: float = 1.5
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
@@ -333,8 +336,9 @@ class ExperimentConfig:
     eval: EvalSection = field(default_factory=EvalSection)
 
 
-def load_experiment(path: str | Path | None, overrides: dict[str, Any] | None = None
-                    ) -> ExperimentConfig:
+def load_experiment(
+    path: str | Path | None, overrides: dict[str, Any] | None = None
+) -> ExperimentConfig:
     """An experiment from YAML (default: configs/experiments/p2_mhsa.yaml) plus overrides."""
     if path is None:
         path = CONFIG_DIR / "experiments" / "p2_mhsa.yaml"

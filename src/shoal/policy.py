@@ -33,8 +33,9 @@ class TrainedTeam:
     batched callable obs [E, P, D] -> actions for :class:`shoal.env.core.PursuitEnv`.
     """
 
-    def __init__(self, actor: torch.nn.Module, spec: TeamSpec, cfg: ExperimentConfig,
-                 team: str = "pursuer") -> None:
+    def __init__(
+        self, actor: torch.nn.Module, spec: TeamSpec, cfg: ExperimentConfig, team: str = "pursuer"
+    ) -> None:
         self.actor = actor.eval()
         self.spec = spec
         self.cfg = cfg
@@ -46,15 +47,18 @@ class TrainedTeam:
 
     def team_policy(self, env=None):
         if env is not None and env.obs_dim(self.team) != self.spec.obs_dim:
-            raise ValueError(f"policy expects observations of length {self.spec.obs_dim}, "
-                             f"the env gives {env.obs_dim(self.team)}")
+            raise ValueError(
+                f"policy expects observations of length {self.spec.obs_dim}, "
+                f"the env gives {env.obs_dim(self.team)}"
+            )
         return self
 
     @torch.no_grad()
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray | int]:
         prefix = f"{self.team}_"
-        names = sorted((k for k in observations if k.startswith(prefix)),
-                       key=lambda k: int(k.split("_")[-1]))
+        names = sorted(
+            (k for k in observations if k.startswith(prefix)), key=lambda k: int(k.split("_")[-1])
+        )
         if not names:
             return {}
         obs = torch.as_tensor(np.stack([observations[k] for k in names]), dtype=torch.float32)

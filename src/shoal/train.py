@@ -29,9 +29,21 @@ from shoal.env.curriculum import Curriculum, apply_stage
 from shoal.evaluate import run_episodes
 from shoal.logs import RunLogger, read_metrics
 
-METRIC_FIELDS = ["episodes", "env_steps", "updates", "wall_s", "stage", "train_success",
-                 "success_rate", "success_rate_lo", "success_rate_hi", "mean_success_steps",
-                 "critic_loss", "actor_loss", "entropy"]
+METRIC_FIELDS = [
+    "episodes",
+    "env_steps",
+    "updates",
+    "wall_s",
+    "stage",
+    "train_success",
+    "success_rate",
+    "success_rate_lo",
+    "success_rate_hi",
+    "mean_success_steps",
+    "critic_loss",
+    "actor_loss",
+    "entropy",
+]
 
 
 class TrainingDiverged(RuntimeError):
@@ -56,9 +68,13 @@ def episodes_to_convergence(rows: list[dict[str, float]], tol: float = 0.05) -> 
 
 
 def _env_state(env: PursuitEnv) -> dict[str, Any]:
-    return {"pose": env.pose.clone(), "steps": env.steps.clone(),
-            "obs": {k: v.clone() for k, v in env.observations().items()},
-            "gen": env.gen.get_state(), "sample_gen": env.sample_gen.get_state()}
+    return {
+        "pose": env.pose.clone(),
+        "steps": env.steps.clone(),
+        "obs": {k: v.clone() for k, v in env.observations().items()},
+        "gen": env.gen.get_state(),
+        "sample_gen": env.sample_gen.get_state(),
+    }
 
 
 def _load_env_state(env: PursuitEnv, s: dict[str, Any]) -> None:
@@ -86,11 +102,17 @@ class Trainer:
         apply_stage(self.env, self.curriculum.stage)
         self.env.reset(seed=cfg.seed)
         self.spec = TeamSpec.from_env(self.env, self.team)
-        self.algo = make_algorithm(cfg.algo.name, self.spec, cfg.algo.params, cfg.seed,
-                                   source="algo")
-        self.buffer = ReplayBuffer(t.buffer_size, self.spec.n_agents, self.spec.obs_dim,
-                                   self.spec.state_dim, self.spec.action_shape,
-                                   self.spec.discrete)
+        self.algo = make_algorithm(
+            cfg.algo.name, self.spec, cfg.algo.params, cfg.seed, source="algo"
+        )
+        self.buffer = ReplayBuffer(
+            t.buffer_size,
+            self.spec.n_agents,
+            self.spec.obs_dim,
+            self.spec.state_dim,
+            self.spec.action_shape,
+            self.spec.discrete,
+        )
         self.sample_gen = torch.Generator().manual_seed(cfg.seed + 17)
         self.episodes = 0
         self.env_steps = 0
@@ -130,8 +152,12 @@ class Trainer:
             "env": _env_state(self.env),
             "curriculum": self.curriculum.state_dict(),
             "sample_gen": self.sample_gen.get_state(),
-            "counters": {"episodes": self.episodes, "env_steps": self.env_steps,
-                         "wall_s": self.wall_s, "best": self.best},
+            "counters": {
+                "episodes": self.episodes,
+                "env_steps": self.env_steps,
+                "wall_s": self.wall_s,
+                "best": self.best,
+            },
             "success_window": list(self.success_window),
             "torch_rng": torch.get_rng_state(),
         }
@@ -168,15 +194,25 @@ class Trainer:
         if self.team == "pursuer":
             return run_episodes(
                 lambda n: PursuitEnv(self.scenario, num_envs=n, evader=evader),
-                self.policy_for, episodes, seed=seed, record=record, progress=False)
+                self.policy_for,
+                episodes,
+                seed=seed,
+                record=record,
+                progress=False,
+            )
         # evader team: the learned evader plays against the learned pursuers
         from shoal.policy import LearnedEvader
 
         ev = LearnedEvader(self.algo.actor)
         pursuers = self.pursuer_policy
-        return run_episodes(lambda n: PursuitEnv(self.scenario, num_envs=n, evader=ev),
-                            lambda env: pursuers, episodes, seed=seed, record=record,
-                            progress=False)
+        return run_episodes(
+            lambda n: PursuitEnv(self.scenario, num_envs=n, evader=ev),
+            lambda env: pursuers,
+            episodes,
+            seed=seed,
+            record=record,
+            progress=False,
+        )
 
     # -- the loop ---------------------------------------------------------------------------
 
@@ -192,8 +228,13 @@ class Trainer:
         (self.run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
         logger = RunLogger(self.run_dir, METRIC_FIELDS)
         old = signal.signal(signal.SIGINT, self._handle_sigint)
-        bar = tqdm(total=t.total_episodes, initial=self.episodes, desc=cfg.name,
-                   disable=not self.progress, dynamic_ncols=True)
+        bar = tqdm(
+            total=t.total_episodes,
+            initial=self.episodes,
+            desc=cfg.name,
+            disable=not self.progress,
+            dynamic_ncols=True,
+        )
         env, team = self.env, self.team
         idx = slice(0, env.n_pursuers) if team == "pursuer" else slice(env.n_pursuers, None)
         next_eval = (self.episodes // t.eval_every + 1) * t.eval_every
@@ -221,8 +262,10 @@ class Trainer:
                 if team == "pursuer":
                     step_actions = action
                 else:
-                    step_actions = {"pursuer": self.pursuer_policy(obs["pursuer"]),
-                                    "evader": action}
+                    step_actions = {
+                        "pursuer": self.pursuer_policy(obs["pursuer"]),
+                        "evader": action,
+                    }
                 next_obs, rew, term, trunc, info = env.step(step_actions)
                 done = term | trunc
                 nxt = next_obs[team]
@@ -230,18 +273,25 @@ class Trainer:
                 if bool(done.any()):
                     nxt = torch.where(done[:, None, None], info["final_observation"][team], nxt)
                     nxt_state = torch.where(done[:, None], info["final_state"], nxt_state)
-                self.buffer.add(obs=my_obs, state=state, actions=action, rewards=rew[:, idx],
-                                next_obs=nxt, next_state=nxt_state, done=term.float())
+                self.buffer.add(
+                    obs=my_obs,
+                    state=state,
+                    actions=action,
+                    rewards=rew[:, idx],
+                    next_obs=nxt,
+                    next_state=nxt_state,
+                    done=term.float(),
+                )
                 obs, state = next_obs, env.state()
                 self.env_steps += env.num_envs
                 if len(self.buffer) >= t.warmup_steps:
                     for _ in range(t.updates_per_step):
-                        losses = self.algo.update(self.buffer.sample(t.batch_size,
-                                                                     self.sample_gen))
+                        losses = self.algo.update(self.buffer.sample(t.batch_size, self.sample_gen))
                         if not all(math.isfinite(v) for v in losses.values()):
                             raise TrainingDiverged(
                                 f"non-finite loss at update {self.algo.updates}: {losses}; "
-                                f"kept the last good checkpoint in {self.run_dir/'checkpoints'}")
+                                f"kept the last good checkpoint in {self.run_dir / 'checkpoints'}"
+                            )
                         self.last_losses = losses
                 n_done = int(done.sum())
                 if n_done:
@@ -265,9 +315,14 @@ class Trainer:
             signal.signal(signal.SIGINT, old)
             bar.close()
             logger.close()
-        summary = {"status": status, "episodes": self.episodes, "env_steps": self.env_steps,
-                   "updates": self.algo.updates, "wall_s": round(self.wall_s, 2),
-                   "stage": self.curriculum.name}
+        summary = {
+            "status": status,
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "updates": self.algo.updates,
+            "wall_s": round(self.wall_s, 2),
+            "stage": self.curriculum.name,
+        }
         return summary
 
     def _periodic_eval(self, logger: RunLogger) -> None:
@@ -275,17 +330,25 @@ class Trainer:
         evader = self.cfg.evader if self.team == "pursuer" else "learned"
         res = self.evaluate(evader, t.eval_episodes, seed=10_000)
         rate = sum(self.success_window) / max(1, len(self.success_window))
-        row = {"episodes": self.episodes, "env_steps": self.env_steps,
-               "updates": self.algo.updates, "wall_s": round(self.wall_s, 2),
-               "stage": self.curriculum.stage, "train_success": round(rate, 4),
-               "success_rate": res.success_rate, "success_rate_lo": res.success_rate_ci[0],
-               "success_rate_hi": res.success_rate_ci[1],
-               "mean_success_steps": res.mean_success_steps or "",
-               **{k: round(v, 5) for k, v in self.last_losses.items() if k in METRIC_FIELDS}}
+        row = {
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "updates": self.algo.updates,
+            "wall_s": round(self.wall_s, 2),
+            "stage": self.curriculum.stage,
+            "train_success": round(rate, 4),
+            "success_rate": res.success_rate,
+            "success_rate_lo": res.success_rate_ci[0],
+            "success_rate_hi": res.success_rate_ci[1],
+            "mean_success_steps": res.mean_success_steps or "",
+            **{k: round(v, 5) for k, v in self.last_losses.items() if k in METRIC_FIELDS},
+        }
         logger.log(row, self.episodes)
         self.save()
-        if self.curriculum.final and res.success_rate >= self.best:
-            self.best = res.success_rate
+        # success_rate is always the pursuers' capture rate; the evader team wants it low
+        score = res.success_rate if self.team == "pursuer" else 1.0 - res.success_rate
+        if self.curriculum.final and score >= self.best:
+            self.best = score
             self.save("best.pt")
 
 
@@ -300,10 +363,15 @@ def finish_run(trainer: Trainer, episodes: int | None = None, progress: bool = T
 
     cfg = trainer.cfg
     n = episodes or cfg.eval.episodes
-    results: dict[str, Any] = {"run": str(trainer.run_dir), "algo": cfg.algo.name,
-                               "scenario": cfg.scenario, "seed": cfg.seed,
-                               "train_episodes": trainer.episodes,
-                               "train_wall_s": round(trainer.wall_s, 2), "evaders": {}}
+    results: dict[str, Any] = {
+        "run": str(trainer.run_dir),
+        "algo": cfg.algo.name,
+        "scenario": cfg.scenario,
+        "seed": cfg.seed,
+        "train_episodes": trainer.episodes,
+        "train_wall_s": round(trainer.wall_s, 2),
+        "evaders": {},
+    }
     evaders = cfg.eval.evaders if trainer.team == "pursuer" else ["learned"]
     for ev in evaders:
         try:
@@ -316,10 +384,19 @@ def finish_run(trainer: Trainer, episodes: int | None = None, progress: bool = T
     results["episodes_to_convergence"] = episodes_to_convergence(rows)
     (trainer.run_dir / "eval.json").write_text(json.dumps(results, indent=2))
     if rows:
-        plot_learning_curve(rows, trainer.run_dir / "learning_curve.png", x="episodes",
-                            title=f"{cfg.name}: success vs training episodes")
-        plot_learning_curve(rows, trainer.run_dir / "success_vs_wallclock.png", x="wall_s",
-                            title=f"{cfg.name}: success vs wall-clock", xlabel="wall-clock (s)")
+        plot_learning_curve(
+            rows,
+            trainer.run_dir / "learning_curve.png",
+            x="episodes",
+            title=f"{cfg.name}: success vs training episodes",
+        )
+        plot_learning_curve(
+            rows,
+            trainer.run_dir / "success_vs_wallclock.png",
+            x="wall_s",
+            title=f"{cfg.name}: success vs wall-clock",
+            xlabel="wall-clock (s)",
+        )
     return results
 
 
@@ -336,5 +413,12 @@ def resume_trainer(run_dir: str | Path, progress: bool = True) -> Trainer:
     return trainer
 
 
-__all__ = ["Trainer", "TrainingDiverged", "episodes_to_convergence", "finish_run", "make_env",
-           "new_run_dir", "resume_trainer"]
+__all__ = [
+    "Trainer",
+    "TrainingDiverged",
+    "episodes_to_convergence",
+    "finish_run",
+    "make_env",
+    "new_run_dir",
+    "resume_trainer",
+]

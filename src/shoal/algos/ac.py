@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from shoal.algos.base import TeamSpec
-from shoal.algos.mhsa import AttentionCritic, MARLMHSA
+from shoal.algos.mhsa import MARLMHSA, AttentionCritic
 from shoal.algos.nets import mlp
 
 

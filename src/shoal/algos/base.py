@@ -37,8 +37,15 @@ class TeamSpec:
     @staticmethod
     def from_env(env, team: str = "pursuer") -> TeamSpec:
         ctx = env.context(team)
-        return TeamSpec(ctx.n_agents, ctx.obs_dim, env.state_dim, ctx.obs_kind, ctx.n_slots,
-                        ctx.discrete, ctx.n_actions)
+        return TeamSpec(
+            ctx.n_agents,
+            ctx.obs_dim,
+            env.state_dim,
+            ctx.obs_kind,
+            ctx.n_slots,
+            ctx.discrete,
+            ctx.n_actions,
+        )
 
 
 class Algorithm(Protocol):
@@ -73,15 +80,17 @@ def algorithm_class(name: str) -> type:
     return getattr(importlib.import_module(module), cls)
 
 
-def make_algorithm(name: str, spec: TeamSpec, cfg: dict[str, Any] | None, seed: int,
-                   source: str = "<algo>"):
+def make_algorithm(
+    name: str, spec: TeamSpec, cfg: dict[str, Any] | None, seed: int, source: str = "<algo>"
+):
     """Build algorithm ``name`` with its validated config."""
     from shoal.config import ConfigError, from_dict
 
     algos = registry()
     if name not in algos:
-        raise ConfigError(f"{source}: algo.name: unknown algorithm {name!r}; "
-                          f"choose one of {', '.join(algos)}")
+        raise ConfigError(
+            f"{source}: algo.name: unknown algorithm {name!r}; choose one of {', '.join(algos)}"
+        )
     cls = algorithm_class(name)
     config = from_dict(cls.Config, cfg or {}, source, prefix="algo.params.")
     return cls(spec, config, seed)

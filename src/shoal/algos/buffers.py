@@ -28,15 +28,23 @@ class ReplayBuffer:
 
     FIELDS = ("obs", "state", "actions", "rewards", "next_obs", "next_state", "done")
 
-    def __init__(self, capacity: int, n_agents: int, obs_dim: int, state_dim: int,
-                 action_shape: tuple[int, ...], discrete: bool) -> None:
+    def __init__(
+        self,
+        capacity: int,
+        n_agents: int,
+        obs_dim: int,
+        state_dim: int,
+        action_shape: tuple[int, ...],
+        discrete: bool,
+    ) -> None:
         self.capacity = capacity
         P = n_agents
         self.data = {
             "obs": torch.zeros(capacity, P, obs_dim),
             "state": torch.zeros(capacity, state_dim),
-            "actions": torch.zeros(capacity, P, *action_shape,
-                                   dtype=torch.long if discrete else torch.float32),
+            "actions": torch.zeros(
+                capacity, P, *action_shape, dtype=torch.long if discrete else torch.float32
+            ),
             "rewards": torch.zeros(capacity, P),
             "next_obs": torch.zeros(capacity, P, obs_dim),
             "next_state": torch.zeros(capacity, state_dim),
@@ -63,8 +71,12 @@ class ReplayBuffer:
 
     def state_dict(self) -> dict:
         n = self.size
-        return {"pos": self.pos, "size": n, "capacity": self.capacity,
-                **{k: self.data[k][:n].clone() for k in self.FIELDS}}
+        return {
+            "pos": self.pos,
+            "size": n,
+            "capacity": self.capacity,
+            **{k: self.data[k][:n].clone() for k in self.FIELDS},
+        }
 
     def load_state_dict(self, state: dict) -> None:
         if int(state["capacity"]) != self.capacity:

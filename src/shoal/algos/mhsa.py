@@ -106,8 +106,9 @@ class AttentionCritic(nn.Module):
         q = self.head(torch.cat([s, x, a_in], -1)).squeeze(-1)
         return q, None, reg
 
-    def q_with_own_actions(self, obs: torch.Tensor, actions: torch.Tensor,
-                           own: torch.Tensor) -> torch.Tensor:
+    def q_with_own_actions(
+        self, obs: torch.Tensor, actions: torch.Tensor, own: torch.Tensor
+    ) -> torch.Tensor:
         """Continuous: Q_i(o, (own_i, a_-i)) for own [K, B, N, A] -> [K, B, N]."""
         s = self.enc(obs)
         a_in = one_hot_or_value(actions, self.spec.n_actions, self.spec.discrete)
@@ -142,8 +143,9 @@ class MARLMHSA:
         self.cfg = cfg
         torch.manual_seed(seed)  # parameter initialisation only
         h = cfg.hidden
-        self.actor = Actor(ObsEncoder(spec.obs_kind, spec.obs_dim, spec.n_slots, h),
-                           spec.n_actions, spec.discrete)
+        self.actor = Actor(
+            ObsEncoder(spec.obs_kind, spec.obs_dim, spec.n_slots, h), spec.n_actions, spec.discrete
+        )
         self.critic = self._make_critic()
         self.target_actor = copy.deepcopy(self.actor)
         self.target_critic = copy.deepcopy(self.critic)
@@ -226,27 +228,34 @@ class MARLMHSA:
         soft_update(self.target_critic, self.critic, c.tau)
         soft_update(self.target_actor, self.actor, c.tau)
         self.updates += 1
-        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(),
-                "q_mean": q.mean().item(), "entropy": -logp.mean().item(),
-                "attn_reg": reg.item()}
+        return {
+            "critic_loss": critic_loss.item(),
+            "actor_loss": actor_loss.item(),
+            "q_mean": q.mean().item(),
+            "entropy": -logp.mean().item(),
+            "attn_reg": reg.item(),
+        }
 
     # -- checkpointing ------------------------------------------------------------------------
 
     def state_dict(self) -> dict:
         # deep copies: optimiser state holds live tensors (Adam's step counter is updated in
         # place), so a shallow state_dict would keep changing after it was taken
-        return copy.deepcopy({
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "target_actor": self.target_actor.state_dict(),
-            "target_critic": self.target_critic.state_dict(),
-            "actor_opt": self.actor_opt.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(),
-            "gen": self.gen.get_state(),
-            "updates": self.updates,
-        })
+        return copy.deepcopy(
+            {
+                "actor": self.actor.state_dict(),
+                "critic": self.critic.state_dict(),
+                "target_actor": self.target_actor.state_dict(),
+                "target_critic": self.target_critic.state_dict(),
+                "actor_opt": self.actor_opt.state_dict(),
+                "critic_opt": self.critic_opt.state_dict(),
+                "gen": self.gen.get_state(),
+                "updates": self.updates,
+            }
+        )
 
     def load_state_dict(self, state: dict) -> None:
+        state = copy.deepcopy(state)  # optimisers keep references into the dict they load
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.target_actor.load_state_dict(state["target_actor"])

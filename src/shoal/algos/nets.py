@@ -107,8 +107,9 @@ class Actor(nn.Module):
         eps = torch.randn(mean.shape, generator=generator, device=mean.device)
         pre = mean + std * eps
         act = torch.tanh(pre)
-        logp = (-0.5 * eps**2 - log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-                - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = (
+            -0.5 * eps**2 - log_std.clamp(LOG_STD_MIN, LOG_STD_MAX) - 0.5 * math.log(2 * math.pi)
+        ).sum(-1)
         logp = logp - (2 * (math.log(2) - pre - F.softplus(-2 * pre))).sum(-1)
         return act, logp, None, None
 

@@ -136,7 +136,13 @@ class _LocalPlan:
         rot = self.rot = torch.empty(2, 2, M, E, **new)  # (c dx, c dy), (s dx, s dy)
         f = self.f = torch.empty(5, M, E, **new)
         self.rel = torch.empty(M, E, **new)
-        self.a_xy, self.a_cs, self.a_psi, self.b_xy, self.b_psi = a[1:3], a[3:, None], a[0], b[1:], b[0]
+        self.a_xy, self.a_cs, self.a_psi, self.b_xy, self.b_psi = (
+            a[1:3],
+            a[3:, None],
+            a[0],
+            b[1:],
+            b[0],
+        )
         self.d0, self.d1, self.d_b = d[0], d[1], d[None]
         self.r00, self.r01, self.r10, self.r11 = rot[0, 0], rot[0, 1], rot[1, 0], rot[1, 1]
         self.f0, self.f1, self.f2, self.f3, self.f4 = f[0], f[1], f[2], f[3], f[4]

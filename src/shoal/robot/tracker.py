@@ -31,14 +31,19 @@ class TrackerGains:
     slow_radius: float = 0.3  # m, reference speed ramps down inside this distance
 
 
+def _errors(x, y, psi, c, s, rx, ry, rpsi):
+    """Robot-frame errors (e_x, e_y, e_theta) of a reference (rx, ry, rpsi) seen from a robot
+    at (x, y, psi) with c, s = cos psi, sin psi; every argument broadcastable, [...]."""
+    dx = rx - x
+    dy = ry - y
+    return c * dx + s * dy, c * dy - s * dx, wrap_angle(rpsi - psi)
+
+
 def tracking_errors(pose: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """Robot-frame errors [..., 3] = (e_x m, e_y m, e_theta rad) of ref [..., 3] seen from pose."""
-    dx = ref[..., 0] - pose[..., 0]
-    dy = ref[..., 1] - pose[..., 1]
-    c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
-    return torch.stack(
-        [c * dx + s * dy, -s * dx + c * dy, wrap_angle(ref[..., 2] - pose[..., 2])], dim=-1
-    )
+    psi = pose[..., 2]
+    e = _errors(pose[..., 0], pose[..., 1], psi, torch.cos(psi), torch.sin(psi), *ref.unbind(-1))
+    return torch.stack(e, dim=-1)
 
 
 def backstepping(
@@ -49,10 +54,35 @@ def backstepping(
     gains: TrackerGains = TrackerGains(),
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Kanayama law: pose, ref [..., 3]; v_ref m/s, omega_ref rad/s [...] -> (v, omega) [...]."""
-    e = tracking_errors(pose, ref)
-    v = v_ref * torch.cos(e[..., 2]) + gains.k_x * e[..., 0]
-    omega = omega_ref + v_ref * (gains.k_y * e[..., 1] + gains.k_theta * torch.sin(e[..., 2]))
+    psi = pose[..., 2]
+    ex, ey, eth = _errors(
+        pose[..., 0], pose[..., 1], psi, torch.cos(psi), torch.sin(psi), *ref.unbind(-1)
+    )
+    v = v_ref * torch.cos(eth) + gains.k_x * ex
+    omega = omega_ref + v_ref * (gains.k_y * ey + gains.k_theta * torch.sin(eth))
     return v, omega
+
+
+def _waypoint_velocity(x, y, psi, c, s, tx, ty, gains: TrackerGains):
+    """:func:`waypoint_velocity` on separate components (c, s = cos psi, sin psi), [...] each.
+
+    Written for few kernel launches: the scripted policies call it every env step.
+    """
+    dx = tx - x
+    dy = ty - y
+    dist = torch.mul(dx, dx).addcmul_(dy, dy).sqrt_()
+    bearing = torch.atan2(dy, dx)
+    v_r = dist.div_(gains.slow_radius).clamp_(max=1.0).mul_(gains.cruise_speed)
+    # Kanayama errors to the reference (tx, ty, bearing), as in _errors (dx, dy are shared)
+    ex = torch.mul(c, dx).addcmul_(s, dy)
+    ey = torch.mul(c, dy).sub_(torch.mul(s, dx))
+    eth = wrap_angle(bearing.sub_(psi))
+    # v = v_r cos(e_theta) + k_x e_x; omega = v_r (k_y e_y + k_theta sin(e_theta))
+    v = torch.cos(eth).mul_(v_r).add_(ex if gains.k_x == 1.0 else ex.mul_(gains.k_x))
+    turn = torch.sin(eth).mul_(gains.k_theta)
+    omega = (ey if gains.k_y == 1.0 else ey.mul_(gains.k_y)).add_(turn).mul_(v_r)
+    # The robot cannot stop, so aim at the bearing: replace e_x by a bounded forward term.
+    return v.clamp_(max=gains.cruise_speed), omega
 
 
 def waypoint_velocity(
@@ -63,15 +93,9 @@ def waypoint_velocity(
     The reference pose sits on the waypoint, headed along the line of sight; its speed is the
     cruise speed, ramped down inside ``slow_radius``.
     """
-    d = target - pose[..., :2]
-    dist = d.norm(dim=-1)
-    bearing = torch.atan2(d[..., 1], d[..., 0])
-    ref = torch.stack([target[..., 0], target[..., 1], bearing], dim=-1)
-    v_r = gains.cruise_speed * torch.clamp(dist / gains.slow_radius, max=1.0)
-    # The robot cannot stop, so aim at the bearing: replace e_x by a bounded forward term.
-    v, omega = backstepping(pose, ref, v_r, 0.0, gains)
-    v = torch.minimum(v, torch.full_like(v, gains.cruise_speed))
-    return v, omega
+    x, y, psi = pose.unbind(-1)
+    tx, ty = target.unbind(-1)
+    return _waypoint_velocity(x, y, psi, torch.cos(psi), torch.sin(psi), tx, ty, gains)
 
 
 def track(

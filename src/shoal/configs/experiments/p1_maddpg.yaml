@@ -1,4 +1,7 @@
 # P1: MADDPG, 2 pursuers, tail-beat kinematics, global observations, continuous actions.
+# Measured (seeds 0-2, 1 thread on a shared 2-core CPU): >= 96 % capture vs flee on the full
+# task after ~1500 episodes (15-20 s), 100 % from ~4000 episodes; the 10000 episodes below take
+# 60-95 s. Final 200-episode evaluation: flee 100 % (~9 steps), sampling 100 % (~11-13 steps).
 name: p1_maddpg
 seed: 0
 scenario: p1

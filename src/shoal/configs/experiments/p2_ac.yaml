@@ -2,14 +2,17 @@
 name: p2_ac
 seed: 0
 scenario: p2
-scenario_overrides: {actions: discrete}
+# boundary_weight 0.1: 83 % of scripted captures of `flee` happen beyond P2's 2 m area, where
+# the full boundary term (up to 10 per step) teaches pursuers not to chase (docs/learning.md).
+scenario_overrides: {actions: discrete, boundary_weight: 0.1}
 evader: flee
 algo:
   name: ac
   params: {hidden: 64, heads: 4, attn_reg: 0.001, gamma: 0.95, tau: 0.01, lr_actor: 0.001,
-           lr_critic: 0.001, alpha: 0.02}
+           lr_critic: 0.001, alpha: 0.03}
 train:
-  total_episodes: 3000
+  total_episodes: 5000
+  time_limit_s: 480   # about 8 min of training, then the final evaluation
   num_envs: 32
   batch_size: 512
   warmup_steps: 2000
