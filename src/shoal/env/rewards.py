@@ -5,16 +5,23 @@ from __future__ import annotations
 import torch
 
 
+def _radius(pos: torch.Tensor) -> torch.Tensor:
+    """|p| [...] of positions [..., 2], as ``norm(dim=-1)`` but without a reduction over the
+    tiny trailing dim (slow on CPU)."""
+    x, y = pos[..., 0], pos[..., 1]
+    return torch.mul(x, x).addcmul_(y, y).sqrt_()
+
+
 def boundary_term(pos: torch.Tensor, soft: float = 1.5, hard: float = 2.0) -> torch.Tensor:
     """P2's r_sub from |p| (m), [...]: 0 below soft, 2(|p|-soft) up to hard, min(e^(2|p|-4), 10).
 
     The formula grows as a robot leaves the operational area, so the rewards subtract it
     (SPEC 2 takes r = r_main + r_att - r_sub).
     """
-    r = pos.norm(dim=-1)
-    ramp = 2.0 * (r - soft)
-    outer = torch.clamp(torch.exp(2.0 * r - 2.0 * hard), max=10.0)
-    return torch.where(r < soft, torch.zeros_like(r), torch.where(r < hard, ramp, outer))
+    r = _radius(pos)
+    ramp = (r - soft).mul_(2.0)
+    outer = torch.mul(r, 2.0).sub_(2.0 * hard).exp_().clamp_(max=10.0)
+    return torch.where(r < soft, 0.0, torch.where(r < hard, ramp, outer))
 
 
 def compute_rewards(
@@ -42,14 +49,18 @@ def compute_rewards(
     pursuer), minus its own boundary penalty.
     """
     P = n_pursuers
-    cap = captured.to(pos.dtype)[:, None]
+    E, N = pos.shape[0], pos.shape[1]
+    dtype = pos.dtype
+    cap = captured.to(dtype)
     if preset == "p1":
-        bonus = capture_bonus * cap.expand(-1, P)
-        boundary = beta * left_pool.to(pos.dtype)
+        bonus = (capture_bonus * cap)[:, None]
+        boundary = left_pool.to(dtype).mul_(beta)
     else:
-        close = (d_pe <= capture_radius).to(pos.dtype)
-        bonus = capture_bonus * (cap.expand(-1, P) if capture_bonus_shared else close)
+        bonus = capture_bonus * (cap[:, None] if capture_bonus_shared else d_pe <= capture_radius)
         boundary = boundary_term(pos, soft, hard)
-    r_p = bonus - alpha * d_pe - boundary[:, :P]
-    r_e = -capture_bonus * cap[:, 0] + alpha * d_pe.min(dim=1).values - boundary[:, P]
-    return torch.cat([r_p, r_e[:, None]], dim=1)
+    out = torch.empty(E, N, dtype=dtype, device=pos.device)
+    r_p, r_e = out[:, :P], out[:, P]
+    torch.sub(bonus, torch.mul(d_pe, alpha), out=r_p).sub_(boundary[:, :P])
+    torch.mul(d_pe.amin(1), alpha, out=r_e).sub_(capture_bonus * cap)
+    r_e.sub_(boundary[:, P])
+    return out

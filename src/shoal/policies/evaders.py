@@ -54,7 +54,7 @@ def _flee_rows(ctx, xy, slots, mask, wall_gain: float = 0.5):
     """:func:`flee_direction` on rows: xy [2, R], slots [2, K, R], mask [K, R] -> [2, R]."""
     d = xy[:, None] - slots  # away from each pursuer
     r = torch.mul(d[0], d[0]).addcmul_(d[1], d[1]).sqrt_().clamp_(min=1e-3)
-    push = d.mul_(mask.div(r.pow_(3))).sum(1)  # sum of mask d / r^3
+    push = d.mul_(mask).div_(r.pow_(3)).sum(1)  # sum of mask d / r^3
     # walls (+x, +y) at half - xy, (-x, -y) at xy + half, each clamped to 0.05 m
     half = _half_pool(ctx.pool, xy.device, (2, 1))
     near = torch.add(xy, half).clamp_(min=0.05).square_().reciprocal_()

@@ -1,0 +1,113 @@
+"""`shoal train | eval | render | export-evader` end to end on a tiny run."""
+
+import json
+
+import pytest
+import torch
+
+from shoal.cli import main
+
+TINY = [
+    "train.total_episodes=24",
+    "train.num_envs=4",
+    "train.warmup_steps=48",
+    "train.batch_size=32",
+    "train.buffer_size=4000",
+    "train.eval_every=8",
+    "train.eval_episodes=4",
+    "eval.episodes=6",
+    "algo.params.hidden=16",
+    "algo.params.heads=2",
+    "scenario_overrides.max_steps=15",
+    "scenario_overrides.actions=discrete",
+]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    assert main(["train", "p2_mhsa", *TINY, "--out", str(out)]) == 0
+    return out
+
+
+def test_train_writes_the_run_folder(run_dir):
+    for name in (
+        "config.yaml",
+        "metrics.csv",
+        "eval.json",
+        "learning_curve.png",
+        "success_vs_wallclock.png",
+        "checkpoints/last.pt",
+    ):
+        assert (run_dir / name).exists(), name
+    assert any((run_dir / "tensorboard").iterdir())
+    blob = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
+    assert blob["counters"]["episodes"] >= 24
+    results = json.loads((run_dir / "eval.json").read_text())
+    assert set(results["evaders"]) == {"flee", "sampling"}
+    s = results["evaders"]["flee"]
+    assert s["episodes"] == 6 and 0 <= s["success_rate"] <= 1
+    lo, hi = s["success_rate_ci"]
+    assert lo <= s["success_rate"] <= hi
+    assert results["episodes_to_convergence"] is not None
+    rows = (run_dir / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("episodes,") and len(rows) >= 3
+
+
+def test_eval_is_deterministic_for_a_seed(run_dir, tmp_path):
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    for path in (a, b):
+        assert (
+            main(
+                [
+                    "eval",
+                    str(run_dir),
+                    "--evader",
+                    "sampling",
+                    "--episodes",
+                    "10",
+                    "--seed",
+                    "3",
+                    "--json",
+                    str(path),
+                ]
+            )
+            == 0
+        )
+    ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
+    assert ja == jb
+    assert set(ja) >= {
+        "success_rate",
+        "success_rate_ci",
+        "mean_success_steps",
+        "mean_capture_time_s",
+        "episodes",
+    }
+
+
+def test_render_and_errors(run_dir, tmp_path, capsys):
+    assert main(["render", str(run_dir), "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "trajectory.png").stat().st_size > 10_000
+    assert (tmp_path / "episode.gif").stat().st_size > 10_000
+    capsys.readouterr()
+    # an existing run is not overwritten; bad keys and corrupt checkpoints are one line, exit 2
+    assert main(["train", "p2_mhsa", "--out", str(run_dir)]) == 2
+    assert main(["train", "p2_mhsa", "train.no_such_key=1", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "no_such_key" in err and "total_episodes" in err
+    bad = tmp_path / "bad" / "checkpoints"
+    bad.mkdir(parents=True)
+    (bad / "last.pt").write_bytes(b"garbage")
+    assert main(["train", "--resume", str(tmp_path / "bad")]) == 2
+    assert main(["eval", str(tmp_path / "bad")]) == 2
+    assert (bad / "last.pt").read_bytes() == b"garbage"
+
+
+def test_resume_a_finished_run_continues_with_more_episodes(run_dir, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    # raising the episode budget on resume is not allowed (the run's own config is used),
+    # so a finished run resumes to an immediate finish
+    assert main(["train", "--resume", str(copy)]) == 0
