@@ -285,7 +285,8 @@ class DataDrivenModel:
         """(f Hz, b deg) [...] -> continuous action [..., 2] (inverse of action_to_command)."""
         f_mid = 0.5 * (F_RANGE_HZ[0] + F_RANGE_HZ[1])
         f_half = 0.5 * (F_RANGE_HZ[1] - F_RANGE_HZ[0])
-        return torch.stack([(f_hz - f_mid) / f_half, b_deg / B_RANGE_DEG[1]], dim=-1)
+        a = torch.stack([(f_hz - f_mid) / f_half, b_deg / B_RANGE_DEG[1]], dim=-1)
+        return a.clamp(-1.0, 1.0)  # rounding at the box edges (1.2 Hz -> 1.0000001)
 
     def discrete_to_command(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Grid index [...] -> (f Hz, b deg)."""
