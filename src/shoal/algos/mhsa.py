@@ -203,15 +203,14 @@ class MARLMHSA:
         self.critic_opt.step()
 
         # actor: every agent's action resampled from the current policies
-        a, logp, _, _ = self.actor.sample(batch.obs, self.gen)
+        out = self.actor(batch.obs)
+        a, logp, probs, logp_all = self.actor.sample_from_output(out, self.gen)
         if self.spec.discrete:
             # all-actions form: the expectation over a_i ~ pi(. | o_i) is taken exactly, with
             # the counterfactual advantage Q_i(o, (a, a_-i)) - b_i for every own action a
             with torch.no_grad():
                 _, q_all, _ = self.critic(batch.obs, a)
-            logits = self.actor(batch.obs)
-            logp_all = F.log_softmax(logits, -1)
-            probs = logp_all.exp()
+            logits = out
             baseline = (probs * q_all).sum(-1, keepdim=True).detach()
             adv_all = q_all - baseline
             actor_loss = (probs * (c.alpha * logp_all - adv_all)).sum(-1).mean()

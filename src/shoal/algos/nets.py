@@ -94,7 +94,10 @@ class Actor(nn.Module):
         Continuous: (action [..., A] in [-1, 1], log pi [...], None, None) with the tanh
         correction of the log-density.
         """
-        out = self(obs)
+        return self.sample_from_output(self(obs), generator)
+
+    def sample_from_output(self, out: torch.Tensor, generator: torch.Generator | None = None):
+        """:meth:`sample` on an already computed forward output (saves a forward pass)."""
         if self.discrete:
             logp_all = F.log_softmax(out, -1)
             probs = logp_all.exp()
