@@ -132,6 +132,7 @@ class _nullcontext:
 
 
 _CACHED: dict[str, ForwardModel] = {}
+_INVERSE_CACHES: dict[int, dict] = {}  # id(ForwardModel) -> its grids and inverse table
 
 
 def default_forward_model() -> ForwardModel:
@@ -270,7 +271,9 @@ class DataDrivenModel:
         b = torch.tensor(B_GRID_DEG).repeat(len(F_GRID_HZ))
         self._grid_fb = torch.stack([f, b], dim=-1)  # [28, 2]
         self._grid_vw = self.forward(f, b)  # [28, 2], cached: discrete steps skip the MLP
-        self._inverse_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        # Inverse tables depend only on F_s: shared by every model on the same ForwardModel
+        # (every env of a process uses the shipped one), so each is built once per process.
+        self._inverse_cache = _INVERSE_CACHES.setdefault(id(self.forward), {"_fwd": self.forward})
 
     @staticmethod
     def action_to_command(action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -351,7 +354,7 @@ class DataDrivenModel:
     # Lookup table of the inverse over unscaled requests: v in V_SPAN m/s, omega in W_SPAN rad/s.
     V_SPAN = (-0.3, 0.9)
     W_SPAN = (-3.0, 3.0)
-    TABLE_SIZE = 513
+    TABLE_SIZE = 257
 
     def _inverse_table(self) -> torch.Tensor:
         """[S, S, 2] (f Hz, b deg) minimising the weighted error for each table request.
@@ -406,8 +409,8 @@ class DataDrivenModel:
         Returns the command whose predicted velocities (after the robot's speed/yaw factors)
         are closest to the request in the weighted distance
         ``((v_pred - v)/0.35)^2 + ((omega_pred - omega)/1.2)^2``, over the admissible box.
-        The answer is read from a precomputed 513 x 513 table over requests (nearest cell,
-        resolution 2.3 mm/s x 0.012 rad/s); requests outside the table's span are clamped to
+        The answer is the nearest entry of a precomputed 257 x 257 table over requests (cells
+        of 4.7 mm/s x 0.023 rad/s: an achievable request is met to about one cell); requests outside the table's span are clamped to
         it. One gather per call, so the tracker costs almost nothing on the env's hot path.
         """
         shape = torch.broadcast_shapes(v.shape, omega.shape)
@@ -422,11 +425,11 @@ class DataDrivenModel:
         wq = (omega / sw).expand(shape)
         table = self._inverse_table().to(v.device)
         S = self.TABLE_SIZE
+        # nearest table entry (interpolating would blend the two sides of the inverse's
+        # discontinuities, e.g. where the best command switches between bias signs)
         iv = ((vq - self.V_SPAN[0]) / (self.V_SPAN[1] - self.V_SPAN[0]) * (S - 1)).round()
         iw = ((wq - self.W_SPAN[0]) / (self.W_SPAN[1] - self.W_SPAN[0]) * (S - 1)).round()
-        iv = iv.clamp(0, S - 1).long()
-        iw = iw.clamp(0, S - 1).long()
-        fb = table[iv, iw]
+        fb = table[iv.clamp(0, S - 1).long(), iw.clamp(0, S - 1).long()]
         return fb[..., 0], fb[..., 1]
 
     def velocity_to_action(
