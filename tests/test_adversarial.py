@@ -30,9 +30,14 @@ def test_adversarial_plays_any_team_size_and_action_encoding(actions, n_pursuers
 
 def test_adversarial_escapes_pure_pursuit_more_than_a_random_evader():
     def rate(evader):
-        return run_episodes(lambda n: make_env("p2", num_envs=n, evader=evader),
-                            lambda env: make_pursuers("pure-pursuit", env.context("pursuer")),
-                            200, seed=0, record=False, progress=False).success_rate
+        return run_episodes(
+            lambda n: make_env("p2", num_envs=n, evader=evader),
+            lambda env: make_pursuers("pure-pursuit", env.context("pursuer")),
+            200,
+            seed=0,
+            record=False,
+            progress=False,
+        ).success_rate
 
     assert rate("adversarial") < rate("random") - 0.2
 

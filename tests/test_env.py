@@ -151,12 +151,6 @@ def test_spawn_inside_the_pool_away_from_the_walls_over_4096_envs():
         assert pose[..., 2].std() > 1.5 and pose[..., 0].std() > 1.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="env/core.py _spawn: the evader is drawn from 32 candidates around pursuers that are "
-    "never redrawn; when none is >= spawn_min_separation it takes the farthest, so ~17 % of "
-    "p2 spawns (691 of 4096, min 1.29 m) and ~3 % of p1 spawns break SPEC 2's 2.0 m rule",
-)
 @pytest.mark.parametrize("scenario", ["p2", "p1"])
 def test_spawn_separation_over_4096_envs(scenario):
     env = make_env(scenario, num_envs=4096)

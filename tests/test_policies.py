@@ -62,12 +62,6 @@ def test_pure_pursuit_always_catches_a_stationary_evader_p2():
     assert 8 < res.mean_success_steps < 40
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="p1 (tail-beat, dt 1 s): pure pursuit through the tracker locks into an orbit "
-    "0.30-0.38 m around the circling 'stationary' evader (radius ~0.26 m) and misses 2 of 200 "
-    "(x1: 19 of 200); see docs/calibration.md",
-)
 def test_pure_pursuit_always_catches_a_stationary_evader_p1():
     res = play(make_env("p1", num_envs=200, evader="stationary"), "pure-pursuit")
     assert res.successes == 200

@@ -71,6 +71,7 @@ import torch
 
 from shoal.config import ScenarioConfig, load_scenario
 from shoal.env.observations import (
+    SELF_DIM,
     LocalLayout,
     global_observations,
     global_state,
@@ -272,26 +273,39 @@ class PursuitEnv:
         """Spawn poses [n, N, 3]: inside the pool away from walls, evader far from pursuers."""
         c = self.cfg
         P = self.n_pursuers
-        span = self.half - c.spawn_wall_margin
         g = self.gen
-        u = torch.rand(n, self.n_agents, 3, generator=g, device=self.device)
-        pos = (u[..., :2] * 2 - 1) * span
-        psi = (u[..., 2] * 2 - 1) * torch.pi
-        # evader: 32 candidates, keep the first far enough from every pursuer
+        span = self.half - c.spawn_wall_margin
+        scale = torch.cat([span, span.new_full((1,), torch.pi)])  # x, y, psi
+        pose = torch.rand(n, self.n_agents, 3, generator=g, device=self.device)
+        pose.mul_(2).sub_(1).mul_(scale)
+        # evader: 32 candidates, keep the first far enough from every pursuer (masking the
+        # good ones with +inf makes argmax pick the first of them). Envs with no good
+        # candidate redraw their whole configuration, so the separation rule always holds
+        # where it can be met (16 rounds; then the farthest candidate is kept).
         k = 32
-        cand = (torch.rand(n, k, 2, generator=g, device=self.device) * 2 - 1) * span
-        dmin = (cand[:, :, None] - pos[:, None, :P]).norm(dim=-1).min(-1).values  # [n, k]
-        ok = dmin >= c.spawn_min_separation
-        first = torch.where(ok.any(1), ok.float().argmax(1), dmin.argmax(1))
-        pos[:, P] = cand[torch.arange(n, device=self.device), first]
-        return torch.cat([pos, psi[..., None]], -1)
+        cand = torch.rand(n, k, 2, generator=g, device=self.device).mul_(2).sub_(1).mul_(span)
+        for _ in range(16):
+            dist = torch.cdist(cand, pose[:, :P, :2], compute_mode="donot_use_mm_for_euclid_dist")
+            dmin = dist.amin(-1)  # [n, k]
+            bad = ~(dmin >= c.spawn_min_separation).any(1)
+            nb = int(bad.sum())
+            if nb == 0:
+                break
+            redraw = torch.rand(nb, self.n_agents, 3, generator=g, device=self.device)
+            pose[bad] = redraw.mul_(2).sub_(1).mul_(scale)
+            again = torch.rand(nb, k, 2, generator=g, device=self.device)
+            cand[bad] = again.mul_(2).sub_(1).mul_(span)
+        first = dmin.masked_fill_(dmin >= c.spawn_min_separation, float("inf")).argmax(1)
+        pose[:, P, :2] = cand[torch.arange(n, device=self.device), first]
+        return pose
 
     def _reset_envs(self, mask: torch.Tensor) -> None:
-        n = int(mask.sum())
+        idx = mask.nonzero().view(-1)
+        n = idx.shape[0]
         if n == 0:
             return
-        self.pose[mask] = self._spawn(n)
-        self.steps[mask] = 0
+        self.pose.index_copy_(0, idx, self._spawn(n))
+        self.steps.masked_fill_(mask, 0)
 
     def _observe(self, pose: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         pose = self.pose if pose is None else pose
@@ -345,18 +359,29 @@ class PursuitEnv:
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
         act = self._split_actions(actions)
-        new = self.model.step(self.pose, act, self.limits, self.gen)
+        new = self.model.step(self.pose, act, self.limits, self.gen)  # a fresh tensor
+        if getattr(self.evader_policy, "holds_position", False):  # the stationary evader
+            new[:, self.n_pursuers :] = self.pose[:, self.n_pursuers :]
         xy = new[..., :2]
-        left = (xy.abs() > self.half).any(-1)  # [E, N]
-        new = torch.cat([torch.maximum(torch.minimum(xy, self.half), -self.half), new[..., 2:]], -1)
+        x, y = new[..., 0], new[..., 1]
+        hx, hy = self.half.tolist()  # per coordinate: broadcasts over the trailing 2 are slow
+        left = torch.gt(x.abs(), hx).logical_or_(y.abs() > hy)  # [E, N]
+        x.clamp_(-hx, hx)
+        y.clamp_(-hy, hy)
         self.pose = new
         P = self.n_pursuers
-        d_pe = (new[:, :P, :2] - new[:, P:, :2]).norm(dim=-1)  # [E, P]
         c = self.cfg
+        obs = self._observe()
+        if c.observation == "local" and not c.mask_evader:
+            d_pe = obs["pursuer"][..., SELF_DIM + 2]  # [E, P]: the evader's distance field
+        else:
+            dx = new[:, :P, 0] - new[:, P:, 0]
+            dy = new[:, :P, 1] - new[:, P:, 1]
+            d_pe = torch.mul(dx, dx).addcmul_(dy, dy).sqrt_()
         captured = (d_pe <= c.capture_radius).any(1)
         rewards = compute_rewards(
             c.reward,
-            new[..., :2],
+            xy,
             d_pe,
             captured,
             left,
@@ -368,11 +393,12 @@ class PursuitEnv:
             c.beta,
             c.area_soft_radius,
             c.area_radius,
+            c.boundary_weight,
         )
         self.steps += 1
         terminated = captured
-        truncated = (self.steps >= c.max_steps) & ~terminated
-        done = terminated | truncated
+        done = captured | (self.steps >= c.max_steps)
+        truncated = done ^ captured  # max_steps reached without capture
         info: dict[str, Any] = {
             "captured": captured,
             "steps": self.steps.clone(),
@@ -380,14 +406,22 @@ class PursuitEnv:
             "left_pool": left,
             "actions": act,
         }
-        obs = self._observe()
-        if bool(done.any()):
-            info["final_observation"] = {k: v.clone() for k, v in obs.items()}
+        idx = done.nonzero().view(-1)  # finished envs: reset them (as _reset_envs(done))
+        n = idx.shape[0]
+        if n:
             info["final_state"] = self.state()
-            self._reset_envs(done)
-            fresh = self._observe(self.pose[done])  # only the envs that reset
-            for k in obs:
-                obs[k][done] = fresh[k]
+            spawn = self._spawn(n)
+            self.steps.masked_fill_(done, 0)
+            fresh = self._observe(spawn)  # only the envs that reset
+            if n == self.num_envs:
+                self.pose.copy_(spawn)
+                info["final_observation"] = obs
+                obs = fresh
+            else:
+                self.pose.index_copy_(0, idx, spawn)
+                info["final_observation"] = {k: v.clone() for k, v in obs.items()}
+                for k in obs:
+                    obs[k].index_copy_(0, idx, fresh[k])
         self._obs = obs
         return obs, rewards, terminated, truncated, info
 

@@ -24,6 +24,7 @@ frame (rad, wrapped to [-pi, pi)).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import torch
@@ -61,16 +62,17 @@ class LocalLayout:
 # where torch's elementwise kernels run vectorized whatever the number of agents; the
 # batch-first results come from one transposing copy at the end. Broadcasts over the tiny
 # trailing dims of [E, N, N, 2] (the obvious formulation, kept in
-# ``_local_observations_reference``) run ~30x slower per element on CPU.
+# ``_local_observations_reference``) run many times slower per element on CPU.
 #
 # local_observations also keeps its scratch tensors, with every view it needs, in a small
-# per-shape cache (``_LocalPlan``): a call is then ~35 kernel launches writing through out=,
-# which matters at one env where each torch op costs a few microseconds. The returned
-# tensors are always fresh copies, never the scratch.
+# per-thread, per-shape cache (``_LocalPlan``): a call is then ~35 kernel launches writing
+# through out=, which matters at one env where each torch op costs a few microseconds. The
+# returned tensors are always fresh copies, never the scratch.
 
 _INDEX_CACHE: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
-_PLAN_CACHE: dict[tuple, _LocalPlan] = {}
+_PLANS = threading.local()  # per thread: {key: _LocalPlan}, least recently used first
 _PLAN_CACHE_SIZE = 64  # one plan per batch size seen (auto-resets observe varying subsets)
+_PLAN_CACHE_BYTES = 256 * 2**20  # and at most this much scratch memory per thread
 
 
 def _local_pairs(n_pursuers: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -167,24 +169,34 @@ class _LocalPlan:
         self.eo_own, self.q_own_e = eo[:SELF_DIM], q[1:, P]
         self.eo_slots = eo[k0 : k0 + SLOT_DIM * P].view(P, SLOT_DIM, E)
         self.seen_t = seen.transpose(0, 1)
-        self.eo_target = eo[SELF_DIM : SELF_DIM + 5]
-        self.seen = [seen[:, j] for j in range(P)]
-        self.seen_dist = [seen[2, j] for j in range(P)]
-        self.closer = torch.empty(E, dtype=torch.bool, device=device)
+        self.eo_target_b = eo[SELF_DIM : SELF_DIM + 5, None]  # [5, 1, E]
+        self.seen, self.seen_dist = seen, seen[2]
         self.best = torch.empty(E, **new)
+        self.nearest = torch.empty(E, dtype=torch.long, device=device)
+        self.nearest_b = self.nearest.view(1, 1, E).expand(SLOT_DIM, 1, E)
         self.eo_flat = eo.t()
         self.shape_p = (E, P, po.shape[1])
         self.shape_e = (E, 1, eo.shape[0])
+        self.nbytes = sum(
+            t.numel() * t.element_size()
+            for t in (q, a, b, d, rot, f, self.rel, po, eo, self.best, self.nearest)
+        )
 
 
 def _local_plan(E: int, N: int, dtype, device, mask_evader: bool) -> _LocalPlan:
+    cache = getattr(_PLANS, "cache", None)
+    if cache is None:
+        cache = _PLANS.cache = {}
     key = (E, N, dtype, device, mask_evader)
-    plan = _PLAN_CACHE.pop(key, None)
+    plan = cache.pop(key, None)
     if plan is None:
         plan = _LocalPlan(E, N, dtype, device, mask_evader)
-        if len(_PLAN_CACHE) >= _PLAN_CACHE_SIZE:
-            del _PLAN_CACHE[next(iter(_PLAN_CACHE))]  # the least recently used
-    _PLAN_CACHE[key] = plan
+        if plan.nbytes > _PLAN_CACHE_BYTES // 4:  # huge batches: launches are cheap anyway
+            return plan
+        total = plan.nbytes + sum(p.nbytes for p in cache.values())
+        while cache and (len(cache) >= _PLAN_CACHE_SIZE or total > _PLAN_CACHE_BYTES):
+            total -= cache.pop(next(iter(cache))).nbytes  # the least recently used
+    cache[key] = plan
     return plan
 
 
@@ -195,7 +207,7 @@ def local_observations(
     E, N, _ = pose.shape
     if N != n_pursuers + 1:
         raise ValueError(f"poses of {N} robots for {n_pursuers} pursuers and one evader")
-    if pose.requires_grad and torch.is_grad_enabled():  # out= kernels do not record autograd
+    if _grad_needed(pose):
         return _local_observations_reference(pose, n_pursuers, sensing_range, mask_evader)
     pl = _local_plan(E, N, pose.dtype, pose.device, mask_evader)
     P = n_pursuers
@@ -224,23 +236,12 @@ def local_observations(
     if P > 1:
         torch.le(pl.f_mates_dist, sensing_range, out=pl.po_mask)
         torch.mul(pl.f_mates, pl.po_mask_b, out=pl.po_slots)
-    # evader; its target is the nearest pursuer, the first on ties (as argmin), found by a
-    # running minimum: argmin over a short leading dim is ~20x slower than these few ops
+    # evader; its target is the nearest pursuer (the first on ties, as argmin; min over the
+    # leading dim is ~20x faster than argmin there)
     pl.eo_own.copy_(pl.q_own_e)
     pl.eo_slots.copy_(pl.seen_t)
-    dist, seen, best, closer, target = pl.seen_dist, pl.seen, pl.best, pl.closer, pl.eo_target
-    if P == 1:
-        target.copy_(seen[0])
-    else:
-        torch.lt(dist[1], dist[0], out=closer)
-        torch.where(closer[None], seen[1], seen[0], out=target)
-        if P > 2:
-            torch.minimum(dist[0], dist[1], out=best)
-        for j in range(2, P):
-            torch.lt(dist[j], best, out=closer)
-            torch.where(closer[None], seen[j], target, out=target)
-            if j < P - 1:
-                torch.minimum(best, dist[j], out=best)
+    torch.min(pl.seen_dist, 0, out=(pl.best, pl.nearest))
+    torch.gather(pl.seen, 1, pl.nearest_b, out=pl.eo_target_b)
     return {
         "pursuer": pl.po_flat.clone(memory_format=torch.contiguous_format).view(pl.shape_p),
         "evader": pl.eo_flat.clone(memory_format=torch.contiguous_format).view(pl.shape_e),
@@ -297,8 +298,15 @@ def _local_observations_reference(
     return {"pursuer": p_obs, "evader": e_obs[:, None]}
 
 
+def _grad_needed(*tensors: torch.Tensor) -> bool:
+    """True when autograd would record: the fast paths' out= and in-place kernels cannot."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
 def global_observations(pose: torch.Tensor, n_pursuers: int) -> dict[str, torch.Tensor]:
     """P1's global observations: {"pursuer": [E, P, 3+2M], "evader": [E, 1, 3+2M]}, M = N-1."""
+    if _grad_needed(pose):
+        return _global_observations_reference(pose, n_pursuers)
     E, N, _ = pose.shape
     M = N - 1
     src, dst = _global_pairs(N, pose.device)
@@ -316,13 +324,30 @@ def global_observations(pose: torch.Tensor, n_pursuers: int) -> dict[str, torch.
     return {"pursuer": obs[:, :n_pursuers], "evader": obs[:, n_pursuers:]}
 
 
+def _global_observations_reference(pose: torch.Tensor, n_pursuers: int):
+    """The batch-first formulation of :func:`global_observations` (differentiable)."""
+    E, N, _ = pose.shape
+    d = pose[:, None, :, :2] - pose[:, :, None, :2]  # [E, i, j, 2]
+    dist = d.norm(dim=-1)
+    bearing = wrap_angle(torch.atan2(d[..., 1], d[..., 0]) - pose[:, :, None, 2])
+    off = ~torch.eye(N, dtype=torch.bool, device=pose.device)
+    dist = dist[:, off].reshape(E, N, N - 1)
+    bearing = bearing[:, off].reshape(E, N, N - 1)
+    obs = torch.cat([pose, dist, bearing], -1)
+    return {"pursuer": obs[:, :n_pursuers], "evader": obs[:, n_pursuers:]}
+
+
 def global_state(pose: torch.Tensor) -> torch.Tensor:
     """Centralized state [E, 4N] from poses [E, N, 3]."""
+    if _grad_needed(pose):
+        psi = pose[..., 2:3]
+        return torch.cat([pose[..., :2], torch.cos(psi), torch.sin(psi)], -1).flatten(1)
     E, N, _ = pose.shape
     feats = torch.empty(E, N, 4, dtype=pose.dtype, device=pose.device)
-    feats[..., :2] = pose[..., :2]
-    torch.cos(pose[..., 2], out=feats[..., 2])
-    torch.sin(pose[..., 2], out=feats[..., 3])
+    feats[..., :3] = pose
+    psi = feats[..., 2]
+    torch.sin(psi, out=feats[..., 3])
+    psi.cos_()
     return feats.view(E, 4 * N)
 
 

@@ -8,7 +8,7 @@ import torch
 def _radius(pos: torch.Tensor) -> torch.Tensor:
     """|p| [...] of positions [..., 2], as ``norm(dim=-1)`` but without a reduction over the
     tiny trailing dim (slow on CPU)."""
-    x, y = pos[..., 0], pos[..., 1]
+    x, y = pos.unbind(-1)
     return torch.mul(x, x).addcmul_(y, y).sqrt_()
 
 
@@ -18,9 +18,17 @@ def boundary_term(pos: torch.Tensor, soft: float = 1.5, hard: float = 2.0) -> to
     The formula grows as a robot leaves the operational area, so the rewards subtract it
     (SPEC 2 takes r = r_main + r_att - r_sub).
     """
+    if torch.is_grad_enabled() and pos.requires_grad:  # the in-place ops below cannot record
+        r = pos.norm(dim=-1)
+        ramp = 2.0 * (r - soft)
+        outer = torch.clamp(torch.exp(2.0 * r - 2.0 * hard), max=10.0)
+        return torch.where(r < soft, torch.zeros_like(r), torch.where(r < hard, ramp, outer))
     r = _radius(pos)
-    ramp = (r - soft).mul_(2.0)
-    outer = torch.mul(r, 2.0).sub_(2.0 * hard).exp_().clamp_(max=10.0)
+    r2 = r * 2.0  # 2 (r - a) == 2 r - 2 a exactly (scaling by 2 commutes with rounding)
+    outer = (r2 - 2.0 * hard).exp_().clamp_(max=10.0)
+    ramp = r2.sub_(2.0 * soft)
+    if soft <= hard:  # the ramp is negative exactly below soft
+        return torch.where(r < hard, ramp.clamp_(min=0.0), outer)
     return torch.where(r < soft, 0.0, torch.where(r < hard, ramp, outer))
 
 
@@ -38,8 +46,11 @@ def compute_rewards(
     beta: float,
     soft: float = 1.5,
     hard: float = 2.0,
+    boundary_weight: float = 1.0,
 ) -> torch.Tensor:
     """Rewards [E, N] (pursuers, then the evader).
+
+    ``boundary_weight`` scales the boundary term (p2's r_sub, p1's beta); 1.0 is the paper's.
 
     pos [E, N, 2] m; d_pe [E, P] pursuer-evader distances (m); captured [E] bool;
     left_pool [E, N] bool, robots whose move would have left the pool (before clamping).
@@ -49,18 +60,30 @@ def compute_rewards(
     pursuer), minus its own boundary penalty.
     """
     P = n_pursuers
-    E, N = pos.shape[0], pos.shape[1]
+    E, N = pos.shape[:2]
     dtype = pos.dtype
-    cap = captured.to(dtype)
+    if torch.is_grad_enabled() and (pos.requires_grad or d_pe.requires_grad):
+        cap = captured.to(dtype)[:, None]  # autograd: out-of-place, as first written
+        if preset == "p1":
+            bonus = capture_bonus * cap.expand(-1, P)
+            boundary = beta * boundary_weight * left_pool.to(dtype)
+        else:
+            close = (d_pe <= capture_radius).to(dtype)
+            bonus = capture_bonus * (cap.expand(-1, P) if capture_bonus_shared else close)
+            boundary = boundary_term(pos, soft, hard).mul_(boundary_weight)
+        r_p = bonus - alpha * d_pe - boundary[:, :P]
+        r_e = -capture_bonus * cap[:, 0] + alpha * d_pe.min(dim=1).values - boundary[:, P]
+        return torch.cat([r_p, r_e[:, None]], dim=1)
     if preset == "p1":
-        bonus = (capture_bonus * cap)[:, None]
-        boundary = left_pool.to(dtype).mul_(beta)
+        bonus = (capture_bonus * captured.to(dtype))[:, None]
+        boundary = left_pool.to(dtype).mul_(beta * boundary_weight)
     else:
-        bonus = capture_bonus * (cap[:, None] if capture_bonus_shared else d_pe <= capture_radius)
-        boundary = boundary_term(pos, soft, hard)
+        bonus = capture_bonus * (
+            captured.to(dtype)[:, None] if capture_bonus_shared else d_pe <= capture_radius
+        )
+        boundary = boundary_term(pos, soft, hard).mul_(boundary_weight)
     out = torch.empty(E, N, dtype=dtype, device=pos.device)
-    r_p, r_e = out[:, :P], out[:, P]
-    torch.sub(bonus, torch.mul(d_pe, alpha), out=r_p).sub_(boundary[:, :P])
-    torch.mul(d_pe.amin(1), alpha, out=r_e).sub_(capture_bonus * cap)
-    r_e.sub_(boundary[:, P])
-    return out
+    torch.sub(bonus, torch.mul(d_pe, alpha), out=out[:, :P])
+    evader = torch.mul(d_pe.amin(1), alpha, out=out[:, P])  # -capture_bonus on capture
+    evader.sub_(torch.where(captured, capture_bonus, 0.0))
+    return out.sub_(boundary)

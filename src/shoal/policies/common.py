@@ -18,6 +18,15 @@ def _half_pool(pool, device, shape: tuple[int, ...] = (2,)) -> torch.Tensor:
     return _HALF_CACHE[key]
 
 
+def _pool_box(pool, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(-half, half) [2, 1] each, cached: the pool's corners for clamping rows [2, R]."""
+    half = _half_pool(pool, device, (2, 1))
+    key = (tuple(pool), torch.device(device), "-")
+    if key not in _HALF_CACHE:
+        _HALF_CACHE[key] = -half
+    return _HALF_CACHE[key], half
+
+
 def decode(ctx, obs: torch.Tensor):
     """(own pose [E, n, 3], target xy [E, n, 2], slots xy [E, n, K, 2], mask [E, n, K])."""
     return decode_positions(obs, ctx.obs_kind, ctx.n_slots)
@@ -66,22 +75,41 @@ class Rows:
         self.slots, self.mask = slots, mask
 
 
+_COLS_CACHE: dict[tuple, torch.Tensor] = {}
+
+
+def _columns(kind: str, dim: int, n_slots: int, device) -> torch.Tensor:
+    """Observation columns decode_rows reads: local: x, y, cos, sin, the slots' dx (K), dy
+    (K) and the mask (K); global: every column."""
+    key = (kind, dim, n_slots, torch.device(device))
+    if key not in _COLS_CACHE:
+        if kind == "local":
+            k0, K = SELF_DIM + TARGET_DIM, n_slots
+            fx = [k0 + SLOT_DIM * k for k in range(K)]
+            cols = [0, 1, 2, 3, *fx, *(c + 1 for c in fx), *range(k0 + K * SLOT_DIM, dim)]
+        else:
+            cols = list(range(dim))
+        _COLS_CACHE[key] = torch.tensor(cols, dtype=torch.long, device=device)
+    return _COLS_CACHE[key]
+
+
 def decode_rows(ctx, obs: torch.Tensor) -> Rows:
     """The own pose and slots of :func:`decode` for observations [E, n, D], as :class:`Rows`."""
     E, n, D = obs.shape
-    o = obs.reshape(E * n, D).t().contiguous()  # [D, R]
     K = ctx.n_slots
+    # the needed columns as contiguous rows [C, R]: an index_select along the transposed
+    # view's first dim is ~3x faster than a transposing copy
+    o = torch.index_select(obs.reshape(E * n, D).t(), 0, _columns(ctx.obs_kind, D, K, obs.device))
     if ctx.obs_kind == "local":
-        xy = o[0:2]
-        psi = torch.atan2(o[3], o[2])
+        x, y, c_obs, s_obs = o[:4]
+        psi = torch.atan2(s_obs, c_obs)
         c, s = torch.cos(psi), torch.sin(psi)
-        k0 = SELF_DIM + TARGET_DIM
-        local = o[k0 : k0 + K * SLOT_DIM].view(K, SLOT_DIM, -1)
-        fx, fy = local[:, 0], local[:, 1]
+        fx, fy = o[4 : 4 + K], o[4 + K : 4 + 2 * K]
         world = torch.empty(2, K, E * n, dtype=o.dtype, device=o.device)  # own + R(psi) f
-        torch.addcmul(xy[0], c, fx, out=world[0]).addcmul_(s, fy, value=-1)
-        torch.addcmul(xy[1], s, fx, out=world[1]).addcmul_(c, fy)
-        return Rows(E, n, xy, psi, c, s, world, o[k0 + K * SLOT_DIM :])
+        wx, wy = world
+        torch.addcmul(x, c, fx, out=wx).addcmul_(s, fy, value=-1)
+        torch.addcmul(y, s, fx, out=wy).addcmul_(c, fy)
+        return Rows(E, n, o[0:2], psi, c, s, world, o[4 + 2 * K :])
     psi = o[2]
     m = (D - 3) // 2
     ang = o[3 + m :] + psi  # [m, R]
@@ -92,13 +120,11 @@ def decode_rows(ctx, obs: torch.Tensor) -> Rows:
 
 def steer_rows(ctx, rows: Rows, waypoint: torch.Tensor, cruise: float = 0.45) -> torch.Tensor:
     """:func:`steer` toward waypoints [2, R]: actions [E, n, 2] (continuous) or [E, n]."""
-    half = _half_pool(ctx.pool, waypoint.device, (2, 1))
-    waypoint = torch.clamp(waypoint, -half, half)
+    waypoint = torch.clamp(waypoint, *_pool_box(ctx.pool, waypoint.device))
     gains = TrackerGains(cruise_speed=cruise, slow_radius=0.05)
-    xy = rows.xy
-    v, omega = _waypoint_velocity(
-        xy[0], xy[1], rows.psi, rows.c, rows.s, waypoint[0], waypoint[1], gains
-    )
+    x, y = rows.xy
+    tx, ty = waypoint
+    v, omega = _waypoint_velocity(x, y, rows.psi, rows.c, rows.s, tx, ty, gains)
     shape = (rows.E, rows.n)
     return ctx.model.velocity_to_action(
         v.view(shape), omega.view(shape), ctx.limits, discrete=ctx.discrete

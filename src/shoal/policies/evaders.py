@@ -14,21 +14,26 @@ from shoal.policies.common import (
     decode,
     decode_rows,
     random_actions,
+    steer,
     steer_rows,
     wall_distances,
 )
 
 
 def stationary(ctx, generator=None):
-    """Holds its place. The fish cannot stop swimming (the slowest command still moves), so it
-    circles on the slowest, tightest command: f = 0.5 Hz, b = +30 deg (a ~7 cm circle) for the
-    data-driven model; the tightest turn at dd_min for the tail-beat model."""
+    """Holds its place: the policy is marked ``holds_position`` and the env keeps its pose.
+
+    Its actions (the slowest, tightest command: f = 0.5 Hz, b = +30 deg for the data-driven
+    model, the tightest turn at dd_min for the tail-beat model) are what a real fish that
+    cannot stop swimming would play; the env does not move it, so "stationary" means
+    stationary for every motion model."""
     index = 6 if ctx.model.name == "datadriven" else 12  # grid (f=0.5, b=+30) / (+dpsi, dd_min)
 
     def act(obs: torch.Tensor) -> torch.Tensor:
         idx = torch.full(obs.shape[:2], index, dtype=torch.long, device=obs.device)
         return ctx.model.grid_action(idx, ctx.discrete)
 
+    act.holds_position = True  # the env keeps this evader's pose fixed
     return act
 
 
@@ -43,6 +48,15 @@ def random(ctx, generator=None):
 
 def flee_direction(ctx, own_xy, pursuers_xy, mask, wall_gain: float = 0.5):
     """Unit escape direction [E, n, 2]: inverse-square repulsion from pursuers and walls."""
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (own_xy, pursuers_xy, mask)):
+        d = own_xy[..., None, :] - pursuers_xy  # autograd: out-of-place, as first written
+        r = d.norm(dim=-1, keepdim=True).clamp(min=1e-3)
+        push = (mask[..., None] * d / r**3).sum(-2)
+        walls = wall_distances(own_xy, ctx.pool).clamp(min=0.05)  # [E, n, 4]
+        wx = wall_gain * (1 / walls[..., 1] ** 2 - 1 / walls[..., 0] ** 2)
+        wy = wall_gain * (1 / walls[..., 3] ** 2 - 1 / walls[..., 2] ** 2)
+        total = push + torch.stack([wx, wy], -1)
+        return total / total.norm(dim=-1, keepdim=True).clamp(min=1e-6)
     K = pursuers_xy.shape[-2]
     xy = own_xy.reshape(-1, 2).t()
     slots = pursuers_xy.reshape(-1, K, 2).permute(2, 1, 0)
@@ -53,21 +67,26 @@ def flee_direction(ctx, own_xy, pursuers_xy, mask, wall_gain: float = 0.5):
 def _flee_rows(ctx, xy, slots, mask, wall_gain: float = 0.5):
     """:func:`flee_direction` on rows: xy [2, R], slots [2, K, R], mask [K, R] -> [2, R]."""
     d = xy[:, None] - slots  # away from each pursuer
-    r = torch.mul(d[0], d[0]).addcmul_(d[1], d[1]).sqrt_().clamp_(min=1e-3)
+    dx, dy = d
+    r = torch.mul(dx, dx).addcmul_(dy, dy).sqrt_().clamp_(min=1e-3)
     push = d.mul_(mask).div_(r.pow_(3)).sum(1)  # sum of mask d / r^3
     # walls (+x, +y) at half - xy, (-x, -y) at xy + half, each clamped to 0.05 m
     half = _half_pool(ctx.pool, xy.device, (2, 1))
     near = torch.add(xy, half).clamp_(min=0.05).square_().reciprocal_()
     far = torch.sub(half, xy).clamp_(min=0.05).square_().reciprocal_()
     total = push.add_(near.sub_(far).mul_(wall_gain))
-    norm = torch.mul(total[0], total[0]).addcmul_(total[1], total[1]).sqrt_().clamp_(min=1e-6)
-    return total.div_(norm)
+    tx, ty = total
+    return total.div_(torch.mul(tx, tx).addcmul_(ty, ty).sqrt_().clamp_(min=1e-6))
 
 
 def flee(ctx, generator=None):
     """Repulsion from every pursuer (inverse-square) plus wall repulsion, at full speed."""
 
     def act(obs: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled() and obs.requires_grad:  # autograd: batch-first, out-of-place
+            own, _, slots, mask = decode(ctx, obs)
+            direction = flee_direction(ctx, own[..., :2], slots, mask)
+            return steer(ctx, own, own[..., :2] + direction, cruise=0.5)
         rows = decode_rows(ctx, obs)  # the decode + flee_direction + steer of rows over envs
         direction = _flee_rows(ctx, rows.xy, rows.slots, rows.mask)
         return steer_rows(ctx, rows, direction.add_(rows.xy), cruise=0.5)

@@ -410,8 +410,9 @@ class DataDrivenModel:
         are closest to the request in the weighted distance
         ``((v_pred - v)/0.35)^2 + ((omega_pred - omega)/1.2)^2``, over the admissible box.
         The answer is the nearest entry of a precomputed 257 x 257 table over requests (cells
-        of 4.7 mm/s x 0.023 rad/s: an achievable request is met to about one cell); requests outside the table's span are clamped to
-        it. One gather per call, so the tracker costs almost nothing on the env's hot path.
+        of 4.7 mm/s x 0.023 rad/s: an achievable request is met to about one cell); requests
+        outside the table's span are clamped to it. One gather per call, so the tracker costs
+        almost nothing on the env's hot path.
         """
         shape = torch.broadcast_shapes(v.shape, omega.shape)
         if limits is not None:
