@@ -62,7 +62,7 @@ class LocalLayout:
 # where torch's elementwise kernels run vectorized whatever the number of agents; the
 # batch-first results come from one transposing copy at the end. Broadcasts over the tiny
 # trailing dims of [E, N, N, 2] (the obvious formulation, kept in
-# ``_local_observations_reference``) run many times slower per element on CPU.
+# tests/test_observations.py's reference) run many times slower per element on CPU.
 #
 # local_observations also keeps its scratch tensors, with every view it needs, in a small
 # per-thread, per-shape cache (``_LocalPlan``): a call is then ~35 kernel launches writing
@@ -207,8 +207,6 @@ def local_observations(
     E, N, _ = pose.shape
     if N != n_pursuers + 1:
         raise ValueError(f"poses of {N} robots for {n_pursuers} pursuers and one evader")
-    if _grad_needed(pose):
-        return _local_observations_reference(pose, n_pursuers, sensing_range, mask_evader)
     pl = _local_plan(E, N, pose.dtype, pose.device, mask_evader)
     P = n_pursuers
     pt = pose.permute(2, 1, 0)  # [3, N, E] view
@@ -248,65 +246,8 @@ def local_observations(
     }
 
 
-def _relative(pose: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
-    """Features of ``other`` [E, A, B, 3] seen from ``pose`` [E, A, 1, 3] -> [E, A, B, 5]."""
-    d = other[..., :2] - pose[..., :2]
-    c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
-    fx = c * d[..., 0] + s * d[..., 1]
-    fy = -s * d[..., 0] + c * d[..., 1]
-    dist = d.norm(dim=-1)
-    rel = other[..., 2] - pose[..., 2]
-    return torch.stack([fx, fy, dist, torch.cos(rel), torch.sin(rel)], dim=-1)
-
-
-def _local_observations_reference(
-    pose: torch.Tensor, n_pursuers: int, sensing_range: float, mask_evader: bool = False
-) -> dict[str, torch.Tensor]:
-    """The plain batch-first formulation of :func:`local_observations` (equal to ~1e-6).
-
-    Slow on CPU, but differentiable: used when ``pose`` requires grad, and as the reference
-    the fast path is checked against.
-    """
-    E, N, _ = pose.shape
-    P = n_pursuers
-    own = torch.cat([pose[..., :2], torch.cos(pose[..., 2:3]), torch.sin(pose[..., 2:3])], -1)
-    # All-pairs features [E, N, N, 5]: row i = robot i's view of robot j.
-    rel = _relative(pose[:, :, None, :], pose[:, None, :, :])
-    dist = rel[..., 2]
-    # pursuers: target = evader
-    p_rel_e = rel[:, :P, P]  # [E, P, 5]
-    vis = torch.ones(E, P, 1, dtype=pose.dtype, device=pose.device)
-    if mask_evader:
-        vis = (p_rel_e[..., 2:3] <= sensing_range).to(pose.dtype)
-    p_target = torch.cat([p_rel_e * vis, vis], -1)
-    # teammates: drop the diagonal of the [P, P] block
-    if P > 1:
-        off = ~torch.eye(P, dtype=torch.bool, device=pose.device)
-        mates = rel[:, :P, :P][:, off].reshape(E, P, P - 1, SLOT_DIM)
-        mdist = dist[:, :P, :P][:, off].reshape(E, P, P - 1)
-        mmask = (mdist <= sensing_range).to(pose.dtype)
-        mates = mates * mmask[..., None]
-        p_obs = torch.cat([own[:, :P], p_target, mates.flatten(2), mmask], -1)
-    else:
-        p_obs = torch.cat([own[:, :P], p_target], -1)
-    # evader: target = nearest pursuer; slots = every pursuer
-    e_rel = rel[:, P, :P]  # [E, P, 5]
-    nearest = e_rel[..., 2].argmin(-1)
-    e_target = e_rel[torch.arange(E, device=pose.device), nearest]  # [E, 5]
-    ones = torch.ones(E, 1, dtype=pose.dtype, device=pose.device)
-    e_obs = torch.cat([own[:, P], e_target, ones, e_rel.flatten(1), ones.expand(E, P)], -1)
-    return {"pursuer": p_obs, "evader": e_obs[:, None]}
-
-
-def _grad_needed(*tensors: torch.Tensor) -> bool:
-    """True when autograd would record: the fast paths' out= and in-place kernels cannot."""
-    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
-
-
 def global_observations(pose: torch.Tensor, n_pursuers: int) -> dict[str, torch.Tensor]:
     """P1's global observations: {"pursuer": [E, P, 3+2M], "evader": [E, 1, 3+2M]}, M = N-1."""
-    if _grad_needed(pose):
-        return _global_observations_reference(pose, n_pursuers)
     E, N, _ = pose.shape
     M = N - 1
     src, dst = _global_pairs(N, pose.device)
@@ -324,24 +265,8 @@ def global_observations(pose: torch.Tensor, n_pursuers: int) -> dict[str, torch.
     return {"pursuer": obs[:, :n_pursuers], "evader": obs[:, n_pursuers:]}
 
 
-def _global_observations_reference(pose: torch.Tensor, n_pursuers: int):
-    """The batch-first formulation of :func:`global_observations` (differentiable)."""
-    E, N, _ = pose.shape
-    d = pose[:, None, :, :2] - pose[:, :, None, :2]  # [E, i, j, 2]
-    dist = d.norm(dim=-1)
-    bearing = wrap_angle(torch.atan2(d[..., 1], d[..., 0]) - pose[:, :, None, 2])
-    off = ~torch.eye(N, dtype=torch.bool, device=pose.device)
-    dist = dist[:, off].reshape(E, N, N - 1)
-    bearing = bearing[:, off].reshape(E, N, N - 1)
-    obs = torch.cat([pose, dist, bearing], -1)
-    return {"pursuer": obs[:, :n_pursuers], "evader": obs[:, n_pursuers:]}
-
-
 def global_state(pose: torch.Tensor) -> torch.Tensor:
     """Centralized state [E, 4N] from poses [E, N, 3]."""
-    if _grad_needed(pose):
-        psi = pose[..., 2:3]
-        return torch.cat([pose[..., :2], torch.cos(psi), torch.sin(psi)], -1).flatten(1)
     E, N, _ = pose.shape
     feats = torch.empty(E, N, 4, dtype=pose.dtype, device=pose.device)
     feats[..., :3] = pose

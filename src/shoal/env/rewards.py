@@ -18,11 +18,6 @@ def boundary_term(pos: torch.Tensor, soft: float = 1.5, hard: float = 2.0) -> to
     The formula grows as a robot leaves the operational area, so the rewards subtract it
     (SPEC 2 takes r = r_main + r_att - r_sub).
     """
-    if torch.is_grad_enabled() and pos.requires_grad:  # the in-place ops below cannot record
-        r = pos.norm(dim=-1)
-        ramp = 2.0 * (r - soft)
-        outer = torch.clamp(torch.exp(2.0 * r - 2.0 * hard), max=10.0)
-        return torch.where(r < soft, torch.zeros_like(r), torch.where(r < hard, ramp, outer))
     r = _radius(pos)
     r2 = r * 2.0  # 2 (r - a) == 2 r - 2 a exactly (scaling by 2 commutes with rounding)
     outer = (r2 - 2.0 * hard).exp_().clamp_(max=10.0)
@@ -62,18 +57,6 @@ def compute_rewards(
     P = n_pursuers
     E, N = pos.shape[:2]
     dtype = pos.dtype
-    if torch.is_grad_enabled() and (pos.requires_grad or d_pe.requires_grad):
-        cap = captured.to(dtype)[:, None]  # autograd: out-of-place, as first written
-        if preset == "p1":
-            bonus = capture_bonus * cap.expand(-1, P)
-            boundary = beta * boundary_weight * left_pool.to(dtype)
-        else:
-            close = (d_pe <= capture_radius).to(dtype)
-            bonus = capture_bonus * (cap.expand(-1, P) if capture_bonus_shared else close)
-            boundary = boundary_term(pos, soft, hard).mul_(boundary_weight)
-        r_p = bonus - alpha * d_pe - boundary[:, :P]
-        r_e = -capture_bonus * cap[:, 0] + alpha * d_pe.min(dim=1).values - boundary[:, P]
-        return torch.cat([r_p, r_e[:, None]], dim=1)
     if preset == "p1":
         bonus = (capture_bonus * captured.to(dtype))[:, None]
         boundary = left_pool.to(dtype).mul_(beta * boundary_weight)

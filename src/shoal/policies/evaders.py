@@ -14,7 +14,6 @@ from shoal.policies.common import (
     decode,
     decode_rows,
     random_actions,
-    steer,
     steer_rows,
     wall_distances,
 )
@@ -48,15 +47,6 @@ def random(ctx, generator=None):
 
 def flee_direction(ctx, own_xy, pursuers_xy, mask, wall_gain: float = 0.5):
     """Unit escape direction [E, n, 2]: inverse-square repulsion from pursuers and walls."""
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (own_xy, pursuers_xy, mask)):
-        d = own_xy[..., None, :] - pursuers_xy  # autograd: out-of-place, as first written
-        r = d.norm(dim=-1, keepdim=True).clamp(min=1e-3)
-        push = (mask[..., None] * d / r**3).sum(-2)
-        walls = wall_distances(own_xy, ctx.pool).clamp(min=0.05)  # [E, n, 4]
-        wx = wall_gain * (1 / walls[..., 1] ** 2 - 1 / walls[..., 0] ** 2)
-        wy = wall_gain * (1 / walls[..., 3] ** 2 - 1 / walls[..., 2] ** 2)
-        total = push + torch.stack([wx, wy], -1)
-        return total / total.norm(dim=-1, keepdim=True).clamp(min=1e-6)
     K = pursuers_xy.shape[-2]
     xy = own_xy.reshape(-1, 2).t()
     slots = pursuers_xy.reshape(-1, K, 2).permute(2, 1, 0)
@@ -83,10 +73,6 @@ def flee(ctx, generator=None):
     """Repulsion from every pursuer (inverse-square) plus wall repulsion, at full speed."""
 
     def act(obs: torch.Tensor) -> torch.Tensor:
-        if torch.is_grad_enabled() and obs.requires_grad:  # autograd: batch-first, out-of-place
-            own, _, slots, mask = decode(ctx, obs)
-            direction = flee_direction(ctx, own[..., :2], slots, mask)
-            return steer(ctx, own, own[..., :2] + direction, cruise=0.5)
         rows = decode_rows(ctx, obs)  # the decode + flee_direction + steer of rows over envs
         direction = _flee_rows(ctx, rows.xy, rows.slots, rows.mask)
         return steer_rows(ctx, rows, direction.add_(rows.xy), cruise=0.5)

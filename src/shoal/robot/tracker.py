@@ -93,15 +93,6 @@ def waypoint_velocity(
     The reference pose sits on the waypoint, headed along the line of sight; its speed is the
     cruise speed, ramped down inside ``slow_radius``.
     """
-    if torch.is_grad_enabled() and (pose.requires_grad or target.requires_grad):
-        # autograd: out-of-place, as first written (the fast path works in place)
-        d = target - pose[..., :2]
-        dist = d.norm(dim=-1)
-        bearing = torch.atan2(d[..., 1], d[..., 0])
-        ref = torch.stack([target[..., 0], target[..., 1], bearing], dim=-1)
-        v_r = gains.cruise_speed * torch.clamp(dist / gains.slow_radius, max=1.0)
-        v, omega = backstepping(pose, ref, v_r, 0.0, gains)
-        return torch.minimum(v, torch.full_like(v, gains.cruise_speed)), omega
     x, y, psi = pose.unbind(-1)
     tx, ty = target.unbind(-1)
     return _waypoint_velocity(x, y, psi, torch.cos(psi), torch.sin(psi), tx, ty, gains)
