@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
 from PIL import Image
 
 from shoal.cli import main, replace_section
@@ -27,14 +26,6 @@ SUMMARY_KEYS = {
     "n_pursuers",
     "max_steps",
 }
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def test_simulate_writes_a_consistent_summary_and_pictures(tmp_path, capsys):

@@ -22,15 +22,6 @@ HALF = torch.tensor([2.5, 2.0])  # the 5 m x 4 m pool, centred at the origin
 NOISE_FREE = {"sigma_v": 0.0, "sigma_omega": 0.0}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small tensors: one torch thread is faster (and the results do not depend on it)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def place(env: PursuitEnv, poses) -> None:
     """Put every robot of every env at ``poses`` [E, N, 3] and rebuild the observations."""
     pose = torch.as_tensor(poses, dtype=torch.float32).reshape(env.num_envs, env.n_agents, 3)

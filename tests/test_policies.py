@@ -21,15 +21,6 @@ POOL = (5.0, 4.0)
 COOPERATIVE = ["pronav", "voronoi", "encircle"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small tensors: one torch thread is faster (and the results do not depend on it)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def play(env: PursuitEnv, team: str, episodes: int = 200, seed: int = 0):
     """run_episodes over one reused env of ``episodes`` slots."""
     assert env.num_envs == episodes

@@ -48,6 +48,31 @@ class TeamSpec:
         )
 
 
+# The learners' checkpointed parts: networks, their targets, optimisers, RNG, update count.
+STATE_PARTS = ("actor", "critic", "target_actor", "target_critic", "actor_opt", "critic_opt")
+
+
+def learner_state(algo: Any) -> dict[str, Any]:
+    """Everything a learner needs to continue bitwise: a deep copy, since optimiser state
+    holds live tensors (Adam's step counter is updated in place)."""
+    import copy
+
+    state = {k: getattr(algo, k).state_dict() for k in STATE_PARTS}
+    return copy.deepcopy({**state, "gen": algo.gen.get_state(), "updates": algo.updates})
+
+
+def load_learner_state(algo: Any, state: dict[str, Any]) -> None:
+    """Inverse of :func:`learner_state` (copies: optimisers keep references into what they
+    load, so the caller's dict would otherwise keep changing)."""
+    import copy
+
+    state = copy.deepcopy(state)
+    for k in STATE_PARTS:
+        getattr(algo, k).load_state_dict(state[k])
+    algo.gen.set_state(state["gen"])
+    algo.updates = int(state["updates"])
+
+
 class Algorithm(Protocol):
     name: str
     actor: torch.nn.Module

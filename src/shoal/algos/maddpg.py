@@ -44,7 +44,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shoal.algos.base import TeamSpec
+from shoal.algos.base import TeamSpec, learner_state, load_learner_state
 from shoal.algos.buffers import Batch
 from shoal.algos.nets import BatchedMLP, one_hot_or_value, soft_update
 
@@ -274,29 +274,7 @@ class MADDPG:
     # -- checkpointing ------------------------------------------------------------------------
 
     def state_dict(self) -> dict:
-        # deep copies: optimiser state holds live tensors (Adam's step counter is updated in
-        # place), so a shallow state_dict would keep changing after it was taken
-        return copy.deepcopy(
-            {
-                "actor": self.actor.state_dict(),
-                "critic": self.critic.state_dict(),
-                "target_actor": self.target_actor.state_dict(),
-                "target_critic": self.target_critic.state_dict(),
-                "actor_opt": self.actor_opt.state_dict(),
-                "critic_opt": self.critic_opt.state_dict(),
-                "gen": self.gen.get_state(),
-                "updates": self.updates,
-            }
-        )
+        return learner_state(self)
 
     def load_state_dict(self, state: dict) -> None:
-        # the optimisers would otherwise adopt (and keep updating) the given step tensors
-        state = copy.deepcopy(state)
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.target_actor.load_state_dict(state["target_actor"])
-        self.target_critic.load_state_dict(state["target_critic"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
-        self.gen.set_state(state["gen"])
-        self.updates = int(state["updates"])
+        load_learner_state(self, state)
