@@ -52,6 +52,24 @@ class TeamSpec:
 STATE_PARTS = ("actor", "critic", "target_actor", "target_critic", "actor_opt", "critic_opt")
 
 
+def attach_networks(
+    algo: Any, actor: Any, critic: Any, lr_actor: float, lr_critic: float, seed: int
+) -> None:
+    """Give a learner its networks, frozen target copies, Adam optimisers, RNG and counter
+    (the parts :func:`learner_state` checkpoints)."""
+    import copy
+
+    algo.actor, algo.critic = actor, critic
+    algo.target_actor = copy.deepcopy(actor)
+    algo.target_critic = copy.deepcopy(critic)
+    for p in [*algo.target_actor.parameters(), *algo.target_critic.parameters()]:
+        p.requires_grad_(False)
+    algo.actor_opt = torch.optim.Adam(actor.parameters(), lr=lr_actor)
+    algo.critic_opt = torch.optim.Adam(critic.parameters(), lr=lr_critic)
+    algo.gen = torch.Generator().manual_seed(seed + 1)
+    algo.updates = 0
+
+
 def learner_state(algo: Any) -> dict[str, Any]:
     """Everything a learner needs to continue bitwise: a deep copy, since optimiser state
     holds live tensors (Adam's step counter is updated in place)."""

@@ -37,14 +37,13 @@ its input is continuous across +-pi. All random draws come from the learner's ow
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shoal.algos.base import TeamSpec, learner_state, load_learner_state
+from shoal.algos.base import TeamSpec, attach_networks, learner_state, load_learner_state
 from shoal.algos.buffers import Batch
 from shoal.algos.nets import BatchedMLP, one_hot_or_value, soft_update
 
@@ -173,16 +172,14 @@ class MADDPG:
         self.spec = spec
         self.cfg = cfg
         torch.manual_seed(seed)  # parameter initialisation only
-        self.actor = MADDPGActor(spec, cfg.hidden, cfg.angle_features)
-        self.critic = CentralCritics(spec, cfg.hidden)
-        self.target_actor = copy.deepcopy(self.actor)
-        self.target_critic = copy.deepcopy(self.critic)
-        for p in [*self.target_actor.parameters(), *self.target_critic.parameters()]:
-            p.requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
-        self.gen = torch.Generator().manual_seed(seed + 1)
-        self.updates = 0
+        attach_networks(
+            self,
+            MADDPGActor(spec, cfg.hidden, cfg.angle_features),
+            CentralCritics(spec, cfg.hidden),
+            cfg.lr_actor,
+            cfg.lr_critic,
+            seed,
+        )
 
     # -- acting -------------------------------------------------------------------------------
 

@@ -28,7 +28,6 @@ a' ~ pi' (target actor). Target networks follow by soft updates (tau).
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass
 
@@ -36,7 +35,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shoal.algos.base import TeamSpec, learner_state, load_learner_state
+from shoal.algos.base import TeamSpec, attach_networks, learner_state, load_learner_state
 from shoal.algos.buffers import Batch
 from shoal.algos.nets import Actor, ObsEncoder, mlp, one_hot_or_value, soft_update
 
@@ -143,18 +142,10 @@ class MARLMHSA:
         self.cfg = cfg
         torch.manual_seed(seed)  # parameter initialisation only
         h = cfg.hidden
-        self.actor = Actor(
+        actor = Actor(
             ObsEncoder(spec.obs_kind, spec.obs_dim, spec.n_slots, h), spec.n_actions, spec.discrete
         )
-        self.critic = self._make_critic()
-        self.target_actor = copy.deepcopy(self.actor)
-        self.target_critic = copy.deepcopy(self.critic)
-        for p in [*self.target_actor.parameters(), *self.target_critic.parameters()]:
-            p.requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
-        self.gen = torch.Generator().manual_seed(seed + 1)
-        self.updates = 0
+        attach_networks(self, actor, self._make_critic(), cfg.lr_actor, cfg.lr_critic, seed)
 
     def _make_critic(self) -> nn.Module:
         return self.critic_cls(self.spec, self.cfg.hidden, self.cfg.heads)
