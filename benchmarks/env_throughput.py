@@ -104,6 +104,21 @@ def _measure(case: str, num_envs: int, build: Callable, args) -> Result:
 # -- the cases ------------------------------------------------------------------------------
 
 
+def random_parallel_stepper(env) -> Callable[[], None]:
+    """One random-action step of a PettingZoo ParallelEnv per call (resets when it ends)."""
+    env.reset(seed=0)
+    spaces = {a: env.action_space(a) for a in env.possible_agents}
+    for i, space in enumerate(spaces.values()):
+        space.seed(i)
+
+    def step():
+        if not env.agents:
+            env.reset()
+        env.step({a: spaces[a].sample() for a in env.agents})
+
+    return step
+
+
 def shoal_case(num_envs: int, evader: str = "flee") -> Callable[[], Callable[[], None]]:
     def build():
         from shoal.env.core import make_env
@@ -127,17 +142,7 @@ def shoal_pz_case() -> Callable[[], Callable[[], None]]:
             raise ImportError(f"shoal.env.pettingzoo not importable ({exc})") from exc
 
         env = parallel_env(scenario="p2", evader="flee")
-        env.reset(seed=0)
-        spaces = {a: env.action_space(a) for a in env.possible_agents}
-        for i, s in enumerate(spaces.values()):
-            s.seed(i)
-
-        def step():
-            if not env.agents:
-                env.reset()
-            env.step({a: spaces[a].sample() for a in env.agents})
-
-        return step
+        return random_parallel_stepper(env)
 
     return build
 
@@ -156,17 +161,7 @@ def mpe2_case() -> Callable[[], Callable[[], None]]:
             continuous_actions=True,
             max_cycles=10**9,
         )
-        env.reset(seed=0)
-        spaces = {a: env.action_space(a) for a in env.possible_agents}
-        for i, s in enumerate(spaces.values()):
-            s.seed(i)
-
-        def step():
-            if not env.agents:
-                env.reset()
-            env.step({a: spaces[a].sample() for a in env.agents})
-
-        return step
+        return random_parallel_stepper(env)
 
     return build
 

@@ -103,11 +103,18 @@ def test_render_and_errors(run_dir, tmp_path, capsys):
     assert (bad / "last.pt").read_bytes() == b"garbage"
 
 
-def test_resume_a_finished_run_continues_with_more_episodes(run_dir, tmp_path):
+def test_resume_of_a_finished_run_finishes_at_once(run_dir, tmp_path):
     import shutil
 
     copy = tmp_path / "copy"
     shutil.copytree(run_dir, copy)
-    # raising the episode budget on resume is not allowed (the run's own config is used),
-    # so a finished run resumes to an immediate finish
+    before = torch.load(copy / "checkpoints" / "last.pt", weights_only=True)
+    # the run's own config is used, so a finished run resumes to an immediate finish:
+    # no more episodes, the same parameters, and a fresh final evaluation
+    (copy / "eval.json").unlink()
     assert main(["train", "--resume", str(copy)]) == 0
+    after = torch.load(copy / "checkpoints" / "last.pt", weights_only=True)
+    assert after["counters"]["episodes"] == before["counters"]["episodes"]
+    for k, v in before["algo"]["actor"].items():
+        assert torch.equal(v, after["algo"]["actor"][k])
+    assert (copy / "eval.json").exists()

@@ -87,11 +87,11 @@ def test_critic_target_on_analytic_case():
     y = algo.critic_target(b)
     expected = b.rewards + 0.9 * (1 - b.done[:, None]) * 1.5
     torch.testing.assert_close(y, expected)
-    # a constant reward of 1 forever: the fixed point of y = 1 + gamma y is 1/(1-gamma)
-    v = 0.0
-    for _ in range(400):
-        v = 1 + 0.9 * v
-    assert v == pytest.approx(1 / (1 - 0.9))
+    # reward scale multiplies r only; terminal transitions drop the bootstrap entirely
+    algo2 = MARLMHSA(spec, MARLMHSA.Config(gamma=0.9, alpha=0.0, reward_scale=2.0), seed=0)
+    algo2.target_critic.load_state_dict(algo.target_critic.state_dict())
+    b.done[:] = 1.0
+    torch.testing.assert_close(algo2.critic_target(b), 2.0 * b.rewards)
 
 
 def test_one_critic_serves_any_number_of_agents():

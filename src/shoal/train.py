@@ -24,7 +24,7 @@ from shoal.algos.base import TeamSpec, make_algorithm
 from shoal.algos.buffers import ReplayBuffer
 from shoal.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from shoal.config import ExperimentConfig, from_dict, load_scenario, to_dict
-from shoal.env.core import PursuitEnv, make_env
+from shoal.env.core import PursuitEnv
 from shoal.env.curriculum import Curriculum, apply_stage
 from shoal.evaluate import run_episodes
 from shoal.logs import RunLogger, read_metrics
@@ -418,7 +418,6 @@ __all__ = [
     "TrainingDiverged",
     "episodes_to_convergence",
     "finish_run",
-    "make_env",
     "new_run_dir",
     "resume_trainer",
 ]
