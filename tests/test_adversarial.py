@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from shoal.env.core import make_env
+from shoal.make import make_env
 from shoal.env.pettingzoo import parallel_env
 from shoal.evaluate import run_episodes
 from shoal.policies import make_pursuers
@@ -17,14 +17,14 @@ pytestmark = pytest.mark.skipif(not ADVERSARIAL.is_file(), reason="no shipped ev
 def test_adversarial_plays_any_team_size_and_action_encoding(actions, n_pursuers):
     env = make_env("p2", num_envs=64, evader="adversarial", actions=actions, n_pursuers=n_pursuers)
     obs, _ = env.reset(seed=0)
-    act = env.evader_policy(obs["evader"])
+    act = env.policies["evader"](obs["evader"])
     if actions == "discrete":
         assert act.dtype == torch.long and act.shape == (64, 1)
         assert int(act.min()) >= 0 and int(act.max()) < 28
     else:
         assert act.shape == (64, 1, 2) and float(act.abs().max()) <= 1.0
     # it is a policy, not noise: the same observation gives the same action
-    assert torch.equal(act, env.evader_policy(obs["evader"]))
+    assert torch.equal(act, env.policies["evader"](obs["evader"]))
     env.step(env.sample_actions())
 
 
@@ -32,7 +32,7 @@ def test_adversarial_escapes_pure_pursuit_more_than_a_random_evader():
     def rate(evader):
         return run_episodes(
             lambda n: make_env("p2", num_envs=n, evader=evader),
-            lambda env: make_pursuers("pure-pursuit", env.context("pursuer")),
+            lambda env: make_pursuers("pure-pursuit", env.team("pursuer")),
             200,
             seed=0,
             record=False,
@@ -49,4 +49,4 @@ def test_adversarial_in_pettingzoo_and_clear_errors():
     env.step({a: env.action_space(a).sample() for a in env.agents})
     p1 = make_env("p1", evader="random")
     with pytest.raises(ValueError, match="observations"):
-        load_adversarial(p1.context("evader"))
+        load_adversarial(p1.team("evader"))

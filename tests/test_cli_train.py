@@ -10,9 +10,9 @@ from shoal.cli import main
 TINY = [
     "train.total_episodes=24",
     "train.num_envs=4",
-    "train.warmup_steps=48",
-    "train.batch_size=32",
-    "train.buffer_size=4000",
+    "algo.params.warmup_steps=48",
+    "algo.params.batch_size=32",
+    "algo.params.buffer_size=4000",
     "train.eval_every=8",
     "train.eval_episodes=4",
     "eval.episodes=6",

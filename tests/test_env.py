@@ -13,8 +13,9 @@ import pytest
 import torch
 
 from shoal.config import ConfigError, load_scenario
-from shoal.env.core import PursuitEnv, make_env
-from shoal.env.curriculum import STAGE_FIELDS, Curriculum, apply_stage, stages_of
+from shoal.env.core import PursuitEnv
+from shoal.make import make_env
+from shoal.train.curriculum import STAGE_FIELDS, Curriculum, apply_stage, stages_of
 from shoal.env.observations import LocalLayout, global_state
 from shoal.env.rewards import boundary_term, compute_rewards
 
@@ -31,7 +32,7 @@ def place(env: PursuitEnv, poses) -> None:
 
 def slow(env: PursuitEnv, n: int) -> torch.Tensor:
     """The slowest, tightest command (0.5 Hz, +30 deg; tail-beat: +dpsi at dd_min) for n robots."""
-    index = 6 if env.model.name == "datadriven" else 12
+    index = env.model.hold_index()
     idx = torch.full((env.num_envs, n), index, dtype=torch.long)
     return env.model.grid_action(idx, env.discrete)
 
@@ -61,7 +62,7 @@ def test_make_env_defaults_p2():
     assert obs["evader"].shape == (5, 1, env.obs_dim("evader"))
     assert env.state().shape == (5, env.state_dim) == (5, 16)
     assert info["pose"].shape == (5, 4, 3)
-    ctx = env.context("pursuer")
+    ctx = env.team("pursuer")
     assert (ctx.n_agents, ctx.obs_dim, ctx.n_slots, ctx.action_shape) == (3, 22, 2, (2,))
 
 
@@ -435,7 +436,6 @@ def test_apply_stage_sets_task_and_limits():
     assert c.spawn_min_separation == 1.0
     assert env.limits.speed_factor.tolist() == pytest.approx([1.0, 1.0, 1.0, 0.6])
     assert env.limits.yaw_factor.tolist() == pytest.approx([1.0, 1.0, 1.0, 1.0])
-    assert env.stage == 0
     for k, st in enumerate(stages):
         apply_stage(env, k)
         for f in STAGE_FIELDS:
@@ -444,12 +444,12 @@ def test_apply_stage_sets_task_and_limits():
     apply_stage(env, -1)  # the full task: the scenario's own values again
     c = env.cfg
     assert (c.capture_radius, c.evader_speed_factor, c.evader_yaw_factor) == (0.3, 1.2, 1.33)
-    assert env.stage == len(stages) - 1
     assert env.limits.speed_factor.tolist() == pytest.approx([1.0, 1.0, 1.0, 1.2])
     with pytest.raises(ValueError, match="out of range"):
         apply_stage(env, len(stages))
-    staged = make_env("p2", stage=0, evader="agent", **NOISE_FREE)
-    assert staged.cfg.capture_radius == 0.6 and staged.stage == 0
+    staged = make_env("p2", evader="agent", **NOISE_FREE)
+    apply_stage(staged, 0)
+    assert staged.cfg.capture_radius == 0.6
     # the wider capture radius counts at once: 0.5 m apart is a capture in stage 0
     staged.reset(seed=0)
     place(staged, [[[0.0, 0.0, 0.0], [-2.0, 1.5, 0.0], [2.0, -1.5, 0.0], [0.5, 0.0, 0.0]]])
@@ -504,7 +504,7 @@ def test_curriculum_fixed_schedule():
 def test_discrete_actions_p2_match_the_grid():
     disc = make_env("p2", num_envs=28, evader="agent", actions="discrete", **NOISE_FREE)
     cont = make_env("p2", num_envs=28, evader="agent", **NOISE_FREE)
-    assert disc.context("pursuer").n_actions == 28 and disc.context("pursuer").action_shape == ()
+    assert disc.team("pursuer").n_actions == 28 and disc.team("pursuer").action_shape == ()
     for env in (disc, cont):
         env.reset(seed=0)
         place(env, torch.tensor(FAR).expand(28, 4, 3))

@@ -7,25 +7,28 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from shoal.algos.base import TeamSpec, make_algorithm
+from helpers import TeamStub
+
+from shoal.algos.base import make_learner
 from shoal.algos.buffers import Batch
-from shoal.algos.maddpg import MADDPG, angle_features
+from shoal.algos.maddpg import MADDPG
+from shoal.env.observations import GlobalLayout
 
 torch.set_num_threads(1)
 
-CONT = TeamSpec(
+CONT = TeamStub(
     n_agents=2, obs_dim=7, state_dim=12, obs_kind="global", n_slots=2, discrete=False, n_actions=2
 )
-DISC = TeamSpec(
+DISC = TeamStub(
     n_agents=3, obs_dim=9, state_dim=16, obs_kind="global", n_slots=3, discrete=True, n_actions=15
 )
 
 
-def make(spec: TeamSpec = CONT, seed: int = 0, **params) -> MADDPG:
-    return make_algorithm("maddpg", spec, params, seed)
+def make(spec: TeamStub = CONT, seed: int = 0, **params) -> MADDPG:
+    return make_learner("maddpg", spec, {"warmup_steps": 0, **params}, seed, 1)
 
 
-def batch_for(spec: TeamSpec, B: int = 16, seed: int = 0) -> Batch:
+def batch_for(spec: TeamStub, B: int = 16, seed: int = 0) -> Batch:
     g = torch.Generator().manual_seed(seed)
     P, D, S = spec.n_agents, spec.obs_dim, spec.state_dim
     if spec.discrete:
@@ -63,7 +66,7 @@ def manual_q(algo: MADDPG, critic, state, joint) -> torch.Tensor:
 
 
 def manual_actor(algo: MADDPG, actor, obs_i: torch.Tensor, i: int) -> torch.Tensor:
-    h = angle_features(obs_i)
+    h = GlobalLayout.for_dim(obs_i.shape[-1]).angle_features(obs_i)
     layers = actor.net.layers
     for k, layer in enumerate(layers):
         h = h @ layer.weight[i] + layer.bias[i, 0]
@@ -140,7 +143,7 @@ def test_update_changes_parameters_and_critic_loss_decreases():
     b = batch_for(CONT, B=64)
     before_a, before_c = params_of(algo.actor), params_of(algo.critic)
     before_ta = params_of(algo.target_actor)
-    first = algo.update(b)
+    first = algo.learn(b)
     assert set(first) >= {"critic_loss", "actor_loss", "q_mean"}
     assert all(np.isfinite(v) for v in first.values())
     assert any(
@@ -154,7 +157,7 @@ def test_update_changes_parameters_and_critic_loss_decreases():
         not torch.equal(p, q)
         for p, q in zip(before_ta, algo.target_actor.parameters(), strict=True)
     )
-    losses = [algo.update(b)["critic_loss"] for _ in range(40)]
+    losses = [algo.learn(b)["critic_loss"] for _ in range(40)]
     assert losses[-1] < 0.5 * first["critic_loss"]
     assert algo.updates == 41
 
@@ -163,7 +166,7 @@ def test_soft_update_is_tau_interpolation():
     algo = make(tau=0.25)
     b = batch_for(CONT)
     t0 = params_of(algo.target_critic)
-    algo.update(b)
+    algo.learn(b)
     for t_old, t_new, p in zip(
         t0, algo.target_critic.parameters(), algo.critic.parameters(), strict=True
     ):
@@ -221,12 +224,12 @@ def test_discrete_gumbel_path():
     onehot = F.one_hot(b.actions, 15).float()
     q = algo.critic(b.state, onehot)
     torch.testing.assert_close(q, manual_q(algo, algo.critic, b.state, onehot))
-    out = algo.update(b)
+    out = algo.learn(b)
     assert all(np.isfinite(v) for v in out.values())
 
 
 def test_discrete_exploration_samples_the_softmax():
-    spec = TeamSpec(1, 7, 8, "global", 1, True, 3)
+    spec = TeamStub(1, 7, 8, "global", 1, True, 3)
     algo = make(spec)
     with torch.no_grad():
         for p in algo.actor.parameters():
@@ -242,7 +245,7 @@ def test_state_dict_round_trip(spec):
     a1 = make(spec, seed=3)
     b = batch_for(spec, B=32)
     for _ in range(3):
-        a1.update(b)
+        a1.learn(b)
     a1.act(b.obs, explore=True)  # advance the generator
     saved = a1.state_dict()  # a snapshot: later updates must not change it
     snap = {k: v.clone() for k, v in saved["actor"].items()}
@@ -252,7 +255,7 @@ def test_state_dict_round_trip(spec):
     torch.testing.assert_close(a2.act(b.obs, explore=False), a1.act(b.obs, explore=False))
     torch.testing.assert_close(a2.act(b.obs, explore=True), a1.act(b.obs, explore=True))
     for _ in range(2):
-        r1, r2 = a1.update(b), a2.update(b)
+        r1, r2 = a1.learn(b), a2.learn(b)
         assert r1 == r2
     for p, q in zip(a1.actor.parameters(), a2.actor.parameters(), strict=True):
         assert torch.equal(p, q)
@@ -266,7 +269,7 @@ def test_state_dict_round_trip(spec):
 def test_batched_act_equals_each_agent_alone(spec):
     algo = make(spec)
     b = batch_for(spec, B=12)
-    algo.update(b)  # move away from the initialisation
+    algo.learn(b)  # move away from the initialisation
     obs = b.obs
     batched = algo.actor(obs)
     for i in range(spec.n_agents):
@@ -285,7 +288,7 @@ def test_batched_act_equals_each_agent_alone(spec):
 def test_angle_features_continuous_across_pi():
     o1 = torch.tensor([[0.0, 0.0, np.pi - 1e-4, 1.0, 2.0, -np.pi + 1e-4, 0.5]])
     o2 = torch.tensor([[0.0, 0.0, -np.pi + 1e-4, 1.0, 2.0, np.pi - 1e-4, 0.5]])
-    f1, f2 = angle_features(o1), angle_features(o2)
+    f1, f2 = GlobalLayout.for_dim(o1.shape[-1]).angle_features(o1), GlobalLayout.for_dim(o2.shape[-1]).angle_features(o2)
     assert f1.shape == (1, 10)
     torch.testing.assert_close(f1, f2, atol=1e-3, rtol=0)
 
@@ -311,19 +314,19 @@ def test_config_validation_and_defaults():
 
 def test_trainer_smoke_and_load_policy(tmp_path):
     from shoal.config import CONFIG_DIR, load_experiment
-    from shoal.policy import load_policy
-    from shoal.train import Trainer
+    from shoal.policies.learned import load_policy
+    from shoal.train.runner import Runner
 
     cfg = load_experiment(
         CONFIG_DIR / "experiments" / "p1_maddpg.yaml",
         {
             "train.num_envs": 4,
-            "train.warmup_steps": 64,
-            "train.batch_size": 32,
+            "algo.params.warmup_steps": 64,
+            "algo.params.batch_size": 32,
             "train.total_episodes": 1000,
         },
     )
-    tr = Trainer(cfg, tmp_path / "run", progress=False)
+    tr = Runner(cfg, tmp_path / "run", progress=False)
     out = tr.run(max_iterations=40)
     assert out["updates"] > 0
     team = load_policy(tmp_path / "run")
@@ -331,8 +334,8 @@ def test_trainer_smoke_and_load_policy(tmp_path):
     names = {f"pursuer_{i}": obs[0, i].numpy() for i in range(obs.shape[1])}
     acts = team.act(names)
     assert set(acts) == set(names)
-    expect = tr.algo.actor.mode(obs[:1])[0]
+    expect = tr.learner.actor.mode(obs[:1])[0]
     for i in range(obs.shape[1]):
         np.testing.assert_allclose(acts[f"pursuer_{i}"], expect[i].detach().numpy(), atol=1e-6)
         assert acts[f"pursuer_{i}"].shape == (2,)
-    torch.testing.assert_close(team(obs), tr.algo.actor.mode(obs))
+    torch.testing.assert_close(team.policy_for(tr.team)(obs), tr.learner.actor.mode(obs))

@@ -6,17 +6,18 @@ import pytest
 import torch
 
 from shoal.algos.ac import ActorCritic
-from shoal.algos.base import TeamSpec
+from helpers import TeamStub
+
 from shoal.algos.buffers import Batch
 from shoal.algos.mhsa import MARLMHSA, attention
-from shoal.env.core import make_env
+from shoal.make import make_env
 
 
 def spec_for(n_agents=3, discrete=True, **overrides):
     env = make_env(
         "p2", n_pursuers=n_agents, actions="discrete" if discrete else "continuous", **overrides
     )
-    return TeamSpec.from_env(env), env
+    return env.team("pursuer"), env
 
 
 def batch_from_env(env, B=16, seed=0):
@@ -102,7 +103,7 @@ def test_one_critic_serves_any_number_of_agents():
     with pytest.raises(RuntimeError):
         ActorCritic(spec3, ActorCritic.Config(), 0).critic(b5.obs, b5.actions)
     # attention critic and mean-embedding actor built for 3 agents run on 5 (shared encoders)
-    spec5_local = TeamSpec(5, spec5.obs_dim, spec5.state_dim, "local", spec5.n_slots, True, 28)
+    spec5_local = TeamStub(5, spec5.obs_dim, spec5.state_dim, "local", spec5.n_slots, True, 28)
     algo5 = MARLMHSA(spec5_local, MARLMHSA.Config(), seed=0)
     algo5.critic.load_state_dict(algo.critic.state_dict())
     algo5.actor.load_state_dict(algo.actor.state_dict())
@@ -120,9 +121,9 @@ def test_update_reduces_critic_loss_and_is_finite(cls, discrete):
     spec, env = spec_for(3, discrete)
     algo = cls(spec, cls.Config(lr_critic=3e-3), seed=0)
     b = batch_from_env(env, B=64)
-    first = algo.update(b)
+    first = algo.learn(b)
     for _ in range(60):
-        last = algo.update(b)
+        last = algo.learn(b)
     assert all(math.isfinite(v) for v in last.values())
     assert last["critic_loss"] < first["critic_loss"]
     act = algo.act(b.obs, explore=True)
@@ -136,11 +137,11 @@ def test_state_dict_round_trip_gives_identical_actions_and_updates():
     spec, env = spec_for()
     a = MARLMHSA(spec, MARLMHSA.Config(), seed=0)
     b = batch_from_env(env)
-    a.update(b)
+    a.learn(b)
     state = a.state_dict()
     c = MARLMHSA(spec, MARLMHSA.Config(), seed=123)
     c.load_state_dict(state)
     assert torch.equal(a.act(b.obs, explore=False), c.act(b.obs, explore=False))
     assert torch.equal(a.act(b.obs, explore=True), c.act(b.obs, explore=True))
-    la, lc = a.update(b), c.update(b)
+    la, lc = a.learn(b), c.learn(b)
     assert la == lc

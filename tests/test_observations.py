@@ -12,7 +12,7 @@ from shoal.env.observations import (
     global_state,
     local_observations,
 )
-from shoal.robot.models import wrap_angle
+from shoal.robot.motion import wrap_angle
 
 
 def relative(pose: torch.Tensor, other: torch.Tensor) -> torch.Tensor:

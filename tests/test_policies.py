@@ -12,7 +12,8 @@ import pytest
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from shoal.env.core import PursuitEnv, make_env
+from shoal.env.core import PursuitEnv
+from shoal.make import make_env
 from shoal.evaluate import run_episodes, wilson_interval
 from shoal.policies import EVADERS, PURSUERS, make_evader, make_pursuers
 from shoal.policies.pursuers import _assign, voronoi_targets
@@ -31,7 +32,7 @@ def play(env: PursuitEnv, team: str, episodes: int = 200, seed: int = 0):
 
     def pursuers(e):
         g = torch.Generator().manual_seed(seed)
-        return make_pursuers(team, e.context("pursuer"), generator=g)
+        return make_pursuers(team, e.team("pursuer"), generator=g)
 
     return run_episodes(factory, pursuers, episodes, seed=seed, record=False, progress=False)
 
@@ -150,8 +151,8 @@ def check_actions(env: PursuitEnv, act: torch.Tensor, n: int, name: str) -> None
 
 def exercise_policies(env: PursuitEnv, steps: int = 4) -> None:
     obs, _ = env.reset(seed=7)
-    teams = {t: make_pursuers(t, env.context("pursuer"), torch.Generator()) for t in PURSUERS}
-    evaders = {e: make_evader(e, env.context("evader"), torch.Generator()) for e in EVADERS}
+    teams = {t: make_pursuers(t, env.team("pursuer"), torch.Generator()) for t in PURSUERS}
+    evaders = {e: make_evader(e, env.team("evader"), torch.Generator()) for e in EVADERS}
     for _ in range(steps):
         for name, policy in teams.items():
             check_actions(env, policy(obs["pursuer"]), env.n_pursuers, name)
@@ -173,9 +174,9 @@ def test_scripted_policies_return_valid_actions_p2_continuous(p2_flee):
 
 def test_unknown_policy_names_fail_with_the_choices(p2_flee):
     with pytest.raises(ValueError, match="choose one of random, pure-pursuit"):
-        make_pursuers("chase", p2_flee.context("pursuer"))
+        make_pursuers("chase", p2_flee.team("pursuer"))
     with pytest.raises(ValueError, match="choose one of stationary, random, flee, sampling"):
-        make_evader("hide", p2_flee.context("evader"))
+        make_evader("hide", p2_flee.team("evader"))
 
 
 # ------------------------------------------------------------------------------------------
@@ -201,10 +202,10 @@ def test_scripted_pursuers_against_a_callable_evader(scenario, actions):
 
     kw = dict(actions=actions, evader=evader, sigma_v=0.0, sigma_omega=0.0)
     env = make_env(scenario, num_envs=32, **kw)
-    assert env.evader_name == "evader" and not env.controls_evader
+    assert env.policies["evader"] is evader and not env.controls_evader
     obs, _ = env.reset(seed=0)
     start = env.pose[:, -1].clone()
-    team = make_pursuers("pure-pursuit", env.context("pursuer"))
+    team = make_pursuers("pure-pursuit", env.team("pursuer"))
     _, _, _, _, info = env.step(team(obs["pursuer"]))
     assert calls == [(32, 1, env.obs_dim("evader"))]
     end = info["pose"][:, -1]
@@ -216,7 +217,7 @@ def test_scripted_pursuers_against_a_callable_evader(scenario, actions):
     # a scripted team plays it to the end of every episode, and catches it mostly
     res = run_episodes(
         lambda n: make_env(scenario, num_envs=n, **kw),
-        lambda e: make_pursuers("voronoi", e.context("pursuer")),
+        lambda e: make_pursuers("voronoi", e.team("pursuer")),
         32,
         record=False,
         progress=False,
@@ -228,8 +229,8 @@ def test_scripted_pursuers_against_a_callable_evader(scenario, actions):
 def test_a_scripted_evader_passed_as_a_callable_plays_like_its_name():
     named = make_env("p1", num_envs=64, evader="flee")
     ctx_env = make_env("p1", num_envs=64)
-    as_callable = make_env("p1", num_envs=64, evader=make_evader("flee", ctx_env.context("evader")))
-    team = lambda e: make_pursuers("pure-pursuit", e.context("pursuer"))  # noqa: E731
+    as_callable = make_env("p1", num_envs=64, evader=make_evader("flee", ctx_env.team("evader")))
+    team = lambda e: make_pursuers("pure-pursuit", e.team("pursuer"))  # noqa: E731
     a = run_episodes(lambda n: named, team, 64, record=False, progress=False)
     b = run_episodes(lambda n: as_callable, team, 64, record=False, progress=False)
     assert a.summary() == b.summary()

@@ -8,10 +8,10 @@ import torch
 
 from shoal.checkpoint import CheckpointError, load_checkpoint
 from shoal.config import load_experiment
-from shoal.evaluate import run_episodes
+from shoal.evaluate import env_factory, run_episodes
 from shoal.policies import make_pursuers
-from shoal.policy import load_policy
-from shoal.train import Trainer, TrainingDiverged, episodes_to_convergence, resume_trainer
+from shoal.policies.learned import load_policy
+from shoal.train.runner import Runner, TrainingDiverged, episodes_to_convergence, resume_runner
 
 TINY = {
     "scenario_overrides": {
@@ -21,14 +21,19 @@ TINY = {
     },
     "train": {
         "num_envs": 4,
-        "warmup_steps": 48,
-        "batch_size": 32,
-        "buffer_size": 4000,
         "eval_every": 8,
         "eval_episodes": 4,
         "total_episodes": 100000,
     },
-    "algo": {"params": {"hidden": 16, "heads": 2}},
+    "algo": {
+        "params": {
+            "hidden": 16,
+            "heads": 2,
+            "warmup_steps": 48,
+            "batch_size": 32,
+            "buffer_size": 4000,
+        }
+    },
 }
 
 
@@ -39,7 +44,7 @@ def tiny(**extra):
 
 
 def params(trainer):
-    sd = trainer.algo.state_dict()
+    sd = trainer.learner.state_dict()
     return {
         f"{net}.{k}": v
         for net in ("actor", "critic", "target_actor", "target_critic")
@@ -48,15 +53,15 @@ def params(trainer):
 
 
 def test_resumed_run_matches_uninterrupted_run_bitwise(tmp_path):
-    full = Trainer(tiny(), tmp_path / "full", progress=False)
+    full = Runner(tiny(), tmp_path / "full", progress=False)
     full.run(max_iterations=60)
-    part = Trainer(tiny(), tmp_path / "part", progress=False)
+    part = Runner(tiny(), tmp_path / "part", progress=False)
     part.run(max_iterations=25)
-    resumed = resume_trainer(tmp_path / "part", progress=False)
+    resumed = resume_runner(tmp_path / "part", progress=False)
     resumed.run(max_iterations=35)
     assert resumed.episodes == full.episodes and resumed.env_steps == full.env_steps
     assert resumed.curriculum.stage == full.curriculum.stage
-    assert full.algo.updates > 0
+    assert full.learner.updates > 0
     a, b = params(full), params(resumed)
     assert a.keys() == b.keys()
     for k in a:
@@ -67,38 +72,38 @@ def test_resumed_run_matches_uninterrupted_run_bitwise(tmp_path):
 
 
 def test_corrupt_or_truncated_checkpoint_is_a_clear_error_and_overwrites_nothing(tmp_path):
-    tr = Trainer(tiny(), tmp_path / "run", progress=False)
+    tr = Runner(tiny(), tmp_path / "run", progress=False)
     tr.run(max_iterations=5)
     last = tmp_path / "run" / "checkpoints" / "last.pt"
     data = last.read_bytes()
     last.write_bytes(data[: len(data) // 2])
     with pytest.raises(CheckpointError, match="corrupt or truncated"):
-        resume_trainer(tmp_path / "run")
+        resume_runner(tmp_path / "run")
     assert last.read_bytes() == data[: len(data) // 2]
     last.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError):
         load_checkpoint(last)
     with pytest.raises(CheckpointError, match="not found"):
-        resume_trainer(tmp_path / "nowhere")
+        resume_runner(tmp_path / "nowhere")
 
 
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
-    tr = Trainer(tiny(), tmp_path / "run", progress=False)
+    tr = Runner(tiny(), tmp_path / "run", progress=False)
     tr.run(max_iterations=20)
     last = tmp_path / "run" / "checkpoints" / "last.pt"
     good = last.read_bytes()
-    monkeypatch.setattr(tr.algo, "update", lambda batch: {"critic_loss": math.nan})
+    monkeypatch.setattr(tr.learner, "learn", lambda batch: {"critic_loss": math.nan})
     with pytest.raises(TrainingDiverged, match="non-finite"):
         tr.run(max_iterations=20)
     assert last.read_bytes() == good
 
 
 def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
-    tr = Trainer(tiny(), tmp_path / "run", progress=False)
+    tr = Runner(tiny(), tmp_path / "run", progress=False)
     tr.run(max_iterations=30)
     policy = load_policy(tmp_path / "run")
     obs = tr.env.observations()["pursuer"]
-    assert torch.equal(policy(obs), tr.algo.actor.mode(obs))
+    assert torch.equal(policy.policy_for(tr.team)(obs), tr.learner.actor.mode(obs))
     # and through the PettingZoo adapter's observation dict
     from shoal.env.pettingzoo import parallel_env
 
@@ -107,7 +112,7 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     actions = policy.act(observations)
     assert set(actions) == {"pursuer_0", "pursuer_1", "pursuer_2"}
     stacked = torch.as_tensor(np.stack([observations[f"pursuer_{i}"] for i in range(3)]))
-    assert [actions[f"pursuer_{i}"] for i in range(3)] == tr.algo.actor.mode(stacked).tolist()
+    assert [actions[f"pursuer_{i}"] for i in range(3)] == tr.learner.actor.mode(stacked).tolist()
     pz.step(actions)
 
 
@@ -126,16 +131,13 @@ def test_short_training_run_beats_a_random_team(tmp_path):
     cfg = load_experiment(
         None, {"train": {"total_episodes": 300, "eval_every": 300, "eval_episodes": 50}}
     )
-    tr = Trainer(cfg, tmp_path / "run", progress=False)
+    tr = Runner(cfg, tmp_path / "run", progress=False)
     tr.run()
     learned = tr.evaluate("flee", 100, seed=1)
-    scenario = tr.scenario
-    from shoal.env.core import PursuitEnv
-
     rand = run_episodes(
-        lambda n: PursuitEnv(scenario, num_envs=n, evader="flee"),
+        env_factory(tr.scenario, evader="flee"),
         lambda env: make_pursuers(
-            "random", env.context("pursuer"), torch.Generator().manual_seed(0)
+            "random", env.team("pursuer"), torch.Generator().manual_seed(0)
         ),
         100,
         seed=1,

@@ -1,26 +1,23 @@
 """shoal: cooperative pursuit for teams of CPG-driven robotic sharks.
 
-``shoal.make_env(scenario, num_envs, ...)`` builds the batched environment;
-``shoal.load_policy(run_dir)`` loads a trained team.
+``shoal.make_env(scenario, num_envs, evader="flee", ...)`` builds the batched environment with
+its policies resolved by name; ``shoal.load_policy(run_dir)`` loads a trained team. Both are
+looked up on first use, so ``import shoal.env.core`` loads only the env and the robot models.
 """
 
+import importlib
 from typing import Any
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
+
+_LAZY = {"make_env": "shoal.make", "load_policy": "shoal.policies.learned"}
 
 
-def make_env(*args: Any, **kwargs: Any):
-    """See :func:`shoal.env.core.make_env`."""
-    from shoal.env.core import make_env as _make_env
-
-    return _make_env(*args, **kwargs)
-
-
-def load_policy(*args: Any, **kwargs: Any):
-    """See :func:`shoal.policy.load_policy`."""
-    from shoal.policy import load_policy as _load_policy
-
-    return _load_policy(*args, **kwargs)
+def __getattr__(name: str) -> Any:
+    """``shoal.make_env`` and ``shoal.load_policy``, imported when first asked for."""
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'shoal' has no attribute {name!r}")
 
 
 __all__ = ["__version__", "load_policy", "make_env"]

@@ -1,14 +1,22 @@
 """The calibration table (SPEC 2): every scripted team against every scripted evader.
 
-``shoal calibrate`` (in :mod:`shoal.cli`) plays the cells and writes the markdown built here
-into docs/calibration.md, replacing only the regenerated scenario's section.
+:func:`run_calibration` plays the cells; ``shoal calibrate`` writes the markdown built here into
+docs/calibration.md, replacing only the regenerated scenario's section.
 """
 
 from __future__ import annotations
 
 import re
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
+
+from tqdm.auto import tqdm
+
+from shoal.env.core import PursuitEnv
+from shoal.evaluate import EvalResult, env_factory, run_episodes, team_policy
+from shoal.policies import EVADERS, PURSUERS
 
 CALIBRATION_TITLE = "# Calibration of the scripted baselines"
 
@@ -23,13 +31,12 @@ class CalibrationRow:
 
     @property
     def label(self) -> str:
+        """Row label, e.g. ``voronoi x3``."""
         return f"{self.team} x{self.n_pursuers}"
 
 
 def calibration_rows(n_pursuers: int) -> list[CalibrationRow]:
     """Every scripted team at the scenario's team size, then one pure-pursuit pursuer."""
-    from shoal.policies import PURSUERS
-
     rows = [CalibrationRow(t, n_pursuers) for t in PURSUERS]
     rows.append(CalibrationRow("pure-pursuit", 1, (("n_pursuers", 1),)))
     return rows
@@ -153,3 +160,57 @@ def replace_section(text: str, heading: str, section: str) -> str:
     end = next((j for j in range(start + 1, len(lines)) if lines[j].startswith("## ")), len(lines))
     tail = "".join(lines[end:])
     return "".join(lines[:start]) + section + ("\n" + tail if tail else "")
+
+
+def run_calibration(
+    scenario: str,
+    overrides: dict[str, Any],
+    heading: str,
+    episodes: int,
+    seed: int,
+    command: str,
+    device: str = "cpu",
+    progress: bool = True,
+) -> tuple[str, int]:
+    """Play every cell (scripted team x scripted evader); returns (markdown section, cells).
+
+    Raises ValueError for a bad scenario, override or device before any episode runs.
+    """
+    evaders = list(EVADERS)
+    base = env_factory(scenario, overrides, device, evader=evaders[0])
+    cfg = base(1).cfg
+    rows = calibration_rows(cfg.n_pursuers)
+    factories: dict[tuple, Callable[[int], PursuitEnv]] = {(evaders[0], ()): base}
+    results: dict[tuple[CalibrationRow, str], EvalResult] = {}
+    t0 = time.perf_counter()
+    bar = tqdm(
+        total=len(rows) * len(evaders),
+        desc=f"calibrate {heading}",
+        unit="cell",
+        disable=not progress,
+    )
+    try:
+        for evader in evaders:
+            for row in rows:
+                key = (evader, row.extra)
+                if key not in factories:  # one env per (evader, team size)
+                    factories[key] = env_factory(
+                        scenario, {**overrides, **dict(row.extra)}, device, evader=evader
+                    )
+                bar.set_postfix_str(f"{row.label} vs {evader}")
+                results[(row, evader)] = run_episodes(
+                    factories[key],
+                    team_policy(row.team, "pursuer", seed),
+                    episodes,
+                    seed=seed,
+                    record=False,
+                    progress=False,
+                )
+                bar.update(1)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    section = calibration_section(
+        heading, cfg, results, rows, evaders, episodes, seed, command, wall
+    )
+    return section, len(results)

@@ -4,31 +4,43 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: learners own their data (replay inside "algo"), actor records, env state
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing, corrupt, truncated or of another schema."""
 
 
-def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
-    """Write ``payload`` atomically (temp file in the same folder + os.replace)."""
+def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:
+    """Create or replace ``path`` atomically: ``write(tmp)`` fills a temp file, then os.replace.
+
+    The temp file lives in the same folder (created if missing), so the replace is atomic:
+    readers see the old file or the new one, never a partial write. If ``write`` raises, the
+    temp file is removed and ``path`` is left as it was. The new file is mode 0644.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
+    tmp = Path(name)
     try:
-        torch.save({"schema": SCHEMA_VERSION, **payload}, tmp)
+        write(tmp)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        if tmp.exists():
+            tmp.unlink()
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
+    """Write ``payload`` (plus the schema version) atomically, see :func:`atomic_write`."""
+    atomic_write(path, lambda tmp: torch.save({"schema": SCHEMA_VERSION, **payload}, tmp))
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

@@ -1,78 +1,51 @@
-"""The ``shoal`` command line: train, eval, render, simulate, calibrate, fit-dynamics.
+"""The ``shoal`` command line: parses, checks, calls the library, prints. Nothing else.
 
+Commands: train, eval, render, export-evader, simulate, calibrate, fit-dynamics.
 Every command validates its input first; bad input (an unknown option value, a scenario
-override naming an unknown key, a malformed ``key=value``) prints one line
-``shoal: error: ...`` on stderr and exits with status 2 before any work starts.
+override naming an unknown key, a malformed ``key=value``, an output path that cannot be
+written) prints one line ``shoal: error: ...`` on stderr and exits with status 2 before any
+work starts and before anything is written.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from shoal.calibrate import calibration_rows, calibration_section, replace_section
+import torch
+
+from shoal.calibrate import replace_section, run_calibration
+from shoal.checkpoint import CheckpointError, atomic_write
+from shoal.config import (
+    ConfigError,
+    load_experiment,
+    load_scenario,
+    parse_overrides,
+)
+from shoal.evaluate import EvalResult, env_factory, run_episodes, team_policy
+from shoal.make import evader_names, pursuer_names
+from shoal.policies.learned import PACKAGE_DIR, TrainedTeam, export_actor, load_policy
+from shoal.robot.dynamics import DEFAULT_TABLE
+from shoal.robot.fit import DataError, fit_dynamics, load_trials, plot_fit, save_weights
+from shoal.train.runner import (
+    Runner,
+    TrainingDiverged,
+    finish_run,
+    new_run_dir,
+    resume_runner,
+)
+from shoal.viz import animate_episode, plot_trajectory
 
 EXIT_BAD_INPUT = 2
 
 
-def _fail(msg: str) -> int:
-    print(f"shoal: error: {msg}", file=sys.stderr)
-    return EXIT_BAD_INPUT
-
-
-def cmd_fit_dynamics(args: argparse.Namespace) -> int:
-    from shoal.robot.fit import DataError, fit_dynamics, load_trials, plot_fit, save_weights
-    from shoal.robot.models import DEFAULT_TABLE, DEFAULT_WEIGHTS
-
-    data = Path(args.data) if args.data else Path(str(DEFAULT_TABLE))
-    try:
-        trials = load_trials(data)
-    except DataError as exc:
-        return _fail(str(exc))
-    out = Path(args.out) if args.out else Path(str(DEFAULT_WEIGHTS))
-    print(
-        f"fitting F_s to {len(trials)} trials from {data} (seed {args.seed}, "
-        f"{len(trials)} leave-one-out refits batched alongside)"
-    )
-    result = fit_dynamics(trials, hidden=args.hidden, iters=args.iters, seed=args.seed)
-    rep = result.report(trials)
-    print(
-        f"{'f_hz':>5} {'b_deg':>6} {'v':>7} {'v_pred':>7} {'v_loo':>7} "
-        f"{'omega':>7} {'w_pred':>7} {'w_loo':>7}"
-    )
-    for p in rep["points"]:
-        print(
-            f"{p['f_hz']:5.2f} {p['b_deg']:6.1f} {p['v']:7.3f} {p['v_pred']:7.3f} "
-            f"{p['v_loo']:7.3f} {p['omega']:7.3f} {p['omega_pred']:7.3f} {p['omega_loo']:7.3f}"
-        )
-    print(f"in-sample RMSE: v {result.rmse_v:.4f} m/s, omega {result.rmse_omega:.4f} rad/s")
-    print(
-        f"leave-one-out RMSE: v {result.loo_rmse_v:.4f} m/s, "
-        f"omega {result.loo_rmse_omega:.4f} rad/s"
-    )
-    save_weights(result, out)
-    print(f"weights -> {out}")
-    if args.report:
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(rep, indent=2))
-        print(f"report  -> {args.report}")
-    if args.plot:
-        plot_fit(result, trials, args.plot)
-        print(f"plot    -> {args.plot}")
-    return 0
-
-
-# --------------------------------------------------------------------------------------------
-# shared: validated scenario + scripted teams for run_episodes
-# --------------------------------------------------------------------------------------------
-
-
-class _BadInput(Exception):
+class BadInput(Exception):
     """A user error found while setting up a command (exit status 2, one-line message)."""
 
 
@@ -81,64 +54,56 @@ def _one_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def _overrides(items: list[str] | None) -> dict[str, Any]:
-    """``key=value`` words -> scenario overrides (values parsed as YAML scalars)."""
-    from shoal.config import ConfigError, parse_overrides
+def _fail(msg: str) -> int:
+    print(f"shoal: error: {msg}", file=sys.stderr)
+    return EXIT_BAD_INPUT
 
+
+# -- checks made before any work ----------------------------------------------------------------
+
+
+def _inside_package(path: Path) -> bool:
+    try:
+        path.resolve().relative_to(PACKAGE_DIR.resolve())
+    except ValueError:
+        return False
+    return True
+
+
+def _writable_target(path: Path, what: str, is_dir: bool) -> None:
+    """BadInput unless ``path`` can be written as a file (or folder) without touching
+    anything else: not inside the installed package, not of the other kind, and its nearest
+    existing ancestor is a writable folder."""
+    if _inside_package(path):
+        raise BadInput(f"{what} {path}: inside the installed shoal package; write elsewhere")
+    if path.exists():
+        if is_dir and not path.is_dir():
+            raise BadInput(f"{what} {path}: is a file, expected a folder")
+        if not is_dir and path.is_dir():
+            raise BadInput(f"{what} {path}: is a folder, expected a file path")
+        target = path if is_dir else path.parent
+        if not os.access(target, os.W_OK):
+            raise BadInput(f"{what} {path}: not writable")
+        return
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise BadInput(f"{what} {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK):
+        raise BadInput(f"{what} {path}: {parent} is not writable")
+
+
+def _overrides(items: list[str] | None) -> dict[str, Any]:
     try:
         return parse_overrides(items)
     except ConfigError as exc:
-        raise _BadInput(_one_line(exc)) from exc
+        raise BadInput(_one_line(exc)) from exc
 
 
-def _env_factory(
-    scenario: str, evader: str, overrides: dict[str, Any], device: str = "cpu"
-) -> Callable[[int], Any]:
-    """``factory(num_envs)`` for :func:`shoal.evaluate.run_episodes`, validated up front.
-
-    Builds one env right away, so an unknown override key or evader fails before any work.
-    One env is kept per batch size: run_episodes reseeds and resets every slot of the env it
-    gets, so a reused env gives exactly the numbers of a fresh one without rebuilding the
-    motion model (the data-driven model's tracker table costs seconds per instance).
-    """
-    from shoal.config import ConfigError
-    from shoal.env.core import make_env
-
-    def build(n: int):
-        return make_env(scenario, num_envs=n, device=device, evader=evader, **overrides)
-
-    try:
-        probe = build(1)
-    except (ConfigError, ValueError) as exc:
-        raise _BadInput(_one_line(exc)) from exc
-    cache: dict[int, Any] = {1: probe}
-
-    def factory(n: int):
-        if n not in cache:
-            cache[n] = build(n)
-        return cache[n]
-
-    return factory
-
-
-def _check_team(name: str) -> None:
-    from shoal.policies import PURSUERS
-
-    if name not in PURSUERS:
-        raise _BadInput(f"unknown pursuer team {name!r}; choose one of {', '.join(PURSUERS)}")
-
-
-def _team(name: str, seed: int) -> Callable[[Any], Callable]:
-    """``pursuers(env)`` for run_episodes: the named scripted team, its generator seeded."""
-    import torch
-
-    from shoal.policies import make_pursuers
-
-    def pursuers(env):
-        g = torch.Generator(device=env.device).manual_seed(seed)
-        return make_pursuers(name, env.context("pursuer"), generator=g)
-
-    return pursuers
+def _check_positive(name: str, value: int) -> None:
+    if value < 1:
+        raise BadInput(f"{name} must be >= 1, got {value}")
 
 
 def _format_overrides(items: list[str] | None) -> str:
@@ -148,30 +113,205 @@ def _format_overrides(items: list[str] | None) -> str:
     )
 
 
-# --------------------------------------------------------------------------------------------
-# simulate
-# --------------------------------------------------------------------------------------------
+def _print_eval(name: str, summary: dict) -> None:
+    lo, hi = summary["success_rate_ci"]
+    steps = summary["mean_success_steps"]
+    t = summary["mean_capture_time_s"]
+    print(
+        f"  vs {name:<12} capture {summary['success_rate']:.1%} [{lo:.1%}, {hi:.1%}]  "
+        f"mean success steps {'n/a' if steps is None else f'{steps:.1f}'}  "
+        f"mean capture time {'n/a' if t is None else f'{t:.1f} s'}"
+    )
+
+
+# -- train ------------------------------------------------------------------------------------
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train a team (or resume a run), evaluate it, write its run folder."""
+    try:
+        if args.resume:
+            if args.config or args.overrides or args.out:
+                raise BadInput("--resume takes no config, --out or overrides (the run's own)")
+            runner = resume_runner(args.resume)
+            print(
+                f"resuming {args.resume} at episode {runner.episodes} "
+                f"(stage {runner.curriculum.name})"
+            )
+        else:
+            cfg = load_experiment(args.config, _overrides(args.overrides))
+            run_dir = Path(args.out) if args.out else new_run_dir(cfg)
+            _writable_target(run_dir, "--out", is_dir=True)
+            if (run_dir / "checkpoints" / "last.pt").exists():
+                raise BadInput(
+                    f"{run_dir} already holds a run; use --resume {run_dir} or another --out"
+                )
+            runner = Runner(cfg, run_dir)
+            print(
+                f"training {cfg.name} ({cfg.algo.name}, {cfg.train.team} team, on "
+                f"{cfg.scenario}, seed {cfg.seed}) -> {run_dir}"
+            )
+    except (BadInput, ConfigError, CheckpointError, ValueError) as exc:
+        return _fail(_one_line(exc))
+    try:
+        summary = runner.run()
+    except TrainingDiverged as exc:
+        return _fail(_one_line(exc))
+    print(
+        f"{summary['status']}: {summary['episodes']} episodes, {summary['updates']} updates, "
+        f"{summary['wall_s']:.0f} s, stage {summary['stage']}"
+    )
+    if summary["status"] == "interrupted":
+        print(f"checkpoint saved; continue with: shoal train --resume {runner.run_dir}")
+        return 0
+    results = finish_run(runner)
+    table = results.get("evaders", results.get("pursuers", {}))
+    for name, s in table.items():
+        if "error" in s:
+            print(f"  vs {name:<12} skipped: {s['error']}")
+        else:
+            _print_eval(name, s)
+    print(f"episodes to convergence: {results['episodes_to_convergence']}")
+    print(
+        f"run folder: {runner.run_dir} (eval.json, metrics.csv, learning_curve.png, checkpoints/)"
+    )
+    return 0
+
+
+# -- eval and render of a trained run ------------------------------------------------------------
+
+
+def _load_run(run: str) -> TrainedTeam:
+    try:
+        return load_policy(run)
+    except CheckpointError as exc:
+        raise BadInput(_one_line(exc)) from exc
+
+
+def _opponent(team: TrainedTeam, evader: str | None, pursuers: str | None) -> tuple[str, Any]:
+    """(opponent team, its policy spec) for a trained team, from the options or its config."""
+    if team.team_name == "pursuer":
+        if pursuers:
+            raise BadInput("--pursuers: this run trained the pursuers; pass --evader")
+        return "evader", evader or team.cfg.evader
+    if evader:
+        raise BadInput("--evader: this run trained the evader; pass --pursuers")
+    spec = pursuers or team.cfg.train.opponent_run
+    if spec is None:
+        raise BadInput("this evader run names no pursuers; pass --pursuers NAME|RUN")
+    return "pursuer", spec
+
+
+def _run_trained(
+    args: argparse.Namespace, episodes: int, record: bool, overrides: dict[str, Any]
+) -> tuple[TrainedTeam, str, EvalResult]:
+    team = _load_run(args.run)
+    side, spec = _opponent(team, args.evader, args.pursuers)
+    try:
+        scenario = load_scenario(team.cfg.scenario, {**team.cfg.scenario_overrides, **overrides})
+        kw = {"evader": spec, "pursuers": None} if side == "evader" else {"evader": None}
+        if side == "pursuer":
+            kw["pursuers"] = spec
+        factory = env_factory(scenario, {}, "cpu", **kw)
+        probe = factory(1)
+        team.policy_for(probe.team(team.team_name))  # a size or encoding mismatch fails here
+        res = run_episodes(
+            factory,
+            lambda env: team.policy_for(env.team(team.team_name)),
+            episodes,
+            seed=args.seed,
+            record=record,
+            progress=not record,
+            team=team.team_name,
+        )
+    except (ConfigError, CheckpointError, ValueError) as exc:
+        raise BadInput(_one_line(exc)) from exc
+    return team, str(spec), res
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Evaluate a trained run against an opponent; print (and optionally write) the figures."""
+    try:
+        _check_positive("--episodes", args.episodes)
+        if args.json:
+            _writable_target(Path(args.json), "--json", is_dir=False)
+        team, opponent, res = _run_trained(args, args.episodes, False, _overrides(args.overrides))
+    except BadInput as exc:
+        return _fail(str(exc))
+    summary = {
+        "run": str(args.run),
+        "team": team.team_name,
+        "opponent": opponent,
+        ("evader" if team.team_name == "pursuer" else "pursuers"): opponent,
+        "seed": args.seed,
+        "overrides": _overrides(args.overrides),
+        **res.summary(),
+    }
+    print(f"{args.run} ({team.team_name}s) vs {opponent}: {res.line()}")
+    if args.json:
+        atomic_write(Path(args.json), lambda p: p.write_text(json.dumps(summary, indent=2)))
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    """Trajectory picture and animation of one episode of a trained run."""
+    out = Path(args.out) if args.out else Path(args.run)
+    try:
+        _writable_target(out, "--out", is_dir=True)
+        team, opponent, res = _run_trained(args, 1, True, _overrides(args.overrides))
+    except BadInput as exc:
+        return _fail(str(exc))
+    title = f"{team.cfg.name} ({team.team_name}s) vs {opponent} (seed {args.seed})"
+    png = plot_trajectory(res.trajectory, out / "trajectory.png", title=title)
+    gif = animate_episode(res.trajectory, out / "episode.gif")
+    print(f"trajectory: {png}\nanimation:  {gif}")
+    return 0
+
+
+def cmd_export_evader(args: argparse.Namespace) -> int:
+    """Write an evader run's actor as a weights file usable as ``evader=FILE``."""
+    try:
+        _writable_target(Path(args.out), "--out", is_dir=False)
+        team = _load_run(args.run)
+        if team.team_name != "evader":
+            raise BadInput(f"{args.run} trained the {team.team_name} team, not an evader")
+        out = export_actor(args.run, args.out)
+    except (BadInput, CheckpointError, ValueError) as exc:
+        return _fail(_one_line(exc))
+    print(f"evader actor -> {out} (use it as: evader={out})")
+    return 0
+
+
+# -- scripted teams: simulate, calibrate ----------------------------------------------------------
+
+
+def _scripted(args: argparse.Namespace) -> tuple[dict[str, Any], Callable]:
+    _check_positive("--episodes", args.episodes)
+    if args.pursuers not in pursuer_names():
+        raise BadInput(
+            f"unknown pursuer team {args.pursuers!r}; choose one of {', '.join(pursuer_names())}"
+        )
+    overrides = _overrides(args.overrides)
+    try:
+        factory = env_factory(args.scenario, overrides, args.device, evader=args.evader)
+    except (ConfigError, CheckpointError, ValueError) as exc:
+        raise BadInput(_one_line(exc)) from exc
+    return overrides, factory
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """Batched episodes of one scripted team against one evader: summary.json + pictures."""
-    from shoal.evaluate import run_episodes
-
-    if args.episodes < 1:
-        return _fail(f"--episodes must be >= 1, got {args.episodes}")
+    out = Path(args.out)
     try:
-        overrides = _overrides(args.overrides)
-        _check_team(args.pursuers)
-        factory = _env_factory(args.scenario, args.evader, overrides, args.device)
-    except _BadInput as exc:
+        _writable_target(out, "--out", is_dir=True)
+        overrides, factory = _scripted(args)
+    except BadInput as exc:
         return _fail(str(exc))
     env = factory(1)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     result = run_episodes(
         factory,
-        _team(args.pursuers, args.seed),
+        team_policy(args.pursuers, "pursuer", args.seed),
         args.episodes,
         seed=args.seed,
         record=True,
@@ -191,11 +331,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         **result.summary(),
         "wall_s": round(wall, 3),
     }
+    out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     title = f"{args.scenario}: {args.pursuers} x{env.n_pursuers} vs {args.evader}"
     if result.trajectory is not None:
-        from shoal.plots import animate_episode, plot_trajectory
-
         plot_trajectory(result.trajectory, out / "trajectory.png", title=title)
         if not args.no_gif:
             animate_episode(result.trajectory, out / "episode.gif", title=title)
@@ -203,78 +342,86 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-# --------------------------------------------------------------------------------------------
-# calibrate
-# --------------------------------------------------------------------------------------------
-
-
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """Every scripted team against every scripted evader; one markdown section per scenario."""
-    from tqdm.auto import tqdm
-
-    from shoal.evaluate import run_episodes
-    from shoal.policies import EVADERS
-
-    if args.episodes < 1:
-        return _fail(f"--episodes must be >= 1, got {args.episodes}")
-    evaders = list(EVADERS)
-    try:
-        overrides = _overrides(args.overrides)
-        base = _env_factory(args.scenario, evaders[0], overrides, args.device)
-    except _BadInput as exc:
-        return _fail(str(exc))
-    cfg = base(1).cfg
-    rows = calibration_rows(cfg.n_pursuers)
-    heading = args.scenario + (f" ({_format_overrides(args.overrides)})" if overrides else "")
     out = Path(args.out)
-    factories: dict[tuple, Callable[[int], Any]] = {(evaders[0], ()): base}
-    results: dict = {}
-    t0 = time.perf_counter()
-    bar = tqdm(total=len(rows) * len(evaders), desc=f"calibrate {heading}", unit="cell")
     try:
-        for evader in evaders:
-            for row in rows:
-                key = (evader, row.extra)
-                if key not in factories:  # one env per (evader, team size): see _env_factory
-                    factories[key] = _env_factory(
-                        args.scenario, evader, {**overrides, **dict(row.extra)}, args.device
-                    )
-                bar.set_postfix_str(f"{row.label} vs {evader}")
-                results[(row, evader)] = run_episodes(
-                    factories[key],
-                    _team(row.team, args.seed),
-                    args.episodes,
-                    seed=args.seed,
-                    record=False,
-                    progress=False,
-                )
-                bar.update(1)
-    except _BadInput as exc:
-        return _fail(str(exc))
-    finally:
-        bar.close()
-    wall = time.perf_counter() - t0
-    words = ["shoal calibrate", f"--scenario {args.scenario}", f"--episodes {args.episodes}"]
-    if args.seed:
-        words.append(f"--seed {args.seed}")
-    if overrides:
-        words.append(_format_overrides(args.overrides))
-    section = calibration_section(
-        heading, cfg, results, rows, evaders, args.episodes, args.seed, " ".join(words), wall
-    )
+        _writable_target(out, "--out", is_dir=False)
+        _check_positive("--episodes", args.episodes)
+        overrides = _overrides(args.overrides)
+        heading = args.scenario + (f" ({_format_overrides(args.overrides)})" if overrides else "")
+        words = ["shoal calibrate", f"--scenario {args.scenario}", f"--episodes {args.episodes}"]
+        if args.seed:
+            words.append(f"--seed {args.seed}")
+        if overrides:
+            words.append(_format_overrides(args.overrides))
+        section, cells = run_calibration(
+            args.scenario,
+            overrides,
+            heading,
+            args.episodes,
+            args.seed,
+            " ".join(words),
+            args.device,
+        )
+    except (BadInput, ConfigError, ValueError) as exc:
+        return _fail(_one_line(exc))
     old = out.read_text() if out.is_file() else ""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(replace_section(old, heading, section))
-    tmp.replace(out)
+    atomic_write(out, lambda p: p.write_text(replace_section(old, heading, section)))
     print(section, end="")
-    print(f"calibrated {len(results)} cells x {args.episodes} episodes in {wall:.1f} s -> {out}")
+    print(f"calibrated {cells} cells x {args.episodes} episodes -> {out}")
     return 0
 
 
-# --------------------------------------------------------------------------------------------
-# parser
-# --------------------------------------------------------------------------------------------
+# -- fit-dynamics -----------------------------------------------------------------------------
+
+
+def cmd_fit_dynamics(args: argparse.Namespace) -> int:
+    """Fit F_s: (f, b) -> (v, omega) to a CSV of trials; print the errors; write the weights."""
+    data = Path(args.data) if args.data else Path(str(DEFAULT_TABLE))
+    out = Path(args.out)
+    try:
+        _writable_target(out, "--out", is_dir=False)
+        for opt, path in (("--report", args.report), ("--plot", args.plot)):
+            if path:
+                _writable_target(Path(path), opt, is_dir=False)
+        _check_positive("--hidden", args.hidden)
+        _check_positive("--iters", args.iters)
+        trials = load_trials(data)
+    except (BadInput, DataError) as exc:
+        return _fail(_one_line(exc))
+    print(f"fitting F_s to {len(trials)} trials from {data} (seed {args.seed})")
+    try:
+        result = fit_dynamics(trials, hidden=args.hidden, iters=args.iters, seed=args.seed)
+    except DataError as exc:
+        return _fail(_one_line(exc))
+    rep = result.report(trials)
+    print(
+        f"{'f_hz':>5} {'b_deg':>6} {'v':>7} {'v_pred':>7} {'v_loo':>7} "
+        f"{'omega':>7} {'w_pred':>7} {'w_loo':>7}"
+    )
+    for p in rep["points"]:
+        print(
+            f"{p['f_hz']:5.2f} {p['b_deg']:6.1f} {p['v']:7.3f} {p['v_pred']:7.3f} "
+            f"{p['v_loo']:7.3f} {p['omega']:7.3f} {p['omega_pred']:7.3f} {p['omega_loo']:7.3f}"
+        )
+    print(f"in-sample RMSE: v {result.rmse_v:.4f} m/s, omega {result.rmse_omega:.4f} rad/s")
+    print(
+        f"leave-one-out RMSE: v {result.loo_rmse_v:.4f} m/s, "
+        f"omega {result.loo_rmse_omega:.4f} rad/s"
+    )
+    save_weights(result, out)
+    print(f"weights -> {out} (simulate it with: dynamics_weights={out})")
+    if args.report:
+        atomic_write(Path(args.report), lambda p: p.write_text(json.dumps(rep, indent=2)))
+        print(f"report  -> {args.report}")
+    if args.plot:
+        plot_fit(result, trials, args.plot)
+        print(f"plot    -> {args.plot}")
+    return 0
+
+
+# -- parser -----------------------------------------------------------------------------------
 
 
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
@@ -297,147 +444,35 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _print_eval(name: str, summary: dict) -> None:
-    lo, hi = summary["success_rate_ci"]
-    steps = summary["mean_success_steps"]
-    t = summary["mean_capture_time_s"]
-    print(
-        f"  vs {name:<12} success {summary['success_rate']:.1%} [{lo:.1%}, {hi:.1%}]  "
-        f"mean success steps {'n/a' if steps is None else f'{steps:.1f}'}  "
-        f"mean capture time {'n/a' if t is None else f'{t:.1f} s'}"
+def _add_trained_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", help="run folder")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="scenario fields")
+    p.add_argument(
+        "--evader",
+        help="evader for a pursuer run (default: its training evader): "
+        + ", ".join(evader_names())
+        + ", a run folder or an actor file",
     )
-
-
-def cmd_train(args: argparse.Namespace) -> int:
-    from shoal.checkpoint import CheckpointError
-    from shoal.config import ConfigError, load_experiment, parse_overrides
-    from shoal.train import Trainer, TrainingDiverged, finish_run, new_run_dir, resume_trainer
-
-    try:
-        if args.resume:
-            if args.config or args.overrides:
-                return _fail("--resume takes no config or overrides (the run's own are used)")
-            trainer = resume_trainer(args.resume)
-            print(
-                f"resuming {args.resume} at episode {trainer.episodes} "
-                f"(stage {trainer.curriculum.name})"
-            )
-        else:
-            cfg = load_experiment(args.config, parse_overrides(args.overrides))
-            run_dir = Path(args.out) if args.out else new_run_dir(cfg)
-            if (run_dir / "checkpoints" / "last.pt").exists():
-                return _fail(
-                    f"{run_dir} already holds a run; use --resume {run_dir} or another --out"
-                )
-            trainer = Trainer(cfg, run_dir)
-            print(
-                f"training {cfg.name} ({cfg.algo.name} on {cfg.scenario}, seed {cfg.seed}) "
-                f"-> {run_dir}"
-            )
-    except (ConfigError, CheckpointError, ValueError) as exc:
-        return _fail(str(exc))
-    try:
-        summary = trainer.run()
-    except TrainingDiverged as exc:
-        return _fail(str(exc))
-    print(
-        f"{summary['status']}: {summary['episodes']} episodes, {summary['updates']} updates, "
-        f"{summary['wall_s']:.0f} s, stage {summary['stage']}"
+    p.add_argument(
+        "--pursuers",
+        help="pursuers for an evader run (default: its training opponent): a scripted team "
+        "or a run folder",
     )
-    if summary["status"] == "interrupted":
-        print(f"checkpoint saved; continue with: shoal train --resume {trainer.run_dir}")
-        return 0
-    results = finish_run(trainer)
-    for name, s in results["evaders"].items():
-        if "error" in s:
-            print(f"  vs {name:<12} skipped: {s['error']}")
-        else:
-            _print_eval(name, s)
-    print(f"episodes to convergence: {results['episodes_to_convergence']}")
-    print(
-        f"run folder: {trainer.run_dir} (eval.json, metrics.csv, learning_curve.png, checkpoints/)"
-    )
-    return 0
+    p.add_argument("--seed", type=int, default=0)
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    from shoal.checkpoint import CheckpointError
-    from shoal.config import ConfigError, load_scenario, parse_overrides
-    from shoal.env.core import PursuitEnv
-    from shoal.evaluate import run_episodes
-    from shoal.policy import load_policy
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors and exit status 2 (its own convention, kept)."""
 
-    try:
-        policy = load_policy(args.run)
-        cfg = policy.cfg
-        scenario = load_scenario(
-            cfg.scenario, {**cfg.scenario_overrides, **parse_overrides(args.overrides)}
-        )
-        evader = args.evader or cfg.evader
-        res = run_episodes(
-            lambda n: PursuitEnv(scenario, num_envs=n, evader=evader),
-            policy.team_policy,
-            args.episodes,
-            seed=args.seed,
-            record=False,
-        )
-    except (CheckpointError, ConfigError, ValueError) as exc:
-        return _fail(str(exc))
-    summary = {"run": str(args.run), "evader": evader, "seed": args.seed, **res.summary()}
-    print(f"{args.run} vs {evader}: {res.line()}")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(summary, indent=2))
-    return 0
-
-
-def cmd_render(args: argparse.Namespace) -> int:
-    from shoal.checkpoint import CheckpointError
-    from shoal.config import load_scenario
-    from shoal.env.core import PursuitEnv
-    from shoal.evaluate import run_episodes
-    from shoal.plots import animate_episode, plot_trajectory
-    from shoal.policy import load_policy
-
-    try:
-        policy = load_policy(args.run)
-    except CheckpointError as exc:
-        return _fail(str(exc))
-    cfg = policy.cfg
-    scenario = load_scenario(cfg.scenario, cfg.scenario_overrides)
-    evader = args.evader or cfg.evader
-    res = run_episodes(
-        lambda n: PursuitEnv(scenario, num_envs=n, evader=evader),
-        policy.team_policy,
-        1,
-        seed=args.seed,
-        record=True,
-        progress=False,
-    )
-    out = Path(args.out) if args.out else Path(args.run)
-    png = plot_trajectory(
-        res.trajectory, out / "trajectory.png", title=f"{cfg.name} vs {evader} (seed {args.seed})"
-    )
-    gif = animate_episode(res.trajectory, out / "episode.gif")
-    print(f"trajectory: {png}\nanimation:  {gif}")
-    return 0
-
-
-def cmd_export_evader(args: argparse.Namespace) -> int:
-    from shoal.checkpoint import CheckpointError
-    from shoal.policies.learned import ADVERSARIAL, export_evader
-
-    try:
-        out = export_evader(args.run, args.out or str(ADVERSARIAL))
-    except (CheckpointError, ValueError, KeyError) as exc:
-        return _fail(str(exc))
-    print(f"evader actor -> {out}")
-    return 0
+    def error(self, message: str) -> None:  # type: ignore[override]
+        """Print ``shoal: error: message`` and exit with status 2."""
+        self.exit(EXIT_BAD_INPUT, f"shoal: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="shoal", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    """The argument parser of every command."""
+    parser = _Parser(prog="shoal", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("train", help="train a team: shoal train CONFIG [key=value ...] [--out DIR]")
     p.add_argument(
@@ -455,25 +490,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("eval", help="evaluate a trained run: success with interval, steps")
-    p.add_argument("run", help="run folder")
-    p.add_argument("overrides", nargs="*", help="scenario fields for the evaluation")
-    p.add_argument("--evader", help="evader to play (default: the run's training evader)")
+    p = sub.add_parser("eval", help="evaluate a trained run: capture rate with interval, steps")
+    _add_trained_args(p)
     p.add_argument("--episodes", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the summary to this JSON file")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("render", help="trajectory picture and animation of a trained team")
-    p.add_argument("run", help="run folder")
-    p.add_argument("--evader", help="evader to play (default: the run's training evader)")
-    p.add_argument("--seed", type=int, default=0)
+    _add_trained_args(p)
     p.add_argument("--out", help="output folder (default: the run folder)")
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("export-evader", help="ship an evader run's actor as a weights file")
+    p = sub.add_parser("export-evader", help="write an evader run's actor as a weights file")
     p.add_argument("run", help="evader training run folder")
-    p.add_argument("--out", help="weights file (default: the package's adversarial.pt)")
+    p.add_argument("--out", required=True, help="weights file to write (e.g. my_evader.pt)")
     p.set_defaults(func=cmd_export_evader)
 
     p = sub.add_parser(
@@ -482,12 +512,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_scenario_args(p)
     p.add_argument(
-        "--pursuers",
-        default="voronoi",
-        help="scripted pursuer team: random, pure-pursuit, pronav, voronoi, encircle",
+        "--pursuers", default="voronoi", help="scripted pursuer team: " + ", ".join(pursuer_names())
     )
     p.add_argument(
-        "--evader", default="flee", help="evader: stationary, random, flee, sampling, adversarial"
+        "--evader",
+        default="flee",
+        help="evader: " + ", ".join(evader_names()) + ", a run folder or an actor file",
     )
     p.add_argument("--out", default="runs/simulate", help="output folder")
     p.add_argument("--no-gif", action="store_true", help="skip the episode animation")
@@ -508,7 +538,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit-dynamics", help="fit the data-driven dynamics F_s to motion trials")
     p.add_argument("--data", help="CSV with columns f_hz,b_deg,v,omega (default: P2's table)")
-    p.add_argument("--out", help="weights file to write (default: the package's shipped weights)")
+    p.add_argument(
+        "--out",
+        default="fs_weights.pt",
+        help="weights file to write (default: ./fs_weights.pt; the shipped one is read-only)",
+    )
     p.add_argument("--report", help="JSON report to write")
     p.add_argument("--plot", help="PNG of fitted surfaces against the data")
     p.add_argument("--seed", type=int, default=0)
@@ -519,16 +553,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    # key=value words may come anywhere after the command (argparse stops collecting a
+    # positional list at the first option): gather the stray ones as overrides
+    stray = [w for w in extra if w.startswith("-") or "=" not in w]
+    if stray or (extra and not hasattr(args, "overrides")):
+        parser.error(f"unrecognized arguments: {' '.join(stray or extra)}")
+    if extra:
+        args.overrides = [*(args.overrides or []), *extra]
     threads = getattr(args, "threads", None)
     if threads is not None and threads < 1:
         return _fail(f"--threads must be >= 1, got {threads}")
-    previous = None
+    previous = torch.get_num_threads()
     if threads is not None:
-        import torch
-
-        previous = torch.get_num_threads()
         torch.set_num_threads(threads)
     try:
         return int(args.func(args) or 0)
@@ -536,8 +575,7 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     finally:
-        if previous is not None:  # main() is also called in-process (tests)
-            torch.set_num_threads(previous)
+        torch.set_num_threads(previous)  # main() is also called in-process (tests)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ keys or values. Dotted overrides (``train.total_episodes=2000``) reach nested re
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field, fields, is_dataclass
@@ -199,7 +200,13 @@ class CurriculumConfig:
 
 @dataclass(frozen=True)
 class ScenarioConfig:
-    """A pursuit scenario (SPEC 2). Units: m, s, rad; ``*_factor`` are multipliers."""
+    """A pursuit scenario (SPEC 2). Units: m, s, rad; ``*_factor`` are multipliers.
+
+    The field defaults are the default scenario, p2: the one source of its figures
+    (configs/p2.yaml names it and adds its curriculum; other scenarios list what differs).
+    ``pursuer_*`` / ``evader_*`` build each team's :class:`shoal.robot.spec.Agility`; P1's
+    turning-radius figures are carried by ``*_dd_min`` (SPEC 1.2a).
+    """
 
     name: str = "p2"
     version: int = 1
@@ -224,12 +231,10 @@ class ScenarioConfig:
     pursuer_yaw_factor: float = 1.0
     pursuer_omega_max: float = 0.9
     pursuer_dd_min: float = 0.15
-    pursuer_turn_radius: float = 0.20
     evader_speed_factor: float = 1.2
     evader_yaw_factor: float = 1.33
     evader_omega_max: float = 1.2
     evader_dd_min: float = 0.20
-    evader_turn_radius: float = 0.18
     # rewards (SPEC 2): p1 uses capture_bonus 100, alpha 0.1, beta 10; p2 capture 10, alpha 0.15
     capture_bonus: float = 10.0
     capture_bonus_shared: bool = False
@@ -303,12 +308,10 @@ class AlgoSection:
 
 @dataclass(frozen=True)
 class TrainSection:
+    """How long and how a run trains (the learner's own settings are ``algo.params``)."""
+
     total_episodes: int = 3000
     num_envs: int = 32
-    batch_size: int = 512
-    buffer_size: int = 200_000
-    warmup_steps: int = 2000  # transitions collected before the first update
-    updates_per_step: int = 1  # gradient updates per batched env step
     eval_every: int = 250  # training episodes between evaluations
     eval_episodes: int = 100
     curriculum: bool = True
@@ -316,6 +319,15 @@ class TrainSection:
     threads: int = 1  # torch threads; 1 is fastest for these small networks on 2 cores
     team: Literal["pursuer", "evader"] = "pursuer"
     opponent_run: str | None = None  # evader training: run folder of the learned pursuers
+
+    def __post_init__(self) -> None:
+        for name in ("total_episodes", "num_envs", "eval_every", "eval_episodes", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.time_limit_s is not None and not (
+            math.isfinite(self.time_limit_s) and self.time_limit_s > 0
+        ):
+            raise ValueError(f"time_limit_s must be a positive number, got {self.time_limit_s}")
 
 
 @dataclass(frozen=True)

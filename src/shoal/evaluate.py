@@ -1,7 +1,9 @@
 """Episodes, metrics and intervals (SPEC 5), shared by simulate, eval, train and bench.
 
 Each of the requested episodes runs in its own env slot of one batch, so every slot plays
-exactly one episode from its reset: no bias toward short episodes.
+exactly one episode from its reset: no bias toward short episodes. Either team can be the one
+evaluated; the env (from the factory) plays the other. The figures are always the capture
+statistics (SPEC 5): ``success_rate`` is the pursuers' capture rate, so an evader wants it low.
 """
 
 from __future__ import annotations
@@ -9,11 +11,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import torch
 from tqdm.auto import tqdm
 
-from shoal.env.core import PursuitEnv
+from shoal.config import ScenarioConfig
+from shoal.env.core import Policy, PursuitEnv
+from shoal.make import PolicySpec, make_env, resolve_policy
 
 MAX_BATCH = 4096
 
@@ -54,12 +59,14 @@ class EvalResult:
     trajectory: Trajectory | None = field(default=None, repr=False)
 
     def summary(self) -> dict:
+        """JSON-able figures (no trajectory)."""
         d = asdict(self)
         d.pop("trajectory")
         d["success_rate_ci"] = list(self.success_rate_ci)
         return d
 
     def line(self) -> str:
+        """One human-readable line of the figures."""
         lo, hi = self.success_rate_ci
         steps = "n/a" if self.mean_success_steps is None else f"{self.mean_success_steps:.1f}"
         t = "n/a" if self.mean_capture_time_s is None else f"{self.mean_capture_time_s:.1f} s"
@@ -71,18 +78,20 @@ class EvalResult:
 
 def run_episodes(
     env_factory: Callable[[int], PursuitEnv],
-    pursuers: Callable[[PursuitEnv], Callable[[torch.Tensor], torch.Tensor]],
+    policy: Callable[[PursuitEnv], Callable[[torch.Tensor], torch.Tensor]],
     episodes: int,
     seed: int = 0,
     record: bool = True,
     progress: bool = True,
     desc: str = "episodes",
+    team: str = "pursuer",
 ) -> EvalResult:
     """Play ``episodes`` episodes and measure them.
 
-    env_factory(num_envs) builds a fresh env; pursuers(env) returns the team's policy for it
-    (observations [E, P, D] -> actions). With ``record``, the first episode of the first
-    batch (env slot 0) is kept as a :class:`Trajectory`. Deterministic for a seed.
+    env_factory(num_envs) builds an env whose policies play every team but ``team`` (it may
+    reuse one: every slot is reseeded and reset); policy(env) returns ``team``'s policy for it
+    (observations [E, n, D] -> actions). With ``record``, the first episode of the first batch
+    (env slot 0) is kept as a :class:`Trajectory`. Deterministic for a seed.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -94,7 +103,7 @@ def run_episodes(
         while done_count < episodes:
             n = min(MAX_BATCH, episodes - done_count)
             env = env_factory(n)
-            policy = pursuers(env)
+            act = policy(env)
             obs, _ = env.reset(seed=seed + 7919 * batch_idx)
             finished = torch.zeros(n, dtype=torch.bool)
             succ = torch.zeros(n, dtype=torch.bool)
@@ -102,8 +111,7 @@ def run_episodes(
             keep = record and batch_idx == 0
             poses, acts = [env.pose[0].clone()], []
             while not bool(finished.all()):
-                action = policy(obs["pursuer"])
-                obs, _, term, trunc, info = env.step(action)
+                obs, _, term, trunc, info = env.step({team: act(obs[team])})
                 end = (term | trunc).cpu() & ~finished
                 succ |= term.cpu() & end
                 steps[end] = info["steps"].cpu()[end]
@@ -140,3 +148,46 @@ def run_episodes(
         successes=successes,
         trajectory=traj,
     )
+
+
+def env_factory(
+    scenario: str | ScenarioConfig,
+    overrides: dict[str, Any] | None = None,
+    device: str = "cpu",
+    evader: PolicySpec = "flee",
+    pursuers: PolicySpec = None,
+) -> Callable[[int], PursuitEnv]:
+    """``factory(num_envs)`` for :func:`run_episodes`, validated up front.
+
+    Builds one env right away, so a bad override, device or policy name fails before any
+    work (ValueError). One env is kept per batch size: run_episodes reseeds and resets every
+    slot of the env it gets, so a reused env gives exactly the numbers of a fresh one.
+    """
+    overrides = dict(overrides or {})
+
+    def build(n: int) -> PursuitEnv:
+        return make_env(
+            scenario, num_envs=n, device=device, evader=evader, pursuers=pursuers, **overrides
+        )
+
+    cache: dict[int, PursuitEnv] = {1: build(1)}
+
+    def factory(n: int) -> PursuitEnv:
+        if n not in cache:
+            cache[n] = build(n)
+        return cache[n]
+
+    return factory
+
+
+def team_policy(
+    spec: PolicySpec, team: str, seed: int = 0
+) -> Callable[[PursuitEnv], Policy]:
+    """``policy(env)`` for :func:`run_episodes`: the policy ``spec`` names for ``team``, a
+    scripted one drawing from a generator seeded with ``seed``."""
+
+    def policy(env: PursuitEnv) -> Policy:
+        g = torch.Generator(device=env.device).manual_seed(seed)
+        return resolve_policy(spec, env.team(team), g)[0]
+
+    return policy

@@ -1,54 +1,109 @@
-"""The learners' one interface and their registry.
+"""The learners' one interface, their capabilities and their registry.
 
-Every algorithm reads top to bottom in its own file and provides:
+Every algorithm reads top to bottom in its own file and provides (as rsl_rl's PPO does):
 
 * ``Config``: a dataclass of its hyper-parameters (validated by :mod:`shoal.config`);
-* ``__init__(spec, cfg, seed)`` with a :class:`TeamSpec`;
-* ``act(obs [E, P, D], explore) -> actions`` ([E, P] long or [E, P, A] in [-1, 1]);
-* ``update(batch) -> dict of floats`` (losses, for logging);
-* ``state_dict()`` / ``load_state_dict()`` covering networks, optimisers and RNG streams;
+* ``capabilities``: a :class:`Capabilities` record the registry checks against the task;
+* ``__init__(team, cfg, seed, num_envs)`` with the :class:`~shoal.env.core.Team` it learns;
+* ``act(obs [E, n, D], state [E, S], explore) -> actions`` ([E, n] long or [E, n, A]);
+* ``process_env_step(step: EnvStep)``: stores the transition its own way (replay or rollout);
+  time-outs bootstrap (truncated is not terminal) and final observations are used here;
+* ``update() -> dict of floats``: whatever learning is due now (none: an empty dict);
+* ``state_dict()`` / ``load_state_dict()`` covering networks, optimisers, data and RNG;
 * ``actor``: the decentralized policy network (deployment and ONNX export use it).
+
+The runner (:mod:`shoal.train.runner`) only calls these in order; it holds no maths.
 """
 
 from __future__ import annotations
 
+import copy
+import importlib
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import torch
 
+from shoal.config import ConfigError, from_dict
+from shoal.env.core import Team
+
 
 @dataclass(frozen=True)
-class TeamSpec:
-    """What a learner needs to know about the team it controls."""
+class Capabilities:
+    """What an algorithm supports, checked against the task before training starts."""
 
-    n_agents: int
-    obs_dim: int
-    state_dim: int
-    obs_kind: str  # "local" | "global"
-    n_slots: int
     discrete: bool
-    n_actions: int  # grid size (discrete) or action dimension (continuous)
+    continuous: bool
+    on_policy: bool
+    centralized_critic: bool
+    observations: tuple[str, ...] = ("local", "global")
+
+
+@dataclass
+class EnvStep:
+    """One batched env step as one team saw it (E envs, n agents of the team).
+
+    ``next_obs`` / ``next_state`` are what the env returned: for envs that finished
+    (terminated or truncated) they already belong to the next episode (auto-reset), and the
+    episode's true last observation is in ``final_obs`` / ``final_state``.
+    """
+
+    obs: torch.Tensor  # [E, n, D]
+    state: torch.Tensor  # [E, S]
+    actions: torch.Tensor  # [E, n] long or [E, n, A]
+    rewards: torch.Tensor  # [E, n]
+    next_obs: torch.Tensor  # [E, n, D], after auto-reset
+    next_state: torch.Tensor  # [E, S], after auto-reset
+    terminated: torch.Tensor  # [E] bool: capture (no bootstrap)
+    truncated: torch.Tensor  # [E] bool: time limit (bootstrap from the final observation)
+    final_obs: torch.Tensor | None = None  # [E, n, D] where done, else anything
+    final_state: torch.Tensor | None = None  # [E, S]
 
     @property
-    def action_shape(self) -> tuple[int, ...]:
-        return () if self.discrete else (self.n_actions,)
+    def done(self) -> torch.Tensor:
+        """[E] bool: the episode ended (either way)."""
+        return self.terminated | self.truncated
 
-    @staticmethod
-    def from_env(env, team: str = "pursuer") -> TeamSpec:
-        ctx = env.context(team)
-        return TeamSpec(
-            ctx.n_agents,
-            ctx.obs_dim,
-            env.state_dim,
-            ctx.obs_kind,
-            ctx.n_slots,
-            ctx.discrete,
-            ctx.n_actions,
-        )
+    def bootstrap_obs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The observation and state that follow each transition in its own episode:
+        ``next_*`` where the episode goes on, ``final_*`` where it ended ([E, n, D], [E, S])."""
+        done = self.done
+        if self.final_obs is None or not bool(done.any()):
+            return self.next_obs, self.next_state
+        obs = torch.where(done[:, None, None], self.final_obs, self.next_obs)
+        state = torch.where(done[:, None], self.final_state, self.next_state)
+        return obs, state
 
 
-# The learners' checkpointed parts: networks, their targets, optimisers, RNG, update count.
+def env_step(
+    team: Team,
+    obs: dict[str, torch.Tensor],
+    state: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
+    next_obs: dict[str, torch.Tensor],
+    next_state: torch.Tensor,
+    terminated: torch.Tensor,
+    truncated: torch.Tensor,
+    info: dict[str, Any],
+) -> EnvStep:
+    """``team``'s :class:`EnvStep` from one ``PursuitEnv.step`` (both teams' observations)."""
+    final = info.get("final_observation")
+    return EnvStep(
+        obs=obs[team.name],
+        state=state,
+        actions=actions,
+        rewards=rewards[:, team.agents],
+        next_obs=next_obs[team.name],
+        next_state=next_state,
+        terminated=terminated,
+        truncated=truncated,
+        final_obs=None if final is None else final[team.name],
+        final_state=info.get("final_state"),
+    )
+
+
+# The learners' checkpointed network parts: networks, their targets, optimisers.
 STATE_PARTS = ("actor", "critic", "target_actor", "target_critic", "actor_opt", "critic_opt")
 
 
@@ -57,8 +112,6 @@ def attach_networks(
 ) -> None:
     """Give a learner its networks, frozen target copies, Adam optimisers, RNG and counter
     (the parts :func:`learner_state` checkpoints)."""
-    import copy
-
     algo.actor, algo.critic = actor, critic
     algo.target_actor = copy.deepcopy(actor)
     algo.target_critic = copy.deepcopy(critic)
@@ -70,38 +123,23 @@ def attach_networks(
     algo.updates = 0
 
 
-def learner_state(algo: Any) -> dict[str, Any]:
+def learner_state(algo: Any, parts: tuple[str, ...] = STATE_PARTS) -> dict[str, Any]:
     """Everything a learner needs to continue bitwise: a deep copy, since optimiser state
     holds live tensors (Adam's step counter is updated in place)."""
-    import copy
-
-    state = {k: getattr(algo, k).state_dict() for k in STATE_PARTS}
+    state = {k: getattr(algo, k).state_dict() for k in parts}
     return copy.deepcopy({**state, "gen": algo.gen.get_state(), "updates": algo.updates})
 
 
-def load_learner_state(algo: Any, state: dict[str, Any]) -> None:
+def load_learner_state(
+    algo: Any, state: dict[str, Any], parts: tuple[str, ...] = STATE_PARTS
+) -> None:
     """Inverse of :func:`learner_state` (copies: optimisers keep references into what they
     load, so the caller's dict would otherwise keep changing)."""
-    import copy
-
     state = copy.deepcopy(state)
-    for k in STATE_PARTS:
+    for k in parts:
         getattr(algo, k).load_state_dict(state[k])
     algo.gen.set_state(state["gen"])
     algo.updates = int(state["updates"])
-
-
-class Algorithm(Protocol):
-    name: str
-    actor: torch.nn.Module
-
-    def act(self, obs: torch.Tensor, explore: bool = True) -> torch.Tensor: ...
-
-    def update(self, batch: Any) -> dict[str, float]: ...
-
-    def state_dict(self) -> dict[str, Any]: ...
-
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
 ALGORITHMS = {
@@ -117,23 +155,61 @@ def registry() -> dict[str, tuple[str, str]]:
 
 
 def algorithm_class(name: str) -> type:
-    import importlib
-
+    """The learner class registered as ``name``."""
     module, cls = ALGORITHMS[name]
     return getattr(importlib.import_module(module), cls)
 
 
-def make_algorithm(
-    name: str, spec: TeamSpec, cfg: dict[str, Any] | None, seed: int, source: str = "<algo>"
-):
-    """Build algorithm ``name`` with its validated config."""
-    from shoal.config import ConfigError, from_dict
-
-    algos = registry()
-    if name not in algos:
+def check_capabilities(name: str, caps: Capabilities, team: Team, source: str) -> None:
+    """ConfigError when algorithm ``name`` cannot learn ``team``'s task, naming what it
+    supports."""
+    if team.discrete and not caps.discrete:
         raise ConfigError(
-            f"{source}: algo.name: unknown algorithm {name!r}; choose one of {', '.join(algos)}"
+            f"{source}: algo.name={name} supports continuous actions only; "
+            "set scenario_overrides.actions=continuous"
+        )
+    if not team.discrete and not caps.continuous:
+        raise ConfigError(
+            f"{source}: algo.name={name} supports discrete actions only; "
+            "set scenario_overrides.actions=discrete"
+        )
+    if team.obs_kind not in caps.observations:
+        raise ConfigError(
+            f"{source}: algo.name={name} reads {'/'.join(caps.observations)} observations, "
+            f"the scenario gives {team.obs_kind}"
+        )
+
+
+def make_learner(
+    name: str,
+    team: Team,
+    params: dict[str, Any] | None,
+    seed: int,
+    num_envs: int,
+    source: str = "<algo>",
+) -> Any:
+    """Build learner ``name`` for ``team`` with its validated config (ConfigError on a bad
+    name, bad params or a task the algorithm does not support)."""
+    if name not in ALGORITHMS:
+        raise ConfigError(
+            f"{source}: algo.name: unknown algorithm {name!r}; choose one of "
+            f"{', '.join(ALGORITHMS)}"
         )
     cls = algorithm_class(name)
-    config = from_dict(cls.Config, cfg or {}, source, prefix="algo.params.")
-    return cls(spec, config, seed)
+    check_capabilities(name, cls.capabilities, team, source)
+    config = from_dict(cls.Config, params or {}, source, prefix="algo.params.")
+    return cls(team, config, seed, num_envs)
+
+
+__all__ = [
+    "ALGORITHMS",
+    "Capabilities",
+    "EnvStep",
+    "attach_networks",
+    "check_capabilities",
+    "env_step",
+    "learner_state",
+    "load_learner_state",
+    "make_learner",
+    "registry",
+]

@@ -1,26 +1,34 @@
-"""Replay buffer shared by the off-policy learners; batched over envs and agents.
+"""The off-policy data path: a replay buffer, and :class:`Replay` (warm-up, storing env
+steps with their time-outs, the update schedule) shared by the replay learners.
 
-Transitions hold one team's view: obs [P, D], actions [P] (discrete) or [P, A], rewards [P],
-next_obs [P, D], global state and next state [S], and ``done`` = terminated (truncation
-bootstraps, so it is not stored as done).
+A transition holds one team's view: obs [n, D], actions [n] (discrete) or [n, A], rewards [n],
+next_obs [n, D], the global state and next state [S], and ``done`` = terminated. A time-out
+(truncated) is *not* done: its target bootstraps from the episode's final observation.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import torch
+
+from shoal.algos.base import EnvStep
+from shoal.env.core import Team
 
 
 @dataclass
 class Batch:
-    obs: torch.Tensor  # [B, P, D]
+    """A sampled minibatch of transitions (B of them)."""
+
+    obs: torch.Tensor  # [B, n, D]
     state: torch.Tensor  # [B, S]
-    actions: torch.Tensor  # [B, P] long or [B, P, A] float
-    rewards: torch.Tensor  # [B, P]
-    next_obs: torch.Tensor  # [B, P, D]
+    actions: torch.Tensor  # [B, n] long or [B, n, A] float
+    rewards: torch.Tensor  # [B, n]
+    next_obs: torch.Tensor  # [B, n, D]
     next_state: torch.Tensor  # [B, S]
-    done: torch.Tensor  # [B] float, 1 where the episode terminated
+    done: torch.Tensor  # [B] float, 1 where the episode terminated (not on time-outs)
 
 
 class ReplayBuffer:
@@ -37,6 +45,8 @@ class ReplayBuffer:
         action_shape: tuple[int, ...],
         discrete: bool,
     ) -> None:
+        if capacity < 1:
+            raise ValueError(f"replay capacity must be >= 1, got {capacity}")
         self.capacity = capacity
         P = n_agents
         self.data = {
@@ -54,22 +64,43 @@ class ReplayBuffer:
         self.size = 0
 
     def __len__(self) -> int:
+        """Number of transitions held (at most the capacity)."""
         return self.size
 
     def add(self, **items: torch.Tensor) -> None:
-        """Add E transitions; every item has leading dim E."""
+        """Add E transitions; every field of :attr:`FIELDS` has leading dim E."""
         n = items["obs"].shape[0]
+        if n > self.capacity:
+            raise ValueError(f"adding {n} transitions to a buffer of capacity {self.capacity}")
         idx = (self.pos + torch.arange(n)) % self.capacity
         for k in self.FIELDS:
             self.data[k][idx] = items[k].detach().to(self.data[k].dtype).cpu()
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
+    def add_step(self, step: EnvStep) -> None:
+        """Store one env step: next observations from the transition's own episode (the final
+        observation where it ended) and ``done`` = terminated, so time-outs bootstrap."""
+        next_obs, next_state = step.bootstrap_obs()
+        self.add(
+            obs=step.obs,
+            state=step.state,
+            actions=step.actions,
+            rewards=step.rewards,
+            next_obs=next_obs,
+            next_state=next_state,
+            done=step.terminated.float(),
+        )
+
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
+        """``batch_size`` transitions drawn uniformly (with replacement) from those written."""
+        if self.size == 0:
+            raise ValueError("cannot sample an empty replay buffer")
         idx = torch.randint(0, self.size, (batch_size,), generator=generator)
         return Batch(**{k: self.data[k][idx] for k in self.FIELDS})
 
     def state_dict(self) -> dict:
+        """The written rows and the ring position."""
         n = self.size
         return {
             "pos": self.pos,
@@ -79,9 +110,82 @@ class ReplayBuffer:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """Inverse of :meth:`state_dict` (same capacity)."""
         if int(state["capacity"]) != self.capacity:
             raise ValueError("replay buffer capacity differs from the checkpoint's")
         n = int(state["size"])
         for k in self.FIELDS:
             self.data[k][:n] = state[k]
         self.pos, self.size = int(state["pos"]), n
+
+
+@dataclass(frozen=True)
+class ReplaySettings:
+    """The off-policy learners' data settings (part of their ``algo.params``)."""
+
+    batch_size: int = 512
+    buffer_size: int = 200_000
+    warmup_steps: int = 2000  # transitions collected (with random actions) before learning
+    updates_per_step: int = 1  # gradient updates per batched env step
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "buffer_size", "updates_per_step"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+
+
+class Replay:
+    """A replay learner's data path: buffer, random warm-up, the update schedule.
+
+    ``store(step)`` writes an env step (:meth:`ReplayBuffer.add_step`); ``batches()`` yields
+    the minibatches due after it (none while warming up, else ``updates_per_step``);
+    ``random_actions(obs)`` gives uniform actions for the warm-up.
+    """
+
+    def __init__(self, settings: ReplaySettings, team: Team, seed: int) -> None:
+        self.settings = settings
+        self.team = team
+        self.buffer = ReplayBuffer(
+            settings.buffer_size,
+            team.n_agents,
+            team.obs_dim,
+            team.state_dim,
+            team.action_shape,
+            team.discrete,
+        )
+        self.gen = torch.Generator().manual_seed(seed + 17)
+
+    @property
+    def warming_up(self) -> bool:
+        """True until ``warmup_steps`` transitions are stored."""
+        return len(self.buffer) < self.settings.warmup_steps
+
+    def random_actions(self, obs: torch.Tensor) -> torch.Tensor:
+        """Uniform valid actions for observations [E, n, D]: [E, n] or [E, n, A] in [-1, 1]."""
+        E, n = obs.shape[:2]
+        if self.team.discrete:
+            return torch.randint(0, self.team.n_actions, (E, n), generator=self.gen)
+        u = torch.rand(E, n, self.team.n_actions, generator=self.gen)
+        return (u * 2 - 1).to(obs.device)
+
+    def store(self, step: EnvStep) -> None:
+        """Write one env step into the buffer."""
+        self.buffer.add_step(step)
+
+    def batches(self) -> Iterator[Batch]:
+        """The minibatches to learn from now."""
+        if self.warming_up:
+            return
+        for _ in range(self.settings.updates_per_step):
+            yield self.buffer.sample(self.settings.batch_size, self.gen)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Buffer contents and the sampling RNG."""
+        return {"buffer": self.buffer.state_dict(), "gen": self.gen.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Inverse of :meth:`state_dict`."""
+        self.buffer.load_state_dict(state["buffer"])
+        self.gen.set_state(state["gen"])

@@ -31,8 +31,10 @@ straight-through Gumbel-softmax: forward one_hot(argmax(u + g)), backward throug
 softmax((u + g) / T). Critics read one-hot actions; the target action is one_hot(argmax u').
 
 Global (P1) observations [x, y, psi, d_1..d_M, theta_1..theta_M] carry raw angles; with
-``angle_features`` the actor reads (cos, sin) of psi and of every bearing instead, so that
-its input is continuous across +-pi. All random draws come from the learner's own generator.
+``angle_features`` the actor reads (cos, sin) of psi and of every bearing instead
+(:meth:`shoal.env.observations.GlobalLayout.angle_features`), so that its input is continuous
+across +-pi. The actor network itself is :class:`shoal.policies.actors.MADDPGActor`. All
+random draws come from the learner's own generator.
 """
 
 from __future__ import annotations
@@ -43,18 +45,17 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shoal.algos.base import TeamSpec, attach_networks, learner_state, load_learner_state
-from shoal.algos.buffers import Batch
-from shoal.algos.nets import BatchedMLP, one_hot_or_value, soft_update
-
-
-def angle_features(obs: torch.Tensor) -> torch.Tensor:
-    """Global obs [..., 3 + 2M] -> [..., 4 + 3M]: psi and the bearings as (cos, sin)."""
-    m = (obs.shape[-1] - 3) // 2
-    xy, psi, dist, bearing = obs[..., :2], obs[..., 2:3], obs[..., 3 : 3 + m], obs[..., 3 + m :]
-    return torch.cat(
-        [xy, torch.cos(psi), torch.sin(psi), dist, torch.cos(bearing), torch.sin(bearing)], -1
-    )
+from shoal.algos.base import (
+    Capabilities,
+    EnvStep,
+    attach_networks,
+    learner_state,
+    load_learner_state,
+)
+from shoal.algos.buffers import Batch, Replay, ReplaySettings
+from shoal.algos.nets import one_hot_or_value, soft_update
+from shoal.env.core import Team
+from shoal.policies.actors import BatchedMLP, MADDPGActor
 
 
 def gumbel(like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
@@ -78,48 +79,6 @@ def clip_grad_per_agent(params: list[nn.Parameter], max_norm: float) -> torch.Te
     return norms
 
 
-class MADDPGActor(nn.Module):
-    """N deterministic actors, one per agent: obs [..., N, D] -> raw output [..., N, A].
-
-    The agent dimension must be the second-to-last one ([E, N, D] or [N, D]): agent k's
-    observation goes through agent k's network.
-    """
-
-    def __init__(self, spec: TeamSpec, hidden: int, use_angle_features: bool) -> None:
-        super().__init__()
-        self.n_agents = spec.n_agents
-        self.obs_dim = spec.obs_dim
-        self.discrete = spec.discrete
-        self.n_actions = spec.n_actions
-        self.use_angle_features = use_angle_features and spec.obs_kind == "global"
-        m = (spec.obs_dim - 3) // 2
-        n_in = 4 + 3 * m if self.use_angle_features else spec.obs_dim
-        self.net = BatchedMLP(spec.n_agents, [n_in, hidden, hidden, spec.n_actions])
-        last = self.net.layers[-1]
-        with torch.no_grad():  # start near the centre of the action box / uniform logits
-            last.weight.uniform_(-3e-3, 3e-3)
-            last.bias.uniform_(-3e-3, 3e-3)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """Pre-activation u: tanh(u) is the continuous action, u the discrete logits."""
-        *lead, n, d = obs.shape
-        if n != self.n_agents or d != self.obs_dim:
-            raise ValueError(
-                f"MADDPG actor: expected observations [..., {self.n_agents}, "
-                f"{self.obs_dim}], got {list(obs.shape)}"
-            )
-        x = obs.reshape(-1, n, d).transpose(0, 1)  # [N, B, D]
-        if self.use_angle_features:
-            x = angle_features(x)
-        out = self.net(x)  # [N, B, A]
-        return out.transpose(0, 1).reshape(*lead, n, self.n_actions)
-
-    def mode(self, obs: torch.Tensor) -> torch.Tensor:
-        """The deterministic action: argmax index [..., N] or tanh(u) [..., N, A]."""
-        u = self(obs)
-        return u.argmax(-1) if self.discrete else torch.tanh(u)
-
-
 class CentralCritics(nn.Module):
     """N critics Q_i(s, a_1..a_N): state [B, S], joint actions -> Q [B, N].
 
@@ -127,13 +86,14 @@ class CentralCritics(nn.Module):
     [B, N (critic i), N (agent j), A] (the actor update's masked joint actions).
     """
 
-    def __init__(self, spec: TeamSpec, hidden: int) -> None:
+    def __init__(self, spec: Team, hidden: int) -> None:
         super().__init__()
         self.n_agents = spec.n_agents
         n_in = spec.state_dim + spec.n_agents * spec.n_actions
         self.net = BatchedMLP(spec.n_agents, [n_in, hidden, hidden, 1])
 
     def forward(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """state [B, S], actions [B, N, A] or [B, N, N, A] -> Q [B, N]."""
         B, N = state.shape[0], self.n_agents
         if actions.dim() == 3:
             actions = actions[:, None].expand(B, N, *actions.shape[1:])
@@ -145,9 +105,14 @@ class MADDPG:
     """MADDPG learner for one team (separate parameters per agent)."""
 
     name = "maddpg"
+    capabilities = Capabilities(
+        discrete=True, continuous=True, on_policy=False, centralized_critic=True
+    )
 
     @dataclass(frozen=True)
-    class Config:
+    class Config(ReplaySettings):
+        """Hyper-parameters (and the replay settings of :class:`ReplaySettings`)."""
+
         hidden: int = 64
         lr_actor: float = 1e-3
         lr_critic: float = 1e-3
@@ -163,23 +128,29 @@ class MADDPG:
         angle_features: bool = True  # global obs: actors read cos/sin of the angles
 
         def __post_init__(self) -> None:
+            super().__post_init__()
             if self.gumbel_temperature <= 0:
                 raise ValueError("gumbel_temperature must be > 0")
             if self.noise_std < 0 or self.noise_final < 0 or self.noise_decay_updates < 0:
                 raise ValueError("noise_std, noise_final and noise_decay_updates must be >= 0")
 
-    def __init__(self, spec: TeamSpec, cfg: Config, seed: int = 0) -> None:
-        self.spec = spec
+    def __init__(self, team: Team, cfg: Config, seed: int = 0, num_envs: int = 1) -> None:
+        self.spec = team
         self.cfg = cfg
         torch.manual_seed(seed)  # parameter initialisation only
-        attach_networks(
-            self,
-            MADDPGActor(spec, cfg.hidden, cfg.angle_features),
-            CentralCritics(spec, cfg.hidden),
-            cfg.lr_actor,
-            cfg.lr_critic,
-            seed,
+        actor = MADDPGActor(
+            team.n_agents,
+            team.obs_kind,
+            team.obs_dim,
+            cfg.hidden,
+            team.n_actions,
+            team.discrete,
+            cfg.angle_features,
         )
+        attach_networks(
+            self, actor, CentralCritics(team, cfg.hidden), cfg.lr_actor, cfg.lr_critic, seed
+        )
+        self.replay = Replay(cfg, team, seed)
 
     # -- acting -------------------------------------------------------------------------------
 
@@ -192,10 +163,16 @@ class MADDPG:
         return c.noise_std + frac * (c.noise_final - c.noise_std)
 
     @torch.no_grad()
-    def act(self, obs: torch.Tensor, explore: bool = True) -> torch.Tensor:
-        """obs [E, P, D] -> actions [E, P] (discrete) or [E, P, A] in [-1, 1]."""
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor | None = None, explore: bool = True
+    ) -> torch.Tensor:
+        """obs [E, n, D] -> actions [E, n] (discrete) or [E, n, A] in [-1, 1]; random while
+        the replay warms up, exploration noise after, the deterministic action without
+        ``explore``."""
         if not explore:
             return self.actor.mode(obs)
+        if self.replay.warming_up:
+            return self.replay.random_actions(obs)
         u = self.actor(obs)
         if self.spec.discrete:
             return (u + gumbel(u, self.gen)).argmax(-1)
@@ -236,7 +213,19 @@ class MADDPG:
         eye = torch.eye(N, dtype=torch.bool, device=own.device)[None, :, :, None]
         return torch.where(eye, own[:, None], batch_actions[:, None])
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def process_env_step(self, step: EnvStep) -> None:
+        """Store the step in the replay buffer (time-outs bootstrap, see :class:`Replay`)."""
+        self.replay.store(step)
+
+    def update(self) -> dict[str, float]:
+        """The gradient updates due after the last step ({} while warming up)."""
+        losses: dict[str, float] = {}
+        for batch in self.replay.batches():
+            losses = self.learn(batch)
+        return losses
+
+    def learn(self, batch: Batch) -> dict[str, float]:
+        """One critic and one actor step for every agent on ``batch``; soft target updates."""
         c = self.cfg
         a_batch = one_hot_or_value(batch.actions, self.spec.n_actions, self.spec.discrete)
 
@@ -271,7 +260,10 @@ class MADDPG:
     # -- checkpointing ------------------------------------------------------------------------
 
     def state_dict(self) -> dict:
-        return learner_state(self)
+        """Networks, optimisers, RNG, update count and the replay data."""
+        return {**learner_state(self), "replay": self.replay.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
+        """Inverse of :meth:`state_dict`."""
         load_learner_state(self, state)
+        self.replay.load_state_dict(state["replay"])

@@ -22,8 +22,12 @@ Actor update (entropy-regularised, with the counterfactual baseline), a_-i ~ pi:
                 loss = E[ log pi(a_i | o_i) (alpha log pi(a_i | o_i) - (Q_i(o, a) - b_i)) ]
                 with the bracket held fixed (score-function gradient)
 
-Critic target: y_i = r_i + gamma (1 - done) (Q'_i(o', a') - alpha log pi'(a'_i | o'_i)),
-a' ~ pi' (target actor). Target networks follow by soft updates (tau).
+Critic target: y_i = c r_i + gamma (1 - done) (Q'_i(o', a') - alpha log pi'(a'_i | o'_i)),
+a' ~ pi' (target actor), c = ``reward_scale``; done is 1 only on capture (a time-out
+bootstraps from the episode's final observation). Critic loss:
+    L_c = mean_{b, i} (Q_i(o, a) - y_i)^2 + attn_reg * mean(attention logits^2)
+Target networks follow by soft updates (tau). Data: off-policy replay (:class:`Replay`),
+random actions for the first ``warmup_steps`` transitions.
 """
 
 from __future__ import annotations
@@ -35,12 +39,22 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shoal.algos.base import TeamSpec, attach_networks, learner_state, load_learner_state
-from shoal.algos.buffers import Batch
-from shoal.algos.nets import Actor, ObsEncoder, mlp, one_hot_or_value, soft_update
+from shoal.algos.base import (
+    Capabilities,
+    EnvStep,
+    attach_networks,
+    learner_state,
+    load_learner_state,
+)
+from shoal.algos.buffers import Batch, Replay, ReplaySettings
+from shoal.algos.nets import one_hot_or_value, soft_update
+from shoal.env.core import Team
+from shoal.policies.actors import Actor, ObsEncoder, mlp
 
 
-def attention(query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor):
+def attention(
+    query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Multi-head attention over the *other* agents.
 
     query [B, N, H, d], keys/values [B, N, H, d] -> (out [B, N, H, d], weights [B, H, N, N],
@@ -64,23 +78,28 @@ def attention(query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor):
 class AttentionCritic(nn.Module):
     """Shared attention critic: Q for every agent at once, [B, N] (or [B, N, A])."""
 
-    def __init__(self, spec: TeamSpec, hidden: int, heads: int) -> None:
+    def __init__(self, spec: Team, hidden: int, heads: int) -> None:
         super().__init__()
         if hidden % heads:
             raise ValueError(f"hidden ({hidden}) must be divisible by heads ({heads})")
-        self.spec = spec
+        self.n_actions = spec.n_actions
+        self.discrete = spec.discrete
         self.heads = heads
         self.enc = ObsEncoder(spec.obs_kind, spec.obs_dim, spec.n_slots, hidden)
         self.sa = mlp([hidden + spec.n_actions, hidden], out_act=True)
-        self.q_proj = nn.Linear(hidden, hidden, bias=False)
-        self.k_proj = nn.Linear(hidden, hidden, bias=False)
-        self.v_proj = nn.Sequential(nn.Linear(hidden, hidden), nn.LeakyReLU())
+        self.build_context(spec, hidden)
         out = spec.n_actions if spec.discrete else 1
         extra = 0 if spec.discrete else spec.n_actions
         self.head = mlp([2 * hidden + extra, hidden, out])
         self.last_weights: torch.Tensor | None = None
 
-    def others(self, s: torch.Tensor, e: torch.Tensor):
+    def build_context(self, spec: Team, hidden: int) -> None:
+        """The layers that give agent i its context from the others: H-head attention."""
+        self.q_proj = nn.Linear(hidden, hidden, bias=False)
+        self.k_proj = nn.Linear(hidden, hidden, bias=False)
+        self.v_proj = nn.Sequential(nn.Linear(hidden, hidden), nn.LeakyReLU())
+
+    def others(self, s: torch.Tensor, e: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Context x_i from the other agents: s, e [B, N, h] -> (x [B, N, h], reg scalar)."""
         B, N, h = s.shape
         H, d = self.heads, h // self.heads
@@ -92,14 +111,16 @@ class AttentionCritic(nn.Module):
         reg = (logits**2).mean() if N > 1 else logits.sum() * 0
         return out.reshape(B, N, h), reg
 
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor):
+    def forward(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
         """obs [B, N, D], actions [B, N] or [B, N, A] ->
         (Q of the taken actions [B, N], all-action Q [B, N, A] or None, regulariser)."""
         s = self.enc(obs)
-        a_in = one_hot_or_value(actions, self.spec.n_actions, self.spec.discrete)
+        a_in = one_hot_or_value(actions, self.n_actions, self.discrete)
         e = self.sa(torch.cat([s, a_in], -1))
         x, reg = self.others(s, e)
-        if self.spec.discrete:
+        if self.discrete:
             q_all = self.head(torch.cat([s, x], -1))
             return q_all.gather(-1, actions.long()[..., None]).squeeze(-1), q_all, reg
         q = self.head(torch.cat([s, x, a_in], -1)).squeeze(-1)
@@ -110,7 +131,7 @@ class AttentionCritic(nn.Module):
     ) -> torch.Tensor:
         """Continuous: Q_i(o, (own_i, a_-i)) for own [K, B, N, A] -> [K, B, N]."""
         s = self.enc(obs)
-        a_in = one_hot_or_value(actions, self.spec.n_actions, self.spec.discrete)
+        a_in = one_hot_or_value(actions, self.n_actions, self.discrete)
         x, _ = self.others(s, self.sa(torch.cat([s, a_in], -1)))
         K = own.shape[0]
         feats = torch.cat([s.expand(K, *s.shape), x.expand(K, *x.shape), own], -1)
@@ -121,10 +142,15 @@ class MARLMHSA:
     """MARL-MHSA learner for one team (parameters shared across its agents)."""
 
     name = "mhsa"
+    capabilities = Capabilities(
+        discrete=True, continuous=True, on_policy=False, centralized_critic=True
+    )
     critic_cls = AttentionCritic
 
     @dataclass(frozen=True)
-    class Config:
+    class Config(ReplaySettings):
+        """Hyper-parameters (and the replay settings of :class:`ReplaySettings`)."""
+
         hidden: int = 64
         heads: int = 4
         attn_reg: float = 1e-3  # lambda, attention-logit regularisation
@@ -137,15 +163,15 @@ class MARLMHSA:
         baseline_samples: int = 8  # continuous actions: samples of the sampled baseline
         reward_scale: float = 1.0
 
-    def __init__(self, spec: TeamSpec, cfg: Config, seed: int = 0) -> None:
-        self.spec = spec
+    def __init__(self, team: Team, cfg: Config, seed: int = 0, num_envs: int = 1) -> None:
+        self.spec = team
         self.cfg = cfg
         torch.manual_seed(seed)  # parameter initialisation only
-        h = cfg.hidden
         actor = Actor(
-            ObsEncoder(spec.obs_kind, spec.obs_dim, spec.n_slots, h), spec.n_actions, spec.discrete
+            team.obs_kind, team.obs_dim, team.n_slots, cfg.hidden, team.n_actions, team.discrete
         )
         attach_networks(self, actor, self._make_critic(), cfg.lr_actor, cfg.lr_critic, seed)
+        self.replay = Replay(cfg, team, seed)
 
     def _make_critic(self) -> nn.Module:
         return self.critic_cls(self.spec, self.cfg.hidden, self.cfg.heads)
@@ -153,11 +179,27 @@ class MARLMHSA:
     # -- acting -------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def act(self, obs: torch.Tensor, explore: bool = True) -> torch.Tensor:
-        """obs [E, P, D] -> actions [E, P] (discrete) or [E, P, A] in [-1, 1]."""
-        if explore:
-            return self.actor.sample(obs, self.gen)[0]
-        return self.actor.mode(obs)
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor | None = None, explore: bool = True
+    ) -> torch.Tensor:
+        """obs [E, n, D] -> actions [E, n] (discrete) or [E, n, A] in [-1, 1]; random while
+        the replay warms up (``explore``), the most likely action without ``explore``."""
+        if not explore:
+            return self.actor.mode(obs)
+        if self.replay.warming_up:
+            return self.replay.random_actions(obs)
+        return self.actor.sample(obs, self.gen)[0]
+
+    def process_env_step(self, step: EnvStep) -> None:
+        """Store the step in the replay buffer (time-outs bootstrap, see :class:`Replay`)."""
+        self.replay.store(step)
+
+    def update(self) -> dict[str, float]:
+        """The gradient updates due after the last step ({} while warming up)."""
+        losses: dict[str, float] = {}
+        for batch in self.replay.batches():
+            losses = self.learn(batch)
+        return losses
 
     # -- learning -----------------------------------------------------------------------------
 
@@ -170,7 +212,7 @@ class MARLMHSA:
             soft = q_next - c.alpha * logp_next
             return c.reward_scale * batch.rewards + c.gamma * (1 - batch.done[:, None]) * soft
 
-    def baseline_advantage(self, obs: torch.Tensor, actions: torch.Tensor):
+    def baseline_advantage(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Counterfactual advantage A_i = Q_i(o, a) - b_i [B, N] (no gradient)."""
         with torch.no_grad():
             q, q_all, _ = self.critic(obs, actions)
@@ -183,7 +225,8 @@ class MARLMHSA:
                 baseline = self.critic.q_with_own_actions(obs, actions, own).mean(0)
         return q - baseline
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def learn(self, batch: Batch) -> dict[str, float]:
+        """One critic and one actor step on ``batch``; soft target updates. Returns losses."""
         c = self.cfg
         y = self.critic_target(batch)
         q, _, reg = self.critic(batch.obs, batch.actions)
@@ -229,7 +272,10 @@ class MARLMHSA:
     # -- checkpointing ------------------------------------------------------------------------
 
     def state_dict(self) -> dict:
-        return learner_state(self)
+        """Networks, optimisers, RNG, update count and the replay data."""
+        return {**learner_state(self), "replay": self.replay.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
+        """Inverse of :meth:`state_dict`."""
         load_learner_state(self, state)
+        self.replay.load_state_dict(state["replay"])

@@ -1,21 +1,16 @@
 # P1: 2 pursuers, tail-beat kinematics, global observations, p1 rewards, dt 1.0 s.
+# Only what differs from the defaults (shoal.config.ScenarioConfig, i.e. p2) is listed.
 name: p1
 n_pursuers: 2
 model: tailbeat
-actions: continuous
 observation: global
 reward: p1
 dt: 1.0
 max_steps: 60
 evader_speed_factor: 1.0
-capture_radius: 0.3
-spawn_min_separation: 2.0
 capture_bonus: 100.0
 capture_bonus_shared: true
 alpha: 0.1
-beta: 10.0
 curriculum:
-  threshold: 0.8
-  window: 200
   stages:
     - {name: slow-evader, capture_radius: 0.5, evader_speed_factor: 0.6, spawn_min_separation: 1.0}

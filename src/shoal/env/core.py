@@ -49,60 +49,83 @@ and state are in ``info["final_observation"]`` / ``info["final_state"]``.
 
 Arguments
 ---------
-``make_env(scenario="p2", num_envs=1, device="cpu", evader="flee", **overrides)``: scenario is
-a name in configs/ (``p1``, ``p2``), a YAML path or a :class:`ScenarioConfig`; overrides are
-scenario fields (unknown keys fail, naming the allowed ones). ``evader`` is a scripted evader's
-name, a callable from evader observations [E, 1, De] to actions, or ``"agent"`` (the caller
-passes the evader's actions: ``step({"pursuer": a_p, "evader": a_e})``).
+``make_env(scenario="p2", num_envs=1, device="cpu", **overrides)``: scenario is a name in
+configs/ (``p1``, ``p2``), a YAML path or a :class:`ScenarioConfig`; overrides are scenario
+fields (unknown keys fail, naming the allowed ones). Either team can be played by a policy held
+by the env (:meth:`PursuitEnv.set_policy`: any callable from that team's observations to its
+actions); the caller passes the actions of the teams without one: a tensor when exactly one
+team is external, else a dict ``{"pursuer": a_p, "evader": a_e}``. This module knows no policy
+names: ``shoal.make.make_env(..., evader="flee")`` resolves them above the env.
+
+Bad actions (wrong shape, non-finite values, discrete indices off the grid or not integral)
+raise ``ValueError`` naming the team, the env slot and the agent.
 
 Version history
 ---------------
 * v1: first release (p1, p2; calibrated defaults in docs/calibration.md).
+* v1.1: policies for either team, capture computed from poses, ``state_dict`` of every piece
+  of env state, actions validated.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 
-from shoal.config import ScenarioConfig, load_scenario
+from shoal.config import ScenarioConfig, from_dict, load_scenario, to_dict
 from shoal.env.observations import (
-    SELF_DIM,
     LocalLayout,
     global_observations,
     global_state,
     local_observations,
 )
 from shoal.env.rewards import compute_rewards
-from shoal.robot.models import DataDrivenModel, ForwardModel, TailBeatModel
+from shoal.robot.motion import DataDrivenModel, TailBeatModel, build_model
 from shoal.robot.spec import Agility, Limits
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
+TEAMS = ("pursuer", "evader")
 
 
 @dataclass(frozen=True)
-class TeamContext:
-    """What a policy of one team needs to turn observations into that model's actions."""
+class Team:
+    """One team of an env, everything a policy or a learner needs to know about it.
 
-    team: str  # "pursuer" or "evader"
+    Agents ``first .. first + n_agents - 1`` of the env's agent axis (pursuers first, then the
+    evader). ``success`` says what this team counts as winning an episode: the pursuers win by
+    capture (terminated), the evader by escape (truncated without capture). ``model`` and
+    ``limits`` (per agent of the team) turn its actions into motion; ``state_dim`` is the
+    length of the env's global state for centralized critics.
+    """
+
+    name: Literal["pursuer", "evader"]
+    opponent: Literal["pursuer", "evader"]
+    first: int
     n_agents: int
     n_pursuers: int
     obs_kind: str  # "local" or "global"
     obs_dim: int
-    n_slots: int  # local observations: number of slots
+    n_slots: int  # local observations: number of slots; global: other robots
+    state_dim: int
+    discrete: bool
     model: TailBeatModel | DataDrivenModel
     limits: Limits  # [n_agents]
-    discrete: bool
     pool: tuple[float, float]
     dt: float
     capture_radius: float
 
     @property
+    def agents(self) -> slice:
+        """This team's slice of the env's agent axis."""
+        return slice(self.first, self.first + self.n_agents)
+
+    @property
     def action_shape(self) -> tuple[int, ...]:
+        """Per-agent action shape: () for grid indices, (A,) for continuous actions."""
         return () if self.discrete else (self.model.action_dim,)
 
     @property
@@ -110,13 +133,21 @@ class TeamContext:
         """Discrete: grid size; continuous: action dimension."""
         return self.model.n_discrete if self.discrete else self.model.action_dim
 
+    def success(self, terminated: torch.Tensor, truncated: torch.Tensor) -> torch.Tensor:
+        """This team's win [E] bool for finished episodes: capture (pursuers), escape (evader)."""
+        return terminated if self.name == "pursuer" else truncated & ~terminated
 
-def build_model(cfg: ScenarioConfig) -> TailBeatModel | DataDrivenModel:
-    """The scenario's motion model."""
-    if cfg.model == "tailbeat":
-        return TailBeatModel(dt=cfg.dt)
-    fwd = ForwardModel.load(cfg.dynamics_weights) if cfg.dynamics_weights else None
-    return DataDrivenModel(dt=cfg.dt, sigma_v=cfg.sigma_v, sigma_omega=cfg.sigma_omega, forward=fwd)
+    def describe(self) -> dict[str, Any]:
+        """The plain fields (no model or tensors): what a checkpoint records to check a match."""
+        keep = ("name", "n_agents", "n_pursuers", "obs_kind", "obs_dim", "n_slots")
+        out: dict[str, Any] = {k: getattr(self, k) for k in keep}
+        out.update(
+            state_dim=self.state_dim,
+            discrete=self.discrete,
+            n_actions=self.n_actions,
+            model=self.model.name,
+        )
+        return out
 
 
 class PursuitEnv:
@@ -129,33 +160,30 @@ class PursuitEnv:
         cfg: ScenarioConfig,
         num_envs: int = 1,
         device: str | torch.device = "cpu",
-        evader: str | Policy | None = "flee",
     ) -> None:
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.base_cfg = cfg
         self.cfg = cfg
         self.num_envs = num_envs
-        self.device = torch.device(device)
+        self.device = _check_device(device)
         self.n_pursuers = cfg.n_pursuers
         self.n_agents = cfg.n_pursuers + 1
         self.model = build_model(cfg)
         self.discrete = cfg.actions == "discrete"
         self.half = torch.tensor(cfg.pool, device=self.device) / 2
-        self.stage = -1
         self.gen = torch.Generator(device=self.device)
         self.sample_gen = torch.Generator(device=self.device)
+        # one generator per team for the policies the env holds (scripted policies draw
+        # from it); reseeded in place by reset(seed), saved by state_dict()
+        self.policy_gens = {t: torch.Generator(device=self.device) for t in TEAMS}
+        self.policies: dict[str, Policy] = {}
+        self.holds_position = {t: False for t in TEAMS}
         self._seed_all(0)
         self._set_limits()
         self.pose = torch.zeros(num_envs, self.n_agents, 3, device=self.device)
         self.steps = torch.zeros(num_envs, dtype=torch.long, device=self.device)
         self._obs: dict[str, torch.Tensor] | None = None
-        self.evader_name = (
-            evader if isinstance(evader, str) else getattr(evader, "__name__", "custom")
-        )
-        self._evader_spec = evader
-        self.evader_policy: Policy | None = None
-        self._make_evader_policy()
 
     # -- configuration --------------------------------------------------------------------
 
@@ -166,50 +194,58 @@ class PursuitEnv:
         )
         self.gen.manual_seed(a)
         self.sample_gen.manual_seed(b)
-        self.policy_seed = c
+        self.policy_gens["evader"].manual_seed(c)
+        self.policy_gens["pursuer"].manual_seed(c + 1)
 
     def _set_limits(self) -> None:
         c = self.cfg
         pursuer = Agility(
             c.pursuer_omega_max,
             c.pursuer_dd_min,
-            c.pursuer_turn_radius,
             c.pursuer_speed_factor,
             c.pursuer_yaw_factor,
         )
         evader = Agility(
             c.evader_omega_max,
             c.evader_dd_min,
-            c.evader_turn_radius,
             c.evader_speed_factor,
             c.evader_yaw_factor,
         )
         self.limits = Limits.from_agilities([pursuer] * self.n_pursuers + [evader], self.device)
 
-    def _make_evader_policy(self) -> None:
-        spec = self._evader_spec
-        if spec is None or spec == "agent":
-            self.evader_policy = None
-        elif callable(spec):
-            self.evader_policy = spec
-        else:
-            from shoal.policies import make_evader
-
-            g = torch.Generator(device=self.device).manual_seed(self.policy_seed)
-            self.evader_policy = make_evader(spec, self.context("evader"), generator=g)
-
     def set_task(self, **changes: Any) -> None:
-        """Change task parameters of the running env (used by the curriculum)."""
-        self.cfg = self.cfg.replace(**changes)
+        """Change task parameters (scenario fields) of the running env, e.g. the curriculum's
+        capture radius or evader agility. Agility applies at once, spawn rules at the next
+        reset of each env. Unknown fields or bad values raise ``ValueError``."""
+        data = {**to_dict(self.cfg), **changes}
+        self.cfg = from_dict(ScenarioConfig, data, f"scenario {self.base_cfg.name} (task)")
         self._set_limits()
 
-    def context(self, team: str) -> TeamContext:
-        """The :class:`TeamContext` of ``team`` ("pursuer" or "evader")."""
-        if team not in ("pursuer", "evader"):
-            raise ValueError(f"team must be 'pursuer' or 'evader', got {team!r}")
+    def set_policy(self, team: str, policy: Policy | None, holds_position: bool = False) -> None:
+        """Let the env play ``team`` with ``policy`` (observations [E, n, D] -> actions).
+
+        ``None`` hands the team back to the caller, who then passes its actions to
+        :meth:`step`. ``holds_position``: the team's robots keep their poses whatever they
+        play (the ``stationary`` evader). A policy may define ``reset_envs(mask [E] bool)``
+        (called when envs reset), and ``state_dict()`` / ``load_state_dict()`` (saved with the
+        env); its random draws should come from ``env.policy_gens[team]``.
+        """
+        _check_team(team)
+        if policy is None:
+            self.policies.pop(team, None)
+        else:
+            if not callable(policy):
+                raise ValueError(f"{team} policy must be callable, got {type(policy).__name__}")
+            self.policies[team] = policy
+        self.holds_position[team] = bool(holds_position)
+
+    def team(self, name: str) -> Team:
+        """The :class:`Team` record of ``name`` ("pursuer" or "evader")."""
+        _check_team(name)
         P = self.n_pursuers
-        n = P if team == "pursuer" else 1
-        sl = slice(0, P) if team == "pursuer" else slice(P, P + 1)
+        n = P if name == "pursuer" else 1
+        first = 0 if name == "pursuer" else P
+        sl = slice(first, first + n)
         lim = Limits(
             *(
                 t[sl]
@@ -222,23 +258,26 @@ class PursuitEnv:
             )
         )
         n_slots = (
-            (P - 1 if team == "pursuer" else P)
+            (P - 1 if name == "pursuer" else P)
             if self.cfg.observation == "local"
             else (self.n_agents - 1)
         )
-        return TeamContext(
-            team,
-            n,
-            P,
-            self.cfg.observation,
-            self.obs_dim(team),
-            n_slots,
-            self.model,
-            lim,
-            self.discrete,
-            tuple(self.cfg.pool),
-            self.cfg.dt,
-            self.cfg.capture_radius,
+        return Team(
+            name=name,
+            opponent="evader" if name == "pursuer" else "pursuer",
+            first=first,
+            n_agents=n,
+            n_pursuers=P,
+            obs_kind=self.cfg.observation,
+            obs_dim=self.obs_dim(name),
+            n_slots=n_slots,
+            state_dim=self.state_dim,
+            discrete=self.discrete,
+            model=self.model,
+            limits=lim,
+            pool=tuple(self.cfg.pool),
+            dt=self.cfg.dt,
+            capture_radius=self.cfg.capture_radius,
         )
 
     def obs_dim(self, team: str) -> int:
@@ -250,12 +289,62 @@ class PursuitEnv:
 
     @property
     def state_dim(self) -> int:
+        """Length of :meth:`state` per env: 4 N."""
         return 4 * self.n_agents
 
     @property
+    def external_teams(self) -> tuple[str, ...]:
+        """The teams whose actions the caller passes to :meth:`step`."""
+        return tuple(t for t in TEAMS if t not in self.policies)
+
+    @property
     def controls_evader(self) -> bool:
-        """True when the caller supplies the evader's actions (evader="agent")."""
-        return self.evader_policy is None
+        """True when the caller supplies the evader's actions."""
+        return "evader" not in self.policies
+
+    # -- state ----------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """Every piece of env state (poses, step counters, the last observations, the task,
+        every RNG stream, the held policies' own state): :meth:`load_state_dict` continues
+        bitwise."""
+        out: dict[str, Any] = {
+            "pose": self.pose.clone(),
+            "steps": self.steps.clone(),
+            "obs": None if self._obs is None else {k: v.clone() for k, v in self._obs.items()},
+            "task": to_dict(self.cfg),
+            "gen": self.gen.get_state(),
+            "sample_gen": self.sample_gen.get_state(),
+            "policy_gens": {t: g.get_state() for t, g in self.policy_gens.items()},
+            "policies": {},
+        }
+        for t, pol in self.policies.items():
+            sd = getattr(pol, "state_dict", None)
+            if callable(sd):
+                out["policies"][t] = sd()
+        return out
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` saved (same scenario, batch size and policies)."""
+        pose = state["pose"]
+        if tuple(pose.shape) != tuple(self.pose.shape):
+            raise ValueError(
+                f"env state holds poses {tuple(pose.shape)}, this env has {tuple(self.pose.shape)}"
+            )
+        self.cfg = from_dict(ScenarioConfig, state["task"], "env state (task)")
+        self._set_limits()
+        self.pose = pose.clone().to(self.device)
+        self.steps = state["steps"].clone().to(self.device)
+        obs = state["obs"]
+        self._obs = None if obs is None else {k: v.clone() for k, v in obs.items()}
+        self.gen.set_state(state["gen"])
+        self.sample_gen.set_state(state["sample_gen"])
+        for t, g in self.policy_gens.items():
+            g.set_state(state["policy_gens"][t])
+        for t, sd in state.get("policies", {}).items():
+            pol = self.policies.get(t)
+            if pol is not None and callable(getattr(pol, "load_state_dict", None)):
+                pol.load_state_dict(sd)
 
     # -- core API ---------------------------------------------------------------------------
 
@@ -263,11 +352,17 @@ class PursuitEnv:
         """Reset every env. Returns (observations, info)."""
         if seed is not None:
             self._seed_all(seed)
-            self._make_evader_policy()
         all_envs = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         self._reset_envs(all_envs)
+        self._notify_reset(all_envs)
         self._obs = self._observe()
         return self._obs, {"pose": self.pose.clone()}
+
+    def _notify_reset(self, mask: torch.Tensor) -> None:
+        for pol in self.policies.values():
+            hook = getattr(pol, "reset_envs", None)
+            if callable(hook):
+                hook(mask)
 
     def _spawn(self, n: int) -> torch.Tensor:
         """Spawn poses [n, N, 3]: inside the pool away from walls, evader far from pursuers."""
@@ -325,43 +420,85 @@ class PursuitEnv:
         """Global state [E, 4N] for centralized critics."""
         return global_state(self.pose)
 
-    def _split_actions(self, actions) -> torch.Tensor:
-        P = self.n_pursuers
-        if isinstance(actions, dict):
-            a_p = torch.as_tensor(actions["pursuer"], device=self.device)
-            a_e = actions.get("evader")
-        else:
-            a = torch.as_tensor(actions, device=self.device)
-            if a.shape[1] == self.n_agents and not self.controls_evader:
-                raise ValueError("this env plays a scripted evader: pass pursuers' actions only")
-            a_p, a_e = (a[:, :P], a[:, P:]) if a.shape[1] == self.n_agents else (a, None)
-        if a_e is None:
-            if self.controls_evader:
-                raise ValueError('evader="agent": pass {"pursuer": ..., "evader": ...} actions')
-            a_e = self.evader_policy(self._obs["evader"])
-        a_e = torch.as_tensor(a_e, device=self.device)
-        want = (self.num_envs, P) + (() if self.discrete else (self.model.action_dim,))
-        if tuple(a_p.shape) != want:
-            raise ValueError(f"pursuer actions: expected shape {want}, got {tuple(a_p.shape)}")
+    def _team_actions(self, team: str, a: Any) -> torch.Tensor:
+        """Validate one team's actions: [E, n] grid indices or [E, n, A] finite floats."""
+        n = self.n_pursuers if team == "pursuer" else 1
+        try:
+            a = torch.as_tensor(a, device=self.device)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"{team} actions: not a tensor of numbers ({exc})") from None
+        want = (self.num_envs, n) + (() if self.discrete else (self.model.action_dim,))
+        if team == "evader" and tuple(a.shape) != want and a.numel() == int(np.prod(want)):
+            a = a.reshape(want)  # [E], [E, A] or [E, 1, ...] for the single evader
+        if tuple(a.shape) != want:
+            kind = "grid indices" if self.discrete else "actions in [-1, 1]"
+            raise ValueError(
+                f"{team} actions: expected shape {want} ({kind}), got {tuple(a.shape)}"
+            )
+        if a.dtype == torch.bool or a.is_complex():
+            raise ValueError(f"{team} actions: expected numbers, got dtype {a.dtype}")
         if self.discrete:
-            a_p, a_e = a_p.long(), a_e.long()
-        else:
-            a_p, a_e = a_p.float(), a_e.float()
-        return torch.cat([a_p, a_e.reshape(self.num_envs, 1, *a_p.shape[2:])], dim=1)
+            if a.is_floating_point():
+                bad = ~torch.isfinite(a) | (a != a.round())
+                if bool(bad.any()):
+                    raise ValueError(_where(team, bad, a, "is not an integer grid index"))
+            a = a.long()
+            bad = (a < 0) | (a >= self.model.n_discrete)
+            if bool(bad.any()):
+                raise ValueError(
+                    _where(team, bad, a, f"is outside the grid [0, {self.model.n_discrete})")
+                )
+            return a
+        a = a.float()
+        bad = ~torch.isfinite(a)
+        if bool(bad.any()):
+            raise ValueError(_where(team, bad.flatten(2).any(-1), a, "is not finite"))
+        return a
 
-    def step(self, actions):
+    def _joint_actions(self, actions: Any) -> torch.Tensor:
+        """Every agent's actions [E, N] or [E, N, A], from the caller and the held policies."""
+        ext = self.external_teams
+        if isinstance(actions, dict):
+            unknown = [k for k in actions if k not in TEAMS]
+            if unknown:
+                raise ValueError(f"actions for unknown team {unknown[0]!r}; teams are {TEAMS}")
+            given = {k: v for k, v in actions.items() if v is not None}
+        elif len(ext) == 1:
+            given = {ext[0]: actions}
+        else:
+            raise ValueError(
+                "no policy plays either team: pass {'pursuer': ..., 'evader': ...} actions"
+                if ext
+                else "the env plays both teams: call step(None) or step({})"
+            )
+        for t in given:
+            if t in self.policies:
+                raise ValueError(f"the env plays the {t} team itself: pass only {list(ext)}")
+        missing = [t for t in ext if t not in given]
+        if missing:
+            raise ValueError(f"missing actions for the {missing[0]} team (no policy plays it)")
+        parts = []
+        for t in TEAMS:
+            a = given[t] if t in given else self.policies[t](self._obs[t])
+            parts.append(self._team_actions(t, a))
+        return torch.cat(parts, dim=1)
+
+    def step(self, actions: Any = None):
         """Advance every env one decision step (dt seconds).
 
-        actions: pursuers' actions [E, P, 2] (continuous) / [E, P] (discrete), or a dict
-        {"pursuer": ..., "evader": ...} when evader="agent".
+        actions: the external team's actions ([E, n, 2] continuous / [E, n] discrete), or a
+        dict {"pursuer": ..., "evader": ...} of the external teams' actions.
         Returns (observations dict, rewards [E, N], terminated [E], truncated [E], info).
         """
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
-        act = self._split_actions(actions)
+        act = self._joint_actions({} if actions is None else actions)
         new = self.model.step(self.pose, act, self.limits, self.gen)  # a fresh tensor
-        if getattr(self.evader_policy, "holds_position", False):  # the stationary evader
-            new[:, self.n_pursuers :] = self.pose[:, self.n_pursuers :]
+        P = self.n_pursuers
+        if self.holds_position["evader"]:
+            new[:, P:] = self.pose[:, P:]
+        if self.holds_position["pursuer"]:
+            new[:, :P] = self.pose[:, :P]
         xy = new[..., :2]
         x, y = new[..., 0], new[..., 1]
         hx, hy = self.half.tolist()  # per coordinate: broadcasts over the trailing 2 are slow
@@ -369,15 +506,11 @@ class PursuitEnv:
         x.clamp_(-hx, hx)
         y.clamp_(-hy, hy)
         self.pose = new
-        P = self.n_pursuers
         c = self.cfg
         obs = self._observe()
-        if c.observation == "local" and not c.mask_evader:
-            d_pe = obs["pursuer"][..., SELF_DIM + 2]  # [E, P]: the evader's distance field
-        else:
-            dx = new[:, :P, 0] - new[:, P:, 0]
-            dy = new[:, :P, 1] - new[:, P:, 1]
-            d_pe = torch.mul(dx, dx).addcmul_(dy, dy).sqrt_()
+        dx = new[:, :P, 0] - new[:, P:, 0]
+        dy = new[:, :P, 1] - new[:, P:, 1]
+        d_pe = torch.mul(dx, dx).addcmul_(dy, dy).sqrt_()  # [E, P], m
         captured = (d_pe <= c.capture_radius).any(1)
         rewards = compute_rewards(
             c.reward,
@@ -422,11 +555,13 @@ class PursuitEnv:
                 info["final_observation"] = {k: v.clone() for k, v in obs.items()}
                 for k in obs:
                     obs[k].index_copy_(0, idx, fresh[k])
+            self._notify_reset(done)
         self._obs = obs
         return obs, rewards, terminated, truncated, info
 
     def sample_actions(self, team: str = "pursuer") -> torch.Tensor:
         """Valid random actions for ``team``: [E, n, 2] in [-1, 1] or [E, n] grid indices."""
+        _check_team(team)
         n = self.n_pursuers if team == "pursuer" else 1
         if self.discrete:
             return torch.randint(
@@ -442,22 +577,47 @@ class PursuitEnv:
         return u * 2 - 1
 
 
+def _check_team(team: str) -> None:
+    if team not in TEAMS:
+        raise ValueError(f"team must be 'pursuer' or 'evader', got {team!r}")
+
+
+def _where(team: str, bad: torch.Tensor, a: torch.Tensor, what: str) -> str:
+    """Error text naming the first bad (env slot, agent) of a [E, n] mask."""
+    e, i = (int(v) for v in bad.nonzero()[0][:2])
+    value = a[e, i].tolist()
+    agent = f"{team}_{i}"
+    return f"{team} actions: env slot {e}, agent {agent}: action {value} {what}"
+
+
+def _check_device(device: str | torch.device) -> torch.device:
+    """A usable torch device, or ValueError naming what this torch build offers."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device {device!r}: not a torch device ({exc})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: this torch build has no CUDA device; use cpu")
+    if dev.type not in ("cpu", "cuda", "mps"):
+        raise ValueError(f"device {device!r}: use cpu or cuda")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device {device!r}: MPS is not available here; use cpu")
+    return dev
+
+
 def make_env(
     scenario: str | ScenarioConfig = "p2",
     num_envs: int = 1,
     device: str | torch.device = "cpu",
-    evader: str | Policy | None = "flee",
-    stage: int = -1,
     **overrides: Any,
 ) -> PursuitEnv:
     """Build a :class:`PursuitEnv`; ``overrides`` are scenario fields (validated).
 
-    ``stage`` selects a curriculum stage (default -1: the full task).
+    No team has a policy: pass both teams' actions to ``step`` or give one with
+    :meth:`PursuitEnv.set_policy` (``shoal.make.make_env`` does so by name).
     """
     cfg = load_scenario(scenario, overrides)
-    env = PursuitEnv(cfg, num_envs=num_envs, device=device, evader=evader)
-    if stage != -1:
-        from shoal.env.curriculum import apply_stage
+    return PursuitEnv(cfg, num_envs=num_envs, device=device)
 
-        apply_stage(env, stage)
-    return env
+
+__all__ = ["TEAMS", "Policy", "PursuitEnv", "Team", "build_model", "make_env"]

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import torch
 
-from shoal.robot.models import wrap_angle
+from shoal.robot.motion import wrap_angle
 
 SELF_DIM = 4
 TARGET_DIM = 6
@@ -55,6 +55,48 @@ class LocalLayout:
         slots = slots.reshape(*obs.shape[:-1], self.n_slots, SLOT_DIM)
         mask = obs[..., k0 + self.n_slots * SLOT_DIM :]
         return s, t, slots, mask
+
+
+@dataclass(frozen=True)
+class GlobalLayout:
+    """Where each block sits in a global (P1) observation: x, y, psi, then M distances, then
+    M bearings (rad) to the other robots in agent order."""
+
+    n_others: int
+
+    @staticmethod
+    def for_dim(obs_dim: int) -> GlobalLayout:
+        """The layout of a global observation of length ``obs_dim`` = 3 + 2 M."""
+        if obs_dim < 3 or (obs_dim - 3) % 2:
+            raise ValueError(f"a global observation has length 3 + 2 M, got {obs_dim}")
+        return GlobalLayout((obs_dim - 3) // 2)
+
+    @property
+    def dim(self) -> int:
+        """Observation length 3 + 2 M."""
+        return 3 + 2 * self.n_others
+
+    @property
+    def angle_dim(self) -> int:
+        """Length of :meth:`angle_features`: 4 + 3 M."""
+        return 4 + 3 * self.n_others
+
+    def split(
+        self, obs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """obs [..., dim] -> (xy [..., 2] m, psi [..., 1] rad, distances [..., M] m,
+        bearings [..., M] rad)."""
+        m = self.n_others
+        return obs[..., :2], obs[..., 2:3], obs[..., 3 : 3 + m], obs[..., 3 + m :]
+
+    def angle_features(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs [..., 3 + 2M] -> [..., 4 + 3M]: psi and the bearings as (cos, sin), so that the
+        features are continuous across +-pi."""
+        xy, psi, dist, bearing = self.split(obs)
+        return torch.cat(
+            [xy, torch.cos(psi), torch.sin(psi), dist, torch.cos(bearing), torch.sin(bearing)],
+            -1,
+        )
 
 
 # -- fast builders ----------------------------------------------------------------------------
@@ -303,8 +345,72 @@ def decode_positions(obs: torch.Tensor, kind: str, n_slots: int):
         )
         return own, target, sw, mask
     own = obs[..., :3]
-    m = (obs.shape[-1] - 3) // 2
-    dist, bearing = obs[..., 3 : 3 + m], obs[..., 3 + m :]
-    ang = own[..., 2:3] + bearing
+    _, psi, dist, bearing = GlobalLayout.for_dim(obs.shape[-1]).split(obs)
+    ang = psi + bearing
     xy = own[..., None, :2] + dist[..., None] * torch.stack([torch.cos(ang), torch.sin(ang)], -1)
     return own, xy[..., -1, :], xy, torch.ones_like(dist)
+
+
+# -- decoding on "rows" ---------------------------------------------------------------------
+# The scripted policies run inside every env step. Their per-robot quantities are rows [R]
+# over the R = E n robots (env-major), so every op is one contiguous vectorized kernel: the
+# batch-first [E, n, ...] formulation spends most of its time on tiny trailing dims.
+
+
+class Rows:
+    """Decoded observations as rows over R = E n robots (world frame).
+
+    xy [2, R] (own position), psi, c, s [R] (own heading and its cos/sin), slots [2, K, R]
+    (slot positions), mask [K, R] (1 where the slot holds a robot).
+    """
+
+    __slots__ = ("E", "n", "xy", "psi", "c", "s", "slots", "mask")
+
+    def __init__(self, E, n, xy, psi, c, s, slots, mask) -> None:
+        self.E, self.n = E, n
+        self.xy, self.psi, self.c, self.s = xy, psi, c, s
+        self.slots, self.mask = slots, mask
+
+
+_COLS_CACHE: dict[tuple, torch.Tensor] = {}
+
+
+def _columns(kind: str, dim: int, n_slots: int, device) -> torch.Tensor:
+    """Observation columns decode_rows reads: local: x, y, cos, sin, the slots' dx (K), dy
+    (K) and the mask (K); global: every column."""
+    key = (kind, dim, n_slots, torch.device(device))
+    if key not in _COLS_CACHE:
+        if kind == "local":
+            k0, K = SELF_DIM + TARGET_DIM, n_slots
+            fx = [k0 + SLOT_DIM * k for k in range(K)]
+            cols = [0, 1, 2, 3, *fx, *(c + 1 for c in fx), *range(k0 + K * SLOT_DIM, dim)]
+        else:
+            cols = list(range(dim))
+        _COLS_CACHE[key] = torch.tensor(cols, dtype=torch.long, device=device)
+    return _COLS_CACHE[key]
+
+
+def decode_rows(obs: torch.Tensor, kind: str, n_slots: int) -> Rows:
+    """The own pose and slots of :func:`decode_positions` for observations [E, n, D], as
+    :class:`Rows` (world frame)."""
+    E, n, D = obs.shape
+    K = n_slots
+    # the needed columns as contiguous rows [C, R]: an index_select along the transposed
+    # view's first dim is ~3x faster than a transposing copy
+    o = torch.index_select(obs.reshape(E * n, D).t(), 0, _columns(kind, D, K, obs.device))
+    if kind == "local":
+        x, y, c_obs, s_obs = o[:4]
+        psi = torch.atan2(s_obs, c_obs)
+        c, s = torch.cos(psi), torch.sin(psi)
+        fx, fy = o[4 : 4 + K], o[4 + K : 4 + 2 * K]
+        world = torch.empty(2, K, E * n, dtype=o.dtype, device=o.device)  # own + R(psi) f
+        wx, wy = world
+        torch.addcmul(x, c, fx, out=wx).addcmul_(s, fy, value=-1)
+        torch.addcmul(y, s, fx, out=wy).addcmul_(c, fy)
+        return Rows(E, n, o[0:2], psi, c, s, world, o[4 + 2 * K :])
+    psi = o[2]
+    m = GlobalLayout.for_dim(D).n_others
+    ang = o[3 + m :] + psi  # [m, R]
+    dist = o[3 : 3 + m]
+    world = torch.stack([torch.cos(ang), torch.sin(ang)]).mul_(dist).add_(o[0:2, None])
+    return Rows(E, n, o[0:2], psi, torch.cos(psi), torch.sin(psi), world, torch.ones_like(dist))

@@ -8,7 +8,7 @@ Agents
 ``pursuer_0`` .. ``pursuer_{P-1}`` (core indices 0..P-1) and, with ``evader="agent"``,
 ``evader_0`` (core index P). Otherwise the evader is played by the named scripted evader
 (``"flee"``, ``"sampling"``, ``"random"``, ``"stationary"``, ... as accepted by
-:func:`~shoal.env.core.make_env`) or by a callable from evader observations [E, 1, De] to
+:func:`shoal.make.make_env`) or by a callable from evader observations [E, 1, De] to
 evader actions ([E, 1, 2] continuous, [E, 1] discrete).
 
 Spaces
@@ -48,7 +48,8 @@ import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from shoal.env.core import Policy, PursuitEnv, make_env
+from shoal.env.core import Policy, PursuitEnv
+from shoal.make import make_env
 
 __all__ = ["ShoalParallelEnv", "parallel_env"]
 
@@ -234,7 +235,7 @@ def parallel_env(
     ``evader``: a scripted evader's name, a callable (evader observations [E, 1, De] ->
     actions), or ``"agent"`` to make ``evader_0`` a PettingZoo agent. ``seed`` seeds the first
     ``reset()`` that is given none. ``overrides`` are scenario fields (e.g. ``max_steps=50``,
-    ``actions="discrete"``), validated by :func:`~shoal.env.core.make_env`.
+    ``actions="discrete"``), validated by :func:`shoal.make.make_env`.
     """
     core = make_env(scenario, num_envs=1, evader=evader, **overrides)
     return ShoalParallelEnv(core, seed=seed)

@@ -1,11 +1,11 @@
-"""Scripted opponents and teams (SPEC 3), and the registry that names them.
+"""Everything that acts: scripted opponents and teams (SPEC 3), learned actors, their loaders.
 
 Every policy is a plain callable from one team's observations [E, n, D] to that team's actions
-([E, n, 2] continuous or [E, n] discrete), built for a :class:`shoal.env.core.TeamContext`.
-Users plug in their own callable anywhere a policy is named.
+([E, n, 2] continuous or [E, n] discrete), built for a :class:`shoal.env.core.Team`. Users plug
+in their own callable anywhere a policy is named; :mod:`shoal.make` resolves names.
 """
 
-from shoal.policies.evaders import EVADERS, make_evader
+from shoal.policies.evaders import EVADERS, HOLDS_POSITION, make_evader
 from shoal.policies.pursuers import PURSUERS, make_pursuers
 
-__all__ = ["EVADERS", "PURSUERS", "make_evader", "make_pursuers"]
+__all__ = ["EVADERS", "HOLDS_POSITION", "PURSUERS", "make_evader", "make_pursuers"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from shoal.env.observations import SELF_DIM, SLOT_DIM, TARGET_DIM, decode_positions
+from shoal.env.observations import Rows, decode_positions
 from shoal.robot.tracker import TrackerGains, _waypoint_velocity, track
 
 _HALF_CACHE: dict[tuple, torch.Tensor] = {}
@@ -52,70 +52,6 @@ def wall_distances(xy: torch.Tensor, pool) -> torch.Tensor:
     """Distances [..., 4] from xy [..., 2] to the walls (+x, -x, +y, -y), m."""
     hx, hy = pool[0] / 2, pool[1] / 2
     return torch.stack([hx - xy[..., 0], xy[..., 0] + hx, hy - xy[..., 1], xy[..., 1] + hy], -1)
-
-
-# -- the same on "rows" -------------------------------------------------------------------------
-# The scripted policies run inside every env step. Their per-robot quantities are rows [R]
-# over the R = E n robots (env-major), so every op is one contiguous vectorized kernel: the
-# batch-first [E, n, ...] formulation spends most of its time on tiny trailing dims.
-
-
-class Rows:
-    """Decoded observations as rows over R = E n robots (world frame).
-
-    xy [2, R] (own position), psi, c, s [R] (own heading and its cos/sin), slots [2, K, R]
-    (slot positions), mask [K, R] (1 where the slot holds a robot).
-    """
-
-    __slots__ = ("E", "n", "xy", "psi", "c", "s", "slots", "mask")
-
-    def __init__(self, E, n, xy, psi, c, s, slots, mask) -> None:
-        self.E, self.n = E, n
-        self.xy, self.psi, self.c, self.s = xy, psi, c, s
-        self.slots, self.mask = slots, mask
-
-
-_COLS_CACHE: dict[tuple, torch.Tensor] = {}
-
-
-def _columns(kind: str, dim: int, n_slots: int, device) -> torch.Tensor:
-    """Observation columns decode_rows reads: local: x, y, cos, sin, the slots' dx (K), dy
-    (K) and the mask (K); global: every column."""
-    key = (kind, dim, n_slots, torch.device(device))
-    if key not in _COLS_CACHE:
-        if kind == "local":
-            k0, K = SELF_DIM + TARGET_DIM, n_slots
-            fx = [k0 + SLOT_DIM * k for k in range(K)]
-            cols = [0, 1, 2, 3, *fx, *(c + 1 for c in fx), *range(k0 + K * SLOT_DIM, dim)]
-        else:
-            cols = list(range(dim))
-        _COLS_CACHE[key] = torch.tensor(cols, dtype=torch.long, device=device)
-    return _COLS_CACHE[key]
-
-
-def decode_rows(ctx, obs: torch.Tensor) -> Rows:
-    """The own pose and slots of :func:`decode` for observations [E, n, D], as :class:`Rows`."""
-    E, n, D = obs.shape
-    K = ctx.n_slots
-    # the needed columns as contiguous rows [C, R]: an index_select along the transposed
-    # view's first dim is ~3x faster than a transposing copy
-    o = torch.index_select(obs.reshape(E * n, D).t(), 0, _columns(ctx.obs_kind, D, K, obs.device))
-    if ctx.obs_kind == "local":
-        x, y, c_obs, s_obs = o[:4]
-        psi = torch.atan2(s_obs, c_obs)
-        c, s = torch.cos(psi), torch.sin(psi)
-        fx, fy = o[4 : 4 + K], o[4 + K : 4 + 2 * K]
-        world = torch.empty(2, K, E * n, dtype=o.dtype, device=o.device)  # own + R(psi) f
-        wx, wy = world
-        torch.addcmul(x, c, fx, out=wx).addcmul_(s, fy, value=-1)
-        torch.addcmul(y, s, fx, out=wy).addcmul_(c, fy)
-        return Rows(E, n, o[0:2], psi, c, s, world, o[4 + 2 * K :])
-    psi = o[2]
-    m = (D - 3) // 2
-    ang = o[3 + m :] + psi  # [m, R]
-    dist = o[3 : 3 + m]
-    world = torch.stack([torch.cos(ang), torch.sin(ang)]).mul_(dist).add_(o[0:2, None])
-    return Rows(E, n, o[0:2], psi, torch.cos(psi), torch.sin(psi), world, torch.ones_like(dist))
 
 
 def steer_rows(ctx, rows: Rows, waypoint: torch.Tensor, cruise: float = 0.45) -> torch.Tensor:

@@ -9,10 +9,10 @@ from collections.abc import Callable
 
 import torch
 
+from shoal.env.observations import decode_rows
 from shoal.policies.common import (
     _half_pool,
     decode,
-    decode_rows,
     random_actions,
     steer_rows,
     wall_distances,
@@ -20,19 +20,18 @@ from shoal.policies.common import (
 
 
 def stationary(ctx, generator=None):
-    """Holds its place: the policy is marked ``holds_position`` and the env keeps its pose.
+    """Holds its place: declared in :data:`HOLDS_POSITION`, so the env keeps its pose.
 
-    Its actions (the slowest, tightest command: f = 0.5 Hz, b = +30 deg for the data-driven
-    model, the tightest turn at dd_min for the tail-beat model) are what a real fish that
-    cannot stop swimming would play; the env does not move it, so "stationary" means
-    stationary for every motion model."""
-    index = 6 if ctx.model.name == "datadriven" else 12  # grid (f=0.5, b=+30) / (+dpsi, dd_min)
+    Its actions (``model.hold_index()``, the slowest, tightest command: f = 0.5 Hz, b = +30 deg
+    for the data-driven model, the tightest turn at dd_min for the tail-beat model) are what a
+    real fish that cannot stop swimming would play; the env does not move it, so "stationary"
+    means stationary for every motion model."""
+    index = ctx.model.hold_index()
 
     def act(obs: torch.Tensor) -> torch.Tensor:
         idx = torch.full(obs.shape[:2], index, dtype=torch.long, device=obs.device)
         return ctx.model.grid_action(idx, ctx.discrete)
 
-    act.holds_position = True  # the env keeps this evader's pose fixed
     return act
 
 
@@ -45,17 +44,9 @@ def random(ctx, generator=None):
     return act
 
 
-def flee_direction(ctx, own_xy, pursuers_xy, mask, wall_gain: float = 0.5):
-    """Unit escape direction [E, n, 2]: inverse-square repulsion from pursuers and walls."""
-    K = pursuers_xy.shape[-2]
-    xy = own_xy.reshape(-1, 2).t()
-    slots = pursuers_xy.reshape(-1, K, 2).permute(2, 1, 0)
-    m = mask.reshape(-1, K).t().to(own_xy.dtype)
-    return _flee_rows(ctx, xy, slots, m, wall_gain).t().reshape(own_xy.shape)
-
-
 def _flee_rows(ctx, xy, slots, mask, wall_gain: float = 0.5):
-    """:func:`flee_direction` on rows: xy [2, R], slots [2, K, R], mask [K, R] -> [2, R]."""
+    """Unit escape direction [2, R] on rows (inverse-square repulsion from the pursuers and
+    the walls): xy [2, R], slots [2, K, R], mask [K, R]."""
     d = xy[:, None] - slots  # away from each pursuer
     dx, dy = d
     r = torch.mul(dx, dx).addcmul_(dy, dy).sqrt_().clamp_(min=1e-3)
@@ -73,7 +64,7 @@ def flee(ctx, generator=None):
     """Repulsion from every pursuer (inverse-square) plus wall repulsion, at full speed."""
 
     def act(obs: torch.Tensor) -> torch.Tensor:
-        rows = decode_rows(ctx, obs)  # the decode + flee_direction + steer of rows over envs
+        rows = decode_rows(obs, ctx.obs_kind, ctx.n_slots)  # decode, flee and steer on rows
         direction = _flee_rows(ctx, rows.xy, rows.slots, rows.mask)
         return steer_rows(ctx, rows, direction.add_(rows.xy), cruise=0.5)
 
@@ -139,13 +130,13 @@ EVADERS: dict[str, Callable] = {
 }
 
 
-def make_evader(name: str, ctx, generator: torch.Generator | None = None):
-    """A scripted (or shipped learned) evader by name, for the evader team's context."""
-    if name in EVADERS:
-        return EVADERS[name](ctx, generator)
-    if name == "adversarial":
-        from shoal.policies.learned import load_adversarial
+# Evaders whose robots the env keeps in place whatever they play (a declared property,
+# passed to ``PursuitEnv.set_policy(..., holds_position=True)`` by ``shoal.make``).
+HOLDS_POSITION = frozenset({"stationary"})
 
-        return load_adversarial(ctx)
-    allowed = [*EVADERS, "adversarial"]
-    raise ValueError(f"unknown evader {name!r}; choose one of {', '.join(allowed)}")
+
+def make_evader(name: str, ctx, generator: torch.Generator | None = None):
+    """A scripted evader by name, for the evader team ``ctx`` (a :class:`Team`)."""
+    if name not in EVADERS:
+        raise ValueError(f"unknown evader {name!r}; choose one of {', '.join(EVADERS)}")
+    return EVADERS[name](ctx, generator)

@@ -1,76 +1,259 @@
-"""The shipped learned evader ("adversarial") and the tool that exports it from a run.
+"""Learned policies, one home: load a run folder's team or an exported actor file, and act.
 
-The weights file holds only the evader's actor (a mean-embedding actor over the pursuers it
-sees), so it plays against any number of pursuers. It was trained by the project's own
-command (configs/experiments/p2_evader.yaml: self-play against learned pursuers, see
-docs/learning.md for the recipe) and exported with :func:`export_evader`.
+A run's checkpoint holds its actor's weights and the record that rebuilds the network
+(:func:`shoal.policies.actors.actor_record`), so nothing here needs a learner. The shipped
+``adversarial`` evader is such an exported actor file (``policies/data/adversarial.pt``);
+:func:`export_actor` writes one from any run.
 """
 
 from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import torch
+from torch import nn
 
-from shoal.algos.nets import Actor, ObsEncoder
-from shoal.checkpoint import load_checkpoint, save_checkpoint
+from shoal.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from shoal.config import ConfigError, ExperimentConfig, from_dict
+from shoal.env.core import Team
+from shoal.policies.actors import Actor, build_actor
 
-ADVERSARIAL = resources.files("shoal.policies") / "data" / "adversarial.pt"
+ADVERSARIAL = Path(str(resources.files("shoal.policies") / "data" / "adversarial.pt"))
+PACKAGE_DIR = Path(str(resources.files("shoal")))
 
 
-def export_evader(run_dir: str | Path, out: str | Path = str(ADVERSARIAL)) -> Path:
-    """Write the evader actor of an evader-training run as a small weights file."""
-    blob = load_checkpoint(Path(run_dir) / "checkpoints" / "last.pt")
-    if blob["config"]["train"]["team"] != "evader":
-        raise ValueError(f"{run_dir} trained the pursuer team, not an evader")
-    spec = blob["spec"]
-    params = blob["config"]["algo"]["params"]
+class LearnedPolicy:
+    """A trained actor as a team policy: observations [E, n, D] -> its most likely actions
+    ([E, n] grid indices or [E, n, A] in [-1, 1]), without gradients."""
+
+    def __init__(self, actor: nn.Module, name: str = "learned", grid: Any = None) -> None:
+        self.actor = actor.eval()
+        self.__name__ = name
+        self.grid = grid  # a motion model: play a grid actor's choices as continuous actions
+
+    @torch.no_grad()
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs [E, n, D] -> actions."""
+        out = self.actor.mode(obs)
+        return out if self.grid is None else self.grid.grid_action(out, False)
+
+
+def _policy(actor: nn.Module, record: dict[str, Any], team: Team, name: str) -> LearnedPolicy:
+    grid = team.model if record["kwargs"]["discrete"] and not team.discrete else None
+    return LearnedPolicy(actor, name=name, grid=grid)
+
+
+def fit_actor_to_team(record: dict[str, Any], weights: dict, team: Team, source: str) -> nn.Module:
+    """Rebuild an actor for ``team``; a mean-embedding actor adapts to the team size, and a
+    grid (discrete) actor may play a continuous-action scenario through the model's grid.
+
+    Raises ValueError when the actor cannot play this team (other observation kind or
+    action encoding, or a fixed-size actor at another team size).
+    """
+    kw = record["kwargs"]
+    if kw["obs_kind"] != team.obs_kind:
+        raise ValueError(
+            f"{source}: the policy reads {kw['obs_kind']} observations; this scenario gives "
+            f"{team.obs_kind} ones"
+        )
+    grid_on_continuous = (
+        kw["discrete"] and not team.discrete and int(kw["n_actions"]) == team.model.n_discrete
+    )
+    if not grid_on_continuous and (
+        bool(kw["discrete"]) != team.discrete or int(kw["n_actions"]) != team.n_actions
+    ):
+        enc = "discrete" if kw["discrete"] else "continuous"
+        raise ValueError(
+            f"{source}: the policy plays {enc} actions ({kw['n_actions']}); this scenario "
+            f"needs {'discrete' if team.discrete else 'continuous'} ({team.n_actions}): "
+            "set actions= to match"
+        )
+    changes: dict[str, Any] = {}
+    if record["kind"] == "Actor" and team.obs_kind == "local":
+        changes = {"n_slots": team.n_slots, "obs_dim": team.obs_dim}
+    elif int(kw["obs_dim"]) != team.obs_dim or int(kw.get("n_agents", team.n_agents)) != (
+        team.n_agents
+    ):
+        raise ValueError(
+            f"{source}: policy expects observations of length {kw['obs_dim']} for "
+            f"{kw.get('n_agents', '?')} agents; the env gives {team.obs_dim} for "
+            f"{team.n_agents} (only mean-embedding actors on local observations change size)"
+        )
+    actor = build_actor(record, **changes)
+    try:
+        actor.load_state_dict(weights)
+    except RuntimeError as exc:
+        raise ValueError(f"{source}: weights do not fit the actor ({_first_line(exc)})") from None
+    return actor.eval()
+
+
+class TrainedTeam:
+    """A trained team's decentralized actors (a run folder's ``checkpoints/*.pt``).
+
+    ``policy_for(team)`` gives the batched callable obs [E, n, D] -> actions for a
+    :class:`~shoal.env.core.PursuitEnv` team (rebuilt for its team size where the actor
+    allows); ``act(observations)`` maps the PettingZoo adapter's observation dict (entries
+    ``pursuer_i`` / ``evader_0``: arrays [D]) to an action dict.
+    """
+
+    def __init__(
+        self,
+        record: dict[str, Any],
+        weights: dict,
+        cfg: ExperimentConfig,
+        team: dict[str, Any],
+        source: str,
+    ) -> None:
+        self.record = record
+        self.weights = weights
+        self.cfg = cfg
+        self.team = team  # Team.describe() of the team it was trained as
+        self.team_name: str = team["name"]
+        self.source = source
+        self.actor = build_actor(record).eval()
+        self.actor.load_state_dict(weights)
+
+    def policy_for(self, team: Team) -> LearnedPolicy:
+        """The batched policy for ``team`` of an env."""
+        if team.name != self.team_name:
+            raise ValueError(
+                f"{self.source} trained the {self.team_name} team; it cannot play {team.name}"
+            )
+        actor = fit_actor_to_team(self.record, self.weights, team, self.source)
+        return _policy(actor, self.record, team, f"run:{self.cfg.name}")
+
+    @torch.no_grad()
+    def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray | int]:
+        """{agent: observation [D]} -> {agent: action} for this team's agents present."""
+        prefix = f"{self.team_name}_"
+        names = [k for k in observations if k.startswith(prefix)]
+        try:
+            names.sort(key=lambda k: int(k[len(prefix) :]))
+        except ValueError:
+            bad = next(k for k in names if not k[len(prefix) :].isdigit())
+            raise ValueError(
+                f"observation key {bad!r}: expected {prefix}<index>, e.g. {prefix}0"
+            ) from None
+        if not names:
+            return {}
+        obs = torch.as_tensor(np.stack([observations[k] for k in names]), dtype=torch.float32)
+        if obs.shape[-1] != self.team["obs_dim"]:
+            raise ValueError(
+                f"observations of length {obs.shape[-1]}; this policy reads {self.team['obs_dim']}"
+            )
+        out = self.actor.mode(obs)  # every agent's actor runs on its own observation
+        if self.team["discrete"]:
+            return {k: int(a) for k, a in zip(names, out.tolist(), strict=True)}
+        return {k: a.numpy().astype(np.float32) for k, a in zip(names, out, strict=True)}
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def load_policy(run_dir: str | Path, checkpoint: str = "last.pt") -> TrainedTeam:
+    """The trained team of a run folder (its checkpoints/<checkpoint>) or a checkpoint file.
+
+    Raises CheckpointError for a missing, corrupt or foreign file.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / "checkpoints" / checkpoint if run_dir.is_dir() else run_dir
+    if run_dir.is_dir() and not path.is_file():
+        raise CheckpointError(f"{run_dir}: no checkpoints/{checkpoint}: not a training run folder")
+    blob = load_checkpoint(path)
+    try:
+        cfg = from_dict(ExperimentConfig, blob["config"], str(path))
+        return TrainedTeam(
+            blob["actor_record"], blob["algo"]["actor"], cfg, blob["team"], str(path)
+        )
+    except (KeyError, TypeError, RuntimeError, ValueError, ConfigError) as exc:
+        raise CheckpointError(f"{path}: not a loadable policy checkpoint ({exc})") from exc
+
+
+def export_actor(run_dir: str | Path, out: str | Path) -> Path:
+    """Write a run's actor (weights + the record that rebuilds it) as a small weights file,
+    loadable wherever a learned policy is named (``evader=path/to/file.pt``). Refuses to
+    write inside the installed package (its shipped files are read-only to the tools)."""
+    out = Path(out)
+    if _inside_package(out):
+        raise ValueError(
+            f"{out}: refusing to overwrite a file shipped with shoal; write elsewhere "
+            "(and pass that path where an evader is named)"
+        )
+    team = load_policy(run_dir)
     save_checkpoint(
         out,
         {
-            "actor": blob["algo"]["actor"],
-            "hidden": int(params.get("hidden", 64)),
-            "obs_kind": spec["obs_kind"],
-            "discrete": bool(spec["discrete"]),
-            "n_actions": int(spec["n_actions"]),
+            "kind": "actor",
+            "actor_record": team.record,
+            "actor": team.weights,
+            "team": team.team,
             "source_run": str(run_dir),
-            "algo": blob["algo_name"],
+            "algo": team.cfg.algo.name,
         },
     )
-    return Path(out)
+    return out
 
 
-def load_adversarial(ctx, path: str | Path | None = None):
-    """The learned evader as a policy for the evader team's context ``ctx``."""
-    src = Path(str(ADVERSARIAL)) if path is None else Path(path)
-    if not src.is_file():
-        raise ValueError(
-            f"no learned evader weights at {src}; train one with "
-            "`shoal train configs/experiments/p2_evader.yaml`"
-        )
+def _inside_package(path: Path) -> bool:
+    try:
+        path.resolve().relative_to(PACKAGE_DIR.resolve())
+    except ValueError:
+        return False
+    return True
+
+
+def load_actor_file(path: str | Path, team: Team) -> LearnedPolicy:
+    """An exported actor file (:func:`export_actor`, or the shipped ``adversarial.pt``) as a
+    policy for ``team``."""
+    src = Path(path)
     blob = load_checkpoint(src)
-    if ctx.obs_kind != blob["obs_kind"]:
-        raise ValueError(
-            f"the adversarial evader was trained on {blob['obs_kind']} "
-            f"observations; this scenario gives {ctx.obs_kind} ones"
-        )
-    enc = ObsEncoder(ctx.obs_kind, ctx.obs_dim, ctx.n_slots, blob["hidden"])
-    actor = Actor(enc, blob["n_actions"], blob["discrete"])
-    actor.load_state_dict(blob["actor"])
-    actor.eval()
-    model = ctx.model
+    try:
+        if "actor_record" in blob:
+            record, weights = blob["actor_record"], blob["actor"]
+            trained_as = blob["team"]["name"]
+        else:  # the first shipped format: a mean-embedding evader actor and its sizes
+            record = {
+                "kind": "Actor",
+                "kwargs": dict(
+                    obs_kind=blob["obs_kind"],
+                    obs_dim=team.obs_dim,
+                    n_slots=team.n_slots,
+                    hidden=int(blob["hidden"]),
+                    n_actions=int(blob["n_actions"]),
+                    discrete=bool(blob["discrete"]),
+                ),
+            }
+            weights, trained_as = blob["actor"], "evader"
+    except (KeyError, TypeError) as exc:
+        raise CheckpointError(f"{src}: not an exported actor file ({exc})") from exc
+    if trained_as != team.name:
+        raise ValueError(f"{src} holds a {trained_as} actor; it cannot play the {team.name} team")
+    actor = fit_actor_to_team(record, weights, team, str(src))
+    return _policy(actor, record, team, src.stem)
 
-    @torch.no_grad()
-    def act(obs: torch.Tensor) -> torch.Tensor:
-        out = actor.mode(obs)
-        if blob["discrete"]:
-            return model.grid_action(out, ctx.discrete)
-        if ctx.discrete:
-            raise ValueError(
-                "the adversarial evader has continuous actions; use a continuous-action scenario"
-            )
-        return out
 
-    act.__name__ = "adversarial"
-    return act
+def load_adversarial(team: Team) -> LearnedPolicy:
+    """The shipped learned evader (``adversarial``) for the evader team ``team``."""
+    if not ADVERSARIAL.is_file():
+        raise ValueError(f"no shipped adversarial evader at {ADVERSARIAL}")
+    policy = load_actor_file(ADVERSARIAL, team)
+    policy.__name__ = "adversarial"
+    return policy
+
+
+__all__ = [
+    "ADVERSARIAL",
+    "Actor",
+    "LearnedPolicy",
+    "TrainedTeam",
+    "export_actor",
+    "fit_actor_to_team",
+    "load_actor_file",
+    "load_adversarial",
+    "load_policy",
+]

@@ -1,17 +1,24 @@
-"""Robot models: spec, CPG, motion models, the dynamics fit and the tracker."""
+"""Robot models: spec, CPG, motion models, the dynamics F_s and its fit, the tracker."""
 
-from shoal.robot.models import DataDrivenModel, ForwardModel, TailBeatModel, wrap_angle
-from shoal.robot.spec import EVADER_AGILITY, PROTOTYPE, PURSUER_AGILITY, Agility, Limits, RobotSpec
+from shoal.robot.dynamics import ForwardModel
+from shoal.robot.motion import (
+    DataDrivenModel,
+    MotionModel,
+    TailBeatModel,
+    build_model,
+    wrap_angle,
+)
+from shoal.robot.spec import PROTOTYPE, Agility, Limits, RobotSpec
 
 __all__ = [
-    "EVADER_AGILITY",
     "PROTOTYPE",
-    "PURSUER_AGILITY",
     "Agility",
     "DataDrivenModel",
     "ForwardModel",
     "Limits",
+    "MotionModel",
     "RobotSpec",
     "TailBeatModel",
+    "build_model",
     "wrap_angle",
 ]

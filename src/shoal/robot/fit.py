@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from matplotlib.figure import Figure
 
-from shoal.robot.models import DynamicsNet, ForwardModel
+from shoal.checkpoint import atomic_write
+from shoal.robot.dynamics import DynamicsNet, ForwardModel
 
 REQUIRED_COLUMNS = ("f_hz", "b_deg", "v", "omega")
 MIN_ROWS = 6
@@ -187,42 +187,23 @@ def fit_dynamics(
 
 def save_weights(result: FitResult, path: str | Path) -> None:
     """Write the fitted network atomically (temp file + os.replace), loadable weights-only."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     blob = {
         "state_dict": result.net.state_dict(),
         "hidden": result.hidden,
         "seed": result.seed,
         "format": 1,
     }
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(blob, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def as_forward_model(result: FitResult) -> ForwardModel:
-    return ForwardModel(result.net)
+    atomic_write(path, lambda tmp: torch.save(blob, tmp))
 
 
 def plot_fit(result: FitResult, trials: Trials, path: str | Path) -> None:
     """Fitted v and omega surfaces over the command box, against the data points."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     model = ForwardModel(result.net)
     f = torch.linspace(float(trials.f_hz.min()), float(trials.f_hz.max()), 40)
     b = torch.linspace(float(trials.b_deg.min()), float(trials.b_deg.max()), 61)
     ff, bb = torch.meshgrid(f, b, indexing="ij")
     vw = model(ff, bb)
-    fig = plt.figure(figsize=(12, 5))
+    fig = Figure(figsize=(12, 5))
     for k, (name, unit) in enumerate((("v", "m/s"), ("omega", "rad/s"))):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
         ax.plot_surface(
@@ -249,4 +230,3 @@ def plot_fit(result: FitResult, trials: Trials, path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    plt.close(fig)

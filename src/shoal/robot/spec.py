@@ -38,31 +38,28 @@ PROTOTYPE = RobotSpec()
 
 @dataclass(frozen=True)
 class Agility:
-    """Per-team motion limits.
+    """Per-team motion limits; a scenario's ``pursuer_*`` / ``evader_*`` fields build them.
+
+    P1 also rates each team with a turning radius and ties it to the minimum step; here
+    ``dd_min`` (with ``omega_max``) carries that figure, there is no separate field (SPEC 1.2a).
 
     Attributes:
         omega_max: yaw-rate bound of the tail-beat kinematics, rad/s.
         dd_min: minimum step length of the tail-beat kinematics, m.
-        turn_radius: turning radius the team is rated for, m (informational, see SPEC 1.2a).
-        speed_factor: multiplier on the data-driven model's forward speed v.
+        speed_factor: multiplier on the forward speed (data-driven v; tail-beat top step).
         yaw_factor: multiplier on the data-driven model's yaw rate omega.
     """
 
     omega_max: float
     dd_min: float
-    turn_radius: float
     speed_factor: float = 1.0
     yaw_factor: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("omega_max", "dd_min", "turn_radius", "speed_factor", "yaw_factor"):
+        for name in ("omega_max", "dd_min", "speed_factor", "yaw_factor"):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0:
                 raise ValueError(f"Agility.{name} must be a positive finite number, got {value!r}")
-
-
-PURSUER_AGILITY = Agility(omega_max=0.9, dd_min=0.15, turn_radius=0.20)
-EVADER_AGILITY = Agility(omega_max=1.2, dd_min=0.20, turn_radius=0.18, yaw_factor=1.33)
 
 
 @dataclass(frozen=True)
@@ -88,11 +85,3 @@ class Limits:
             )
 
         return Limits(col("omega_max"), col("dd_min"), col("speed_factor"), col("yaw_factor"))
-
-    def to(self, device: str | torch.device) -> Limits:
-        return Limits(
-            *(
-                t.to(device)
-                for t in (self.omega_max, self.dd_min, self.speed_factor, self.yaw_factor)
-            )
-        )

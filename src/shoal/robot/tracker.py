@@ -1,14 +1,24 @@
 """Backstepping (Kanayama) tracker (SPEC 1.2c): target pose or waypoint -> (v, omega) -> action.
 
-With robot-frame errors e_x, e_y (m) and e_theta (rad) to a reference pose moving at
-(v_r m/s, omega_r rad/s)::
+A robot at (x, y, psi) sees a reference pose (x_r, y_r, psi_r) moving at (v_r m/s,
+omega_r rad/s) with the robot-frame errors::
+
+    e_x     =  cos(psi) (x_r - x) + sin(psi) (y_r - y)    (m)
+    e_y     = -sin(psi) (x_r - x) + cos(psi) (y_r - y)    (m)
+    e_theta = wrap(psi_r - psi)                           (rad)
+
+and :func:`backstepping` requests::
 
     v     = v_r cos(e_theta) + k_x e_x
     omega = omega_r + v_r (k_y e_y + k_theta sin(e_theta))
 
-The requested velocities are then turned into the motion model's own action by
-``model.velocity_to_action`` (for the data-driven model: the inverse of F_s over its box),
-so one tracker drives every model. Batched over any leading dims.
+Toward a waypoint (:func:`waypoint_velocity`) the reference sits on the waypoint, headed along
+the line of sight (so e_theta is the bearing error), with omega_r = 0 and
+v_r = cruise_speed * min(1, distance / slow_radius); the requested v is then capped at
+cruise_speed (it is not bounded below). :func:`track` turns the request into the motion
+model's own action with ``model.velocity_to_action`` (for the data-driven model: the inverse
+of F_s over its box; discrete actions: the nearest grid point), so one tracker drives every
+model. Batched over any leading dims.
 """
 
 from __future__ import annotations
@@ -18,12 +28,14 @@ from dataclasses import dataclass
 
 import torch
 
-from shoal.robot.models import MotionModel, wrap_angle
+from shoal.robot.motion import MotionModel, wrap_angle
 from shoal.robot.spec import Limits
 
 
 @dataclass(frozen=True)
 class TrackerGains:
+    """Gains of the Kanayama law and the waypoint reference (see the module docstring)."""
+
     k_x: float = 1.0  # 1/s
     k_y: float = 4.0  # 1/m^2 (scaled by v_r)
     k_theta: float = 2.0  # 1/m
@@ -37,13 +49,6 @@ def _errors(x, y, psi, c, s, rx, ry, rpsi):
     dx = rx - x
     dy = ry - y
     return c * dx + s * dy, c * dy - s * dx, wrap_angle(rpsi - psi)
-
-
-def tracking_errors(pose: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """Robot-frame errors [..., 3] = (e_x m, e_y m, e_theta rad) of ref [..., 3] seen from pose."""
-    psi = pose[..., 2]
-    e = _errors(pose[..., 0], pose[..., 1], psi, torch.cos(psi), torch.sin(psi), *ref.unbind(-1))
-    return torch.stack(e, dim=-1)
 
 
 def backstepping(
@@ -81,17 +86,18 @@ def _waypoint_velocity(x, y, psi, c, s, tx, ty, gains: TrackerGains):
     v = torch.cos(eth).mul_(v_r).add_(ex if gains.k_x == 1.0 else ex.mul_(gains.k_x))
     turn = torch.sin(eth).mul_(gains.k_theta)
     omega = (ey if gains.k_y == 1.0 else ey.mul_(gains.k_y)).add_(turn).mul_(v_r)
-    # The robot cannot stop, so aim at the bearing: replace e_x by a bounded forward term.
+    # cap v at the cruise speed: far from the waypoint k_x e_x alone would ask for k_x * dist
     return v.clamp_(max=gains.cruise_speed), omega
 
 
 def waypoint_velocity(
     pose: torch.Tensor, target: torch.Tensor, gains: TrackerGains = TrackerGains()
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Velocities that steer pose [..., 3] toward a waypoint target [..., 2] (m).
+    """Requested (v m/s, omega rad/s) [...] that steer pose [..., 3] toward target [..., 2] (m).
 
-    The reference pose sits on the waypoint, headed along the line of sight; its speed is the
-    cruise speed, ramped down inside ``slow_radius``.
+    :func:`backstepping` toward a reference pose on the waypoint, headed along the line of
+    sight, with omega_r = 0 and v_r = cruise_speed * min(1, distance / slow_radius); the
+    resulting v is capped at ``cruise_speed`` (not bounded below).
     """
     x, y, psi = pose.unbind(-1)
     tx, ty = target.unbind(-1)

@@ -9,12 +9,11 @@ evader: flee
 algo:
   name: maddpg
   params: {hidden: 64, lr_actor: 0.001, lr_critic: 0.001, gamma: 0.95, tau: 0.01,
-           noise_std: 0.3, noise_final: 0.05, noise_decay_updates: 20000, reward_scale: 0.1}
+           noise_std: 0.3, noise_final: 0.05, noise_decay_updates: 20000, reward_scale: 0.1,
+           batch_size: 512, warmup_steps: 2000}
 train:
   total_episodes: 10000
   num_envs: 32
-  batch_size: 512
-  warmup_steps: 2000
   eval_every: 500
   eval_episodes: 100
   curriculum: true

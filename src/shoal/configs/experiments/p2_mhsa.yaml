@@ -9,13 +9,12 @@ evader: flee
 algo:
   name: mhsa
   params: {hidden: 64, heads: 4, attn_reg: 0.001, gamma: 0.95, tau: 0.01, lr_actor: 0.001,
-           lr_critic: 0.001, alpha: 0.03}
+           lr_critic: 0.001, alpha: 0.03,
+           batch_size: 512, warmup_steps: 2000}
 train:
   total_episodes: 5000
   time_limit_s: 480   # about 8 min of training, then the final evaluation
   num_envs: 32
-  batch_size: 512
-  warmup_steps: 2000
   eval_every: 250
   eval_episodes: 100
   curriculum: true

@@ -1,14 +1,28 @@
-"""Motion models (SPEC 1.2a/b): limits, encodings, noise, batching."""
+"""Motion models (SPEC 1.2a/b): limits, encodings, noise, batching, the shared protocol."""
 
 import math
+from types import SimpleNamespace
 
 import pytest
 import torch
 
-from shoal.robot import EVADER_AGILITY, PURSUER_AGILITY, DataDrivenModel, Limits, TailBeatModel
-from shoal.robot.models import B_GRID_DEG, F_GRID_HZ
+from shoal.config import load_scenario
+from shoal.policies.evaders import stationary
+from shoal.robot.dynamics import DEFAULT_WEIGHTS, default_forward_model
+from shoal.robot.motion import (
+    B_GRID_DEG,
+    F_GRID_HZ,
+    DataDrivenModel,
+    ModelChoice,
+    TailBeatModel,
+    build_model,
+)
+from shoal.robot.spec import Agility, Limits
 
-LIMITS = Limits.from_agilities([PURSUER_AGILITY, PURSUER_AGILITY, EVADER_AGILITY])
+# P1's figures (SPEC 1.2a), independent of any scenario's defaults
+PURSUER = Agility(omega_max=0.9, dd_min=0.15)
+EVADER = Agility(omega_max=1.2, dd_min=0.20, yaw_factor=1.33)
+LIMITS = Limits.from_agilities([PURSUER, PURSUER, EVADER])
 
 
 def random_poses(n_envs, g):
@@ -65,9 +79,9 @@ def test_datadriven_encodings():
     assert f.tolist() == pytest.approx([0.5, 1.2, 0.85, 1.2])
     assert b.tolist() == pytest.approx([-30.0, 30.0, 0.0, -30.0])
     # a discrete index and the continuous action at the same grid point move alike
-    vw_d = model.velocities(torch.tensor([[10]]), Limits.from_agilities([PURSUER_AGILITY]))
+    vw_d = model.velocities(torch.tensor([[10]]), Limits.from_agilities([PURSUER]))
     act = model.command_to_action(torch.tensor([[0.8]]), torch.tensor([[0.0]]))
-    vw_c = model.velocities(act, Limits.from_agilities([PURSUER_AGILITY]))
+    vw_c = model.velocities(act, Limits.from_agilities([PURSUER]))
     torch.testing.assert_close(vw_d, vw_c, atol=1e-5, rtol=0)
     # the fitted model is close to the measured table at that point (0.217 m/s, 0 rad/s)
     assert vw_d[0, 0, 0] == pytest.approx(0.217, abs=0.02)
@@ -76,7 +90,7 @@ def test_datadriven_encodings():
 
 def test_datadriven_unicycle_noise_and_agility():
     model = DataDrivenModel(sigma_v=0.0, sigma_omega=0.0)
-    lim = Limits.from_agilities([PURSUER_AGILITY, EVADER_AGILITY])
+    lim = Limits.from_agilities([PURSUER, EVADER])
     pose = torch.zeros(1, 2, 3)
     act = torch.tensor([[[0.5, 0.7], [0.5, 0.7]]])
     vw = model.velocities(act, lim)
@@ -89,7 +103,7 @@ def test_datadriven_unicycle_noise_and_agility():
     # noise: same seed -> same trajectory; different seed -> different; spread matches sigma
     noisy = DataDrivenModel()
     big = torch.zeros(20000, 1, 3)
-    one = Limits.from_agilities([PURSUER_AGILITY])
+    one = Limits.from_agilities([PURSUER])
     a = torch.zeros(20000, 1, 2)
     s1 = noisy.step(big, a, one, torch.Generator().manual_seed(3))
     s2 = noisy.step(big, a, one, torch.Generator().manual_seed(3))
@@ -109,3 +123,78 @@ def test_batched_equals_single(model):
     for k in range(0, 64, 9):
         single = model.step(pose[k : k + 1], act[k : k + 1], LIMITS)
         torch.testing.assert_close(single[0], batched[k], atol=1e-6, rtol=0)
+
+
+# ------------------------------------------------------------------------------------------
+# the protocol's hold index and CPG command, and build_model
+# ------------------------------------------------------------------------------------------
+
+
+def test_hold_index_is_the_slowest_tightest_command():
+    dd = DataDrivenModel(sigma_v=0.0, sigma_omega=0.0)
+    k = dd.hold_index()
+    f, b = dd.discrete_to_command(torch.tensor(k))
+    assert (float(f), float(b)) == (min(F_GRID_HZ), max(B_GRID_DEG)) == (0.5, 30.0)
+    assert k == 6
+    vw = dd.velocities(torch.tensor([[k]]), Limits.from_agilities([PURSUER]))
+    assert vw[0, 0, 0] < 0.05  # barely moves (P2's table: 0.045 m/s) and turns
+    tb = TailBeatModel(dt=1.0)
+    k = tb.hold_index()
+    assert k == 12 and tb.discrete_to_continuous(torch.tensor(k)).tolist() == [1.0, -1.0]
+    pose = torch.zeros(1, 3, 3)
+    new = tb.step(pose, torch.full((1, 3), k), LIMITS)
+    torch.testing.assert_close(new[0, :, :2].norm(dim=-1), LIMITS.dd_min)  # shortest step
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_stationary_evader_plays_the_hold_index(discrete):
+    for model in (DataDrivenModel(), TailBeatModel()):
+        ctx = SimpleNamespace(model=model, discrete=discrete)
+        act = stationary(ctx)(torch.zeros(4, 1, 7))
+        hold = model.grid_action(torch.full((4, 1), model.hold_index()), discrete)
+        assert torch.equal(act, hold)
+
+
+def test_cpg_command_of_the_datadriven_grid_is_the_table():
+    model = DataDrivenModel()
+    f, bias = model.cpg_command(torch.arange(28), discrete=True)
+    assert f.dtype == bias.dtype == torch.float64
+    for k in range(28):
+        assert float(f[k]) == pytest.approx(F_GRID_HZ[k // 7])
+        assert float(bias[k]) == pytest.approx(math.radians(B_GRID_DEG[k % 7]))
+    # a continuous action at a grid point plays the same command; actions are clamped
+    act = model.grid_action(torch.arange(28), discrete=False)
+    fc, bc = model.cpg_command(act)
+    torch.testing.assert_close(fc, f, atol=1e-6, rtol=0)
+    torch.testing.assert_close(bc, bias, atol=1e-6, rtol=0)
+    fc, bc = model.cpg_command(torch.tensor([[5.0, -5.0]]))
+    assert fc.tolist() == pytest.approx([1.2]) and bc.tolist() == pytest.approx([-math.pi / 6])
+
+
+def test_cpg_command_of_the_tailbeat_model():
+    model = TailBeatModel()
+    f, bias = model.cpg_command(torch.tensor([[0.5, 0.0], [-3.0, 1.0]]))
+    assert f.tolist() == [0.8, 0.8]  # nominal tail-beat frequency
+    assert bias.tolist() == [0.25, -0.5]  # 0.5 rad per unit of the (clamped) dpsi action
+    f, bias = model.cpg_command(torch.tensor([0, 7, 14]), discrete=True)
+    assert bias.tolist() == [-0.5, 0.0, 0.5]
+
+
+def test_build_model_from_scenarios(tmp_path):
+    p1, p2 = load_scenario("p1"), load_scenario("p2")
+    tb, dd = build_model(p1), build_model(p2)
+    assert isinstance(tb, TailBeatModel) and tb.dt == 1.0
+    assert isinstance(dd, DataDrivenModel)
+    assert (dd.dt, dd.sigma_v, dd.sigma_omega) == (p2.dt, p2.sigma_v, p2.sigma_omega)
+    assert dd.forward is default_forward_model()
+    # other F_s weights: the file is loaded
+    blob = torch.load(str(DEFAULT_WEIGHTS), weights_only=True)
+    path = tmp_path / "w.pt"
+    torch.save(blob, path)
+    own = build_model(p2.replace(dynamics_weights=str(path)))
+    assert own.forward is not default_forward_model()
+    torch.testing.assert_close(own.forward(0.8, 0.0), dd.forward(0.8, 0.0))
+    # a recorded trajectory keeps only the name and dt: noise-free
+    assert build_model(ModelChoice("datadriven", 0.5)).sigma_v == 0.0
+    with pytest.raises(ValueError, match="unknown motion model 'nope'"):
+        build_model(ModelChoice("nope", 1.0))

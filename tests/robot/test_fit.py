@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from shoal.cli import main
+from shoal.robot.dynamics import DEFAULT_TABLE, DEFAULT_WEIGHTS, ForwardModel
 from shoal.robot.fit import fit_dynamics, load_trials
-from shoal.robot.models import DEFAULT_TABLE, DEFAULT_WEIGHTS, ForwardModel
 
 
 def test_shipped_weights_meet_the_figures_without_refitting():

@@ -2,148 +2,139 @@
 
 Each model is one batched function over poses [..., N, 3] = (x m, y m, psi rad), with the
 per-robot limits of :class:`shoal.robot.spec.Limits` broadcast over the last batch dim N.
-Each declares two action encodings used everywhere in the project:
+Every model satisfies :class:`MotionModel`, the one protocol callers use (nobody compares
+model names), and declares two action encodings used everywhere in the project:
 
 * continuous: actions in [-1, 1]^2, mapped linearly onto the model's command box;
 * discrete: an integer index into the model's grid of commands.
 
 Out-of-range continuous actions are clamped to [-1, 1] and discrete indices to the grid; the
 models never produce a motion outside their limits, whatever the action.
+:func:`build_model` turns a scenario's fields into its model.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from importlib import resources
-from pathlib import Path
+from typing import ClassVar, Protocol
 
 import torch
 
+from shoal.robot.dynamics import (
+    B_RANGE_DEG,
+    F_RANGE_HZ,
+    ForwardModel,
+    default_forward_model,
+)
 from shoal.robot.spec import PROTOTYPE, Limits
 
 # The data-driven model's command grid (P2's table): f in Hz, b in degrees.
 F_GRID_HZ = (0.5, 0.8, 1.0, 1.2)
 B_GRID_DEG = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
-F_RANGE_HZ = (0.5, 1.2)
-B_RANGE_DEG = (-30.0, 30.0)
 
 INVERSE_WEIGHTS = (1.0 / 0.35, 1.0 / 1.2)  # (s/m, s/rad): the metric of "closest achievable"
-DATA_DIR = resources.files("shoal.robot") / "data"
-DEFAULT_TABLE = DATA_DIR / "p2_table.csv"
-DEFAULT_WEIGHTS = DATA_DIR / "fs_weights.pt"
+
+# The tail-beat kinematics has no CPG of its own; a CPG drawing (or driving) such a robot plays
+# this frequency (the one at which P1 measured the tail amplitude, PROTOTYPE) and an offset
+# proportional to the heading change.
+TAILBEAT_CPG_FREQ_HZ = 0.8
+TAILBEAT_CPG_OFFSET_GAIN = 0.5  # rad of tail offset per unit of the dpsi action in [-1, 1]
+
+MODEL_NAMES = ("datadriven", "tailbeat")
 
 
 def wrap_angle(a: torch.Tensor) -> torch.Tensor:
-    """Wrap angles to [-pi, pi)."""
+    """Wrap angles (rad) [...] to [-pi, pi)."""
     return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
-# --------------------------------------------------------------------------------------------
-# F_s: (f, b) -> (v, omega), a small MLP with a leading model dimension M so that many
-# networks (leave-one-out refits) train as one batched computation.
-# --------------------------------------------------------------------------------------------
+class MotionModel(Protocol):
+    """What every caller of a motion model may use; both models below satisfy it.
 
-
-class DynamicsNet(torch.nn.Module):
-    """M independent MLPs 2 -> H -> H -> 2 (tanh), on normalised inputs and outputs.
-
-    Inputs f (Hz) and b (deg) are mapped to [-1, 1] over their admissible ranges; outputs are
-    scaled by ``out_scale`` = (m/s, rad/s) so the network works on O(1) numbers.
+    Shapes: poses [..., N, 3] (m, m, rad); continuous actions [..., N, action_dim] in [-1, 1];
+    discrete actions [..., N] long grid indices in [0, n_discrete); ``limits`` per robot [N].
     """
 
-    def __init__(self, n_models: int = 1, hidden: int = 32, seed: int = 0) -> None:
-        super().__init__()
-        g = torch.Generator().manual_seed(seed)
-        sizes = [(2, hidden), (hidden, hidden), (hidden, 2)]
-        self.weights = torch.nn.ParameterList()
-        self.biases = torch.nn.ParameterList()
-        for fan_in, fan_out in sizes:
-            bound = 1.0 / math.sqrt(fan_in)
-            w = (torch.rand(n_models, fan_in, fan_out, generator=g) * 2 - 1) * bound * 1.7
-            self.weights.append(torch.nn.Parameter(w))
-            self.biases.append(torch.nn.Parameter(torch.zeros(n_models, 1, fan_out)))
-        self.register_buffer("out_scale", torch.tensor([0.35, 1.2]))
+    name: ClassVar[str]  # "datadriven" or "tailbeat", for records and messages only
+    action_dim: ClassVar[int]  # size of a continuous action
+    n_discrete: ClassVar[int]  # size of the command grid
+    fast_indices: ClassVar[tuple[int, ...]]  # grid indices at top speed, one per steering
+    dt: float  # decision period, s
 
-    @staticmethod
-    def normalise(f_hz: torch.Tensor, b_deg: torch.Tensor) -> torch.Tensor:
-        """(f Hz, b deg) [...] -> normalised inputs [..., 2] in [-1, 1] over the box."""
-        fn = (f_hz - 0.5 * (F_RANGE_HZ[0] + F_RANGE_HZ[1])) / (
-            0.5 * (F_RANGE_HZ[1] - F_RANGE_HZ[0])
-        )
-        bn = b_deg / B_RANGE_DEG[1]
-        return torch.stack([fn, bn], dim=-1)
+    def step(
+        self,
+        pose: torch.Tensor,
+        action: torch.Tensor,
+        limits: Limits,
+        generator: torch.Generator | None = None,
+        noise: bool = True,
+    ) -> torch.Tensor:
+        """pose [..., N, 3], action (continuous or discrete) -> next pose [..., N, 3]."""
+        ...
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: [M, P, 2] normalised inputs -> [M, P, 2] (v m/s, omega rad/s)."""
-        h = x
-        n = len(self.weights)
-        for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.baddbmm(b, h, w)
-            if k < n - 1:
-                h = torch.tanh(h)
-        return h * self.out_scale
+    def grid_action(self, index: torch.Tensor, discrete: bool) -> torch.Tensor:
+        """Grid index [...] -> the env action for that grid point (index or [..., 2])."""
+        ...
 
+    def velocity_to_action(
+        self, v: torch.Tensor, omega: torch.Tensor, limits: Limits, discrete: bool = False
+    ) -> torch.Tensor:
+        """Requested (v m/s, omega rad/s) [..., N] -> the closest action of this model."""
+        ...
 
-class ForwardModel:
-    """The fitted F_s, ready for batched evaluation anywhere in the package.
+    def max_step_length(self, limits: Limits) -> torch.Tensor:
+        """Largest displacement of one step, [N] m."""
+        ...
 
-    Loads weights written by ``shoal fit-dynamics`` (a weights-only torch file). Evaluation is
-    ``(f Hz, b deg) [...] -> (v m/s, omega rad/s) [..., 2]``.
-    """
+    def max_step_length_nominal(self) -> float:
+        """Largest noise-free step of a robot with speed factor 1, m."""
+        ...
 
-    def __init__(self, net: DynamicsNet) -> None:
-        self.net = net.eval()
-        for p in self.net.parameters():
-            p.requires_grad_(False)
+    def hold_index(self) -> int:
+        """Grid index a robot plays to stay put (a fish cannot stop: the slowest, tightest)."""
+        ...
 
-    @staticmethod
-    def load(path: str | Path | None = None) -> ForwardModel:
-        """Load fitted weights (default: the shipped fit of P2's table)."""
-        src = DEFAULT_WEIGHTS if path is None else Path(path)
-        with resources.as_file(src) if path is None else _nullcontext(src) as p:
-            try:
-                blob = torch.load(p, map_location="cpu", weights_only=True)
-            except Exception as exc:  # corrupt or foreign file
-                raise ValueError(f"{p}: not a shoal dynamics weights file ({exc})") from exc
-        if not isinstance(blob, dict) or "state_dict" not in blob or "hidden" not in blob:
-            raise ValueError(f"{p}: not a shoal dynamics weights file (missing keys)")
-        net = DynamicsNet(n_models=1, hidden=int(blob["hidden"]))
-        net.load_state_dict(blob["state_dict"])
-        return ForwardModel(net)
-
-    def __call__(self, f_hz: torch.Tensor, b_deg: torch.Tensor) -> torch.Tensor:
-        f_hz = torch.as_tensor(f_hz, dtype=torch.float32)
-        b_deg = torch.as_tensor(b_deg, dtype=torch.float32)
-        shape = torch.broadcast_shapes(f_hz.shape, b_deg.shape)
-        x = DynamicsNet.normalise(f_hz.expand(shape), b_deg.expand(shape)).reshape(1, -1, 2)
-        return self.net(x.to(self.net.out_scale.device)).reshape(*shape, 2)
+    def cpg_command(
+        self, action: torch.Tensor, limits: Limits | None = None, discrete: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Action [..., 2] or [...] -> (f Hz, bias rad) [...] float64 a CPG plays for it."""
+        ...
 
 
-class _nullcontext:
-    def __init__(self, value):
-        self.value = value
+class ModelSettings(Protocol):
+    """The fields :func:`build_model` reads; a :class:`shoal.config.ScenarioConfig` has them."""
 
-    def __enter__(self):
-        return self.value
+    @property
+    def model(self) -> str: ...  # one of MODEL_NAMES
 
-    def __exit__(self, *exc):
-        return False
+    @property
+    def dt(self) -> float: ...  # s
+
+    @property
+    def sigma_v(self) -> float: ...  # m/s, data-driven model's speed noise
+
+    @property
+    def sigma_omega(self) -> float: ...  # rad/s, data-driven model's yaw-rate noise
+
+    @property
+    def dynamics_weights(self) -> str | None: ...  # fitted F_s weights; None = shipped
 
 
-_CACHED: dict[str, ForwardModel] = {}
-_INVERSE_CACHES: dict[int, dict] = {}  # id(ForwardModel) -> its grids and inverse table
+@dataclass(frozen=True)
+class ModelChoice:
+    """:class:`ModelSettings` for a caller without a scenario (e.g. a recorded trajectory,
+    which keeps only the model's name and dt): noise-free, with the shipped F_s."""
 
-
-def default_forward_model() -> ForwardModel:
-    """The shipped F_s, loaded once per process."""
-    if "default" not in _CACHED:
-        _CACHED["default"] = ForwardModel.load()
-    return _CACHED["default"]
+    model: str
+    dt: float
+    sigma_v: float = 0.0
+    sigma_omega: float = 0.0
+    dynamics_weights: str | None = None
 
 
 # --------------------------------------------------------------------------------------------
-# Motion models
+# Tail-beat kinematics (P1)
 # --------------------------------------------------------------------------------------------
 
 
@@ -164,10 +155,10 @@ class TailBeatModel:
 
     dt: float = 1.0
     v_max: float = PROTOTYPE.max_speed
-    name: str = "tailbeat"
-    n_discrete: int = 15
-    action_dim: int = 2
-    fast_indices: tuple[int, ...] = (2, 5, 8, 11, 14)  # full step length, every heading change
+    name: ClassVar[str] = "tailbeat"
+    n_discrete: ClassVar[int] = 15
+    action_dim: ClassVar[int] = 2
+    fast_indices: ClassVar[tuple[int, ...]] = (2, 5, 8, 11, 14)  # full length, every turn
 
     def max_step_length_nominal(self) -> float:
         """Largest step of a robot with speed factor 1, m."""
@@ -236,6 +227,29 @@ class TailBeatModel:
         """Grid index [...] -> the env action for that grid point (index or [..., 2])."""
         return index.long() if discrete else self.discrete_to_continuous(index)
 
+    def hold_index(self) -> int:
+        """The tightest left turn at the shortest step: i = 4 (dpsi = +bound), j = 0 (dd_min)."""
+        return 3 * 4 + 0
+
+    def cpg_command(
+        self, action: torch.Tensor, limits: Limits | None = None, discrete: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Action [..., 2] (continuous) or [...] (grid index) -> (f Hz, bias rad) [...] float64.
+
+        f = TAILBEAT_CPG_FREQ_HZ (0.8 Hz) and bias = TAILBEAT_CPG_OFFSET_GAIN (0.5 rad) x a_dpsi,
+        a_dpsi the clamped dpsi action in [-1, 1]; ``limits`` are not needed.
+        """
+        a = self.discrete_to_continuous(action) if discrete else action
+        a0 = a[..., 0].clamp(-1.0, 1.0).double()
+        return torch.full_like(a0, TAILBEAT_CPG_FREQ_HZ), TAILBEAT_CPG_OFFSET_GAIN * a0
+
+
+# --------------------------------------------------------------------------------------------
+# Data-driven CPG model (P2)
+# --------------------------------------------------------------------------------------------
+
+_INVERSE_CACHES: dict[int, dict] = {}  # id(ForwardModel) -> its grids and inverse table
+
 
 @dataclass
 class DataDrivenModel:
@@ -255,10 +269,10 @@ class DataDrivenModel:
     sigma_v: float = 0.02
     sigma_omega: float = 0.05
     forward: ForwardModel | None = None
-    name: str = "datadriven"
-    n_discrete: int = 28
-    action_dim: int = 2
-    fast_indices: tuple[int, ...] = (14, 15, 16, 17, 18, 19, 20)  # f = 1.0 Hz, every bias
+    name: ClassVar[str] = "datadriven"
+    n_discrete: ClassVar[int] = 28
+    action_dim: ClassVar[int] = 2
+    fast_indices: ClassVar[tuple[int, ...]] = (14, 15, 16, 17, 18, 19, 20)  # 1.0 Hz, every b
 
     def max_step_length_nominal(self) -> float:
         """Largest noise-free step of a robot with speed factor 1, m."""
@@ -303,6 +317,27 @@ class DataDrivenModel:
         f, b = self.discrete_to_command(index)
         return self.command_to_action(f, b)
 
+    def hold_index(self) -> int:
+        """The slowest, tightest command: f = 0.5 Hz (i = 0), b = +30 deg (j = 6), k = 6."""
+        i = F_GRID_HZ.index(min(F_GRID_HZ))
+        j = B_GRID_DEG.index(max(B_GRID_DEG))
+        return len(B_GRID_DEG) * i + j
+
+    def cpg_command(
+        self, action: torch.Tensor, limits: Limits | None = None, discrete: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Action [..., 2] (continuous) or [...] (grid index) -> (f Hz, bias rad) [...] float64.
+
+        The model's own command (f, b), b converted to radians: the CPG plays exactly what the
+        model was told. The robot's speed/yaw factors act on F_s's output, so ``limits`` are
+        not needed.
+        """
+        if discrete:
+            f, b = self.discrete_to_command(action)
+        else:
+            f, b = self.action_to_command(action)
+        return f.double(), torch.deg2rad(b.double())
+
     def velocities(self, action: torch.Tensor, limits: Limits) -> torch.Tensor:
         """Noise-free (v, omega) [..., N, 2] for continuous [..., N, 2] or discrete [..., N]."""
         if action.is_floating_point():
@@ -342,6 +377,7 @@ class DataDrivenModel:
     # -- inverse of F_s, used by the backstepping tracker -------------------------------------
 
     def _dense_grid(self, n_f: int = 36, n_b: int = 61) -> tuple[torch.Tensor, torch.Tensor]:
+        """(commands [n_f*n_b, 2] (f Hz, b deg), their F_s velocities [n_f*n_b, 2]), cached."""
         key = f"{n_f}x{n_b}"
         if key not in self._inverse_cache:
             f = torch.linspace(*F_RANGE_HZ, n_f)
@@ -359,7 +395,7 @@ class DataDrivenModel:
     def _inverse_table(self) -> torch.Tensor:
         """[S, S, 2] (f Hz, b deg) minimising the weighted error for each table request.
 
-        Built once per model by an exact search over the dense 36 x 61 grid plus a 5 x 5
+        Built once per F_s by an exact search over the dense 36 x 61 grid plus a 5 x 5
         refinement (the error expands into one matrix product, so the build takes ~1 s).
         """
         if "table" not in self._inverse_cache:
@@ -373,7 +409,7 @@ class DataDrivenModel:
 
     def _inverse_search(
         self, v: torch.Tensor, w: torch.Tensor, weights: tuple[float, float] = INVERSE_WEIGHTS
-    ):
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact grid search + refinement for unscaled requests v, w [M] -> (f, b) [M]."""
         fb, vw = self._dense_grid()
         wt = torch.tensor(weights)
@@ -448,4 +484,22 @@ class DataDrivenModel:
         return self.command_to_action(f, b)
 
 
-MotionModel = TailBeatModel | DataDrivenModel
+# --------------------------------------------------------------------------------------------
+# name -> model
+# --------------------------------------------------------------------------------------------
+
+
+def build_model(cfg: ModelSettings) -> TailBeatModel | DataDrivenModel:
+    """The motion model a scenario names (``cfg.model``), with its dt, noise and F_s weights.
+
+    Raises ValueError on a name outside :data:`MODEL_NAMES`.
+    """
+    if cfg.model == "tailbeat":
+        return TailBeatModel(dt=cfg.dt)
+    if cfg.model == "datadriven":
+        fwd = ForwardModel.load(cfg.dynamics_weights) if cfg.dynamics_weights else None
+        return DataDrivenModel(
+            dt=cfg.dt, sigma_v=cfg.sigma_v, sigma_omega=cfg.sigma_omega, forward=fwd
+        )
+    expected = " or ".join(repr(n) for n in MODEL_NAMES)
+    raise ValueError(f"unknown motion model {cfg.model!r} (expected {expected})")

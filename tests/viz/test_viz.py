@@ -1,16 +1,22 @@
-"""Pictures (SPEC 5): trajectory PNGs, episode GIFs with CPG-driven fish, learning curves."""
+"""shoal.viz (SPEC 5): trajectory PNGs, episode GIFs with CPG-driven fish, learning curves."""
 
 from __future__ import annotations
 
+import ast
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from PIL import Image, ImageSequence
 
-from shoal.evaluate import Trajectory
-from shoal.plots import (
+import shoal.viz
+from shoal.evaluate import Trajectory, run_episodes
+from shoal.make import make_env
+from shoal.policies import make_pursuers
+from shoal.robot.spec import PROTOTYPE
+from shoal.viz import (
     EVADER_COLOR,
     animate_episode,
     fish_shape,
@@ -20,7 +26,6 @@ from shoal.plots import (
     tail_angles,
     tail_commands,
 )
-from shoal.robot.spec import PROTOTYPE
 
 L = PROTOTYPE.length_m
 
@@ -72,13 +77,9 @@ def empty_trajectory() -> Trajectory:
 
 @pytest.fixture(scope="module")
 def real_trajectory() -> Trajectory:
-    from shoal.env.core import make_env
-    from shoal.evaluate import run_episodes
-    from shoal.policies import make_pursuers
-
     res = run_episodes(
         lambda n: make_env("p2", num_envs=n, evader="flee"),
-        lambda env: make_pursuers("voronoi", env.context("pursuer")),
+        lambda env: make_pursuers("voronoi", env.team("pursuer")),
         episodes=4,
         seed=0,
         progress=False,
@@ -284,3 +285,25 @@ def test_learning_curves(tmp_path):
         plot_learning_curve([], tmp_path / "none.png")
     with pytest.raises(ValueError, match="no learning-curve points"):
         plot_learning_curve({"a": [{"episodes": 1}]}, tmp_path / "none.png")
+
+
+# --------------------------------------------------------------------------------------------
+# layering
+# --------------------------------------------------------------------------------------------
+
+
+def test_viz_reads_records_only():
+    """viz imports no evaluation, env, training or CLI code, not even under TYPE_CHECKING."""
+    forbidden = ("shoal.evaluate", "shoal.env", "shoal.train", "shoal.cli")
+    files = sorted(Path(shoal.viz.__file__).parent.glob("*.py"))
+    assert {f.name for f in files} >= {"animation.py", "curves.py", "fish.py", "trajectory.py"}
+    for f in files:
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+            else:
+                continue
+            bad = [n for n in names if any(n == m or n.startswith(m + ".") for m in forbidden)]
+            assert not bad, f"{f.name} imports {bad}"

@@ -5,11 +5,18 @@ import math
 import pytest
 import torch
 
-from shoal.robot import PURSUER_AGILITY, DataDrivenModel, Limits, TailBeatModel
-from shoal.robot.models import B_RANGE_DEG, F_RANGE_HZ
-from shoal.robot.tracker import backstepping, circle_reference, track
+from shoal.robot.dynamics import B_RANGE_DEG, F_RANGE_HZ
+from shoal.robot.motion import DataDrivenModel, TailBeatModel
+from shoal.robot.spec import Agility, Limits
+from shoal.robot.tracker import (
+    TrackerGains,
+    backstepping,
+    circle_reference,
+    track,
+    waypoint_velocity,
+)
 
-LIM1 = Limits.from_agilities([PURSUER_AGILITY])
+LIM1 = Limits.from_agilities([Agility(omega_max=0.9, dd_min=0.15)])  # P1's pursuer figures
 
 
 @pytest.mark.parametrize("heading", [0.0, 1.3, math.pi, -2.0])
@@ -76,3 +83,22 @@ def test_inverse_is_admissible_and_closest():
     # ...to the inverse table's resolution (one cell: 4.7 mm/s, 0.023 rad/s)
     err = (model.forward(f1, b1) - target).abs()[0]
     assert err[0] <= 4.7e-3 and err[1] <= 0.023
+
+
+def test_waypoint_velocity_is_backstepping_toward_the_line_of_sight_reference():
+    # as documented: reference on the waypoint, headed along the line of sight, omega_r = 0,
+    # v_r = cruise * min(1, d / slow_radius); v capped at the cruise speed
+    g = torch.Generator().manual_seed(7)
+    pose = torch.rand(500, 3, generator=g) * 4 - 2
+    pose[:, 2] *= math.pi / 2
+    target = torch.rand(500, 2, generator=g) * 4 - 2
+    gains = TrackerGains(k_x=1.5, k_y=3.0)
+    v, w = waypoint_velocity(pose, target, gains)
+    d = target - pose[:, :2]
+    dist = d.norm(dim=-1)
+    ref = torch.cat([target, torch.atan2(d[:, 1], d[:, 0])[:, None]], dim=-1)
+    v_r = gains.cruise_speed * (dist / gains.slow_radius).clamp(max=1.0)
+    v_b, w_b = backstepping(pose, ref, v_r, 0.0, gains)
+    torch.testing.assert_close(v, v_b.clamp(max=gains.cruise_speed), atol=1e-5, rtol=0)
+    torch.testing.assert_close(w, w_b, atol=1e-5, rtol=0)
+    assert (v < 0).any()  # not bounded below: a waypoint behind asks for a negative speed

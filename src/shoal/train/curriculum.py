@@ -3,18 +3,16 @@
 Stages are data in the scenario config (``curriculum.stages``, easy to hard). The scenario's
 own values are the full task, which is the stage after the last listed one. :class:`Curriculum`
 tracks the rolling success rate and advances the stage past a threshold or on a schedule;
-:func:`apply_stage` sets a stage on a running environment.
+:func:`apply_stage` sets a stage on a running environment through its public
+:meth:`~shoal.env.core.PursuitEnv.set_task`.
 """
 
 from __future__ import annotations
 
 from collections import deque
-from typing import TYPE_CHECKING
 
 from shoal.config import ScenarioConfig, StageConfig
-
-if TYPE_CHECKING:
-    from shoal.env.core import PursuitEnv
+from shoal.env.core import PursuitEnv
 
 STAGE_FIELDS = (
     "capture_radius",
@@ -45,7 +43,6 @@ def apply_stage(env: PursuitEnv, stage: int) -> None:
         for k in STAGE_FIELDS
     }
     env.set_task(**changes)
-    env.stage = stage % len(stages)
 
 
 class Curriculum:
@@ -62,10 +59,12 @@ class Curriculum:
 
     @property
     def final(self) -> bool:
+        """True on the last stage (the full task)."""
         return self.stage == len(self.stages) - 1
 
     @property
     def name(self) -> str:
+        """The current stage's name."""
         return self.stages[self.stage].name
 
     def record(self, successes: list[float]) -> bool:
@@ -91,9 +90,11 @@ class Curriculum:
         return False
 
     def state_dict(self) -> dict:
+        """Stage, rolling window and episode count."""
         return {"stage": self.stage, "history": list(self.history), "episodes": self.episodes}
 
     def load_state_dict(self, state: dict) -> None:
+        """Inverse of :meth:`state_dict`."""
         self.stage = int(state["stage"])
         self.history = deque((float(x) for x in state["history"]), maxlen=self.window)
         self.episodes = int(state["episodes"])

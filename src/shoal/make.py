@@ -1,0 +1,108 @@
+"""Names -> things, resolved above the env core: evaders, pursuer teams, run folders, envs.
+
+A policy spec is one of:
+
+* a scripted name (evaders: ``stationary``, ``random``, ``flee``, ``sampling``; pursuer
+  teams: ``random``, ``pure-pursuit``, ``pronav``, ``voronoi``, ``encircle``);
+* ``adversarial`` (the shipped learned evader);
+* a training run folder (its ``checkpoints/last.pt``) or an exported actor file (``.pt``);
+* any callable from the team's observations [E, n, D] to its actions;
+* ``"agent"`` or ``None``: the caller plays the team.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from shoal.config import ScenarioConfig
+from shoal.env.core import Policy, PursuitEnv, Team
+from shoal.env.core import make_env as make_core_env
+from shoal.policies.evaders import EVADERS, HOLDS_POSITION, make_evader
+from shoal.policies.learned import load_actor_file, load_adversarial, load_policy
+from shoal.policies.pursuers import PURSUERS, make_pursuers
+
+PolicySpec = str | Path | Callable[[torch.Tensor], torch.Tensor] | None
+LEARNED_EVADERS = ("adversarial",)
+
+
+def evader_names() -> list[str]:
+    """Every evader name :func:`resolve_policy` knows (besides paths and callables)."""
+    return [*EVADERS, *LEARNED_EVADERS]
+
+
+def pursuer_names() -> list[str]:
+    """Every scripted pursuer team name."""
+    return list(PURSUERS)
+
+
+def resolve_policy(
+    spec: PolicySpec, team: Team, generator: torch.Generator | None = None
+) -> tuple[Policy, bool]:
+    """The policy ``spec`` names for ``team``, and whether it holds its robots in place.
+
+    Raises ValueError naming the allowed names for an unknown one.
+    """
+    if callable(spec):
+        return spec, False
+    if not isinstance(spec, str | Path):
+        raise ValueError(f"{team.name} policy: expected a name, a path or a callable, got {spec!r}")
+    text = str(spec)
+    scripted = EVADERS if team.name == "evader" else PURSUERS
+    if text in scripted:
+        if team.name == "evader":
+            return make_evader(text, team, generator), text in HOLDS_POSITION
+        return make_pursuers(text, team, generator), False
+    if team.name == "evader" and text in LEARNED_EVADERS:
+        return load_adversarial(team), False
+    path = Path(text)
+    if path.is_dir():
+        return load_policy(path).policy_for(team), False
+    if path.is_file():
+        return load_actor_file(path, team), False
+    names = evader_names() if team.name == "evader" else pursuer_names()
+    raise ValueError(
+        f"unknown {team.name} {'' if team.name == 'evader' else 'team '}{text!r}; choose one "
+        f"of {', '.join(names)}, a run folder or an exported actor file"
+    )
+
+
+def attach(env: PursuitEnv, team: str, spec: PolicySpec) -> None:
+    """Let ``env`` play ``team`` with the policy ``spec`` names (``"agent"``/None: the caller)."""
+    if spec is None or spec == "agent":
+        env.set_policy(team, None)
+        return
+    policy, holds = resolve_policy(spec, env.team(team), env.policy_gens[team])
+    env.set_policy(team, policy, holds_position=holds)
+
+
+def make_env(
+    scenario: str | ScenarioConfig = "p2",
+    num_envs: int = 1,
+    device: str | torch.device = "cpu",
+    evader: PolicySpec = "flee",
+    pursuers: PolicySpec = None,
+    **overrides: Any,
+) -> PursuitEnv:
+    """A :class:`PursuitEnv` with its policies resolved by name (see the module docstring).
+
+    ``evader`` (default ``flee``) and ``pursuers`` (default: the caller plays them) are
+    policy specs; ``overrides`` are scenario fields (validated).
+    """
+    env = make_core_env(scenario, num_envs=num_envs, device=device, **overrides)
+    attach(env, "evader", evader)
+    attach(env, "pursuer", pursuers)
+    return env
+
+
+__all__ = [
+    "PolicySpec",
+    "attach",
+    "evader_names",
+    "make_env",
+    "pursuer_names",
+    "resolve_policy",
+]

@@ -1,0 +1,1 @@
+"""Training: the runner (a short loop over any learner, either team) and the curriculum."""

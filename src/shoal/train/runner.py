@@ -1,0 +1,400 @@
+"""The training runner: a short loop that calls the learner in order and holds no maths.
+
+    act -> env.step -> learner.process_env_step -> learner.update -> count episodes
+        -> curriculum -> log / evaluate / checkpoint
+
+A run folder holds config.yaml (resolved), metrics.csv, tensorboard/, checkpoints/{last.pt,
+best.pt}, eval.json and plots. ``--resume`` restores every piece of state (the learner's
+networks, optimisers, data and RNG, the env's state including its policies' RNG, the
+curriculum), so a resumed run ends with bitwise the same parameters as an uninterrupted one.
+Either team can learn; the other is played by the env (a scripted, shipped or learned policy,
+see :mod:`shoal.make`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import time
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import torch
+import yaml
+from tqdm.auto import tqdm
+
+from shoal.algos.base import env_step, make_learner
+from shoal.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from shoal.config import ExperimentConfig, from_dict, load_scenario, to_dict
+from shoal.env.core import PursuitEnv
+from shoal.evaluate import EvalResult, run_episodes
+from shoal.logs import RunLogger, read_metrics
+from shoal.make import PolicySpec, attach
+from shoal.policies.actors import actor_record
+from shoal.policies.learned import LearnedPolicy
+from shoal.train.curriculum import Curriculum, apply_stage
+from shoal.viz import plot_learning_curve
+
+METRIC_FIELDS = [
+    "episodes",
+    "env_steps",
+    "updates",
+    "wall_s",
+    "stage",
+    "train_success",
+    "success_rate",
+    "success_rate_lo",
+    "success_rate_hi",
+    "mean_success_steps",
+    "critic_loss",
+    "actor_loss",
+    "entropy",
+]
+SUCCESS_WINDOW = 200  # training episodes in the rolling success rate shown and logged
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss became non-finite; the last good checkpoint is kept."""
+
+
+def episodes_to_convergence(rows: list[dict[str, float]], tol: float = 0.05) -> int | None:
+    """SPEC 5: with S_final the mean success of the last three evaluations, the smallest
+    training-episode count E such that every evaluation at or after E has success >=
+    S_final - tol. None without evaluations."""
+    rows = [r for r in rows if "success_rate" in r]
+    if not rows:
+        return None
+    s_final = sum(r["success_rate"] for r in rows[-3:]) / len(rows[-3:])
+    conv = int(rows[-1]["episodes"])
+    for r in reversed(rows):
+        if r["success_rate"] >= s_final - tol:
+            conv = int(r["episodes"])
+        else:
+            break
+    return conv
+
+
+class Runner:
+    """One training run of ``cfg.train.team`` in ``run_dir``."""
+
+    def __init__(self, cfg: ExperimentConfig, run_dir: str | Path, progress: bool = True) -> None:
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.progress = progress
+        t = cfg.train
+        torch.set_num_threads(max(1, t.threads))
+        self.scenario = load_scenario(cfg.scenario, cfg.scenario_overrides)
+        self.env = PursuitEnv(self.scenario, num_envs=t.num_envs)
+        self.team = self.env.team(t.team)
+        attach(self.env, self.team.opponent, self.opponent_spec)
+        self.curriculum = Curriculum(self.scenario, enabled=t.curriculum)
+        apply_stage(self.env, self.curriculum.stage)
+        self.env.reset(seed=cfg.seed)
+        self.state = self.env.state()
+        self.learner = make_learner(
+            cfg.algo.name, self.team, cfg.algo.params, cfg.seed, t.num_envs, source="algo"
+        )
+        self.episodes = 0
+        self.env_steps = 0
+        self.wall_s = 0.0
+        self.success_window: list[float] = []
+        self.best = -1.0
+        self.last_losses: dict[str, float] = {}
+        self.stop_requested = False
+        self._eval_envs: dict[tuple[str, int], PursuitEnv] = {}
+
+    @property
+    def opponent_spec(self) -> PolicySpec:
+        """Who plays the other team: the configured evader, or the pursuers of an evader run."""
+        if self.team.name == "pursuer":
+            return self.cfg.evader
+        run = self.cfg.train.opponent_run
+        if run is None:
+            raise ValueError("train.team=evader needs train.opponent_run (a pursuer run folder)")
+        return run
+
+    # -- checkpoints ----------------------------------------------------------------------
+
+    def payload(self) -> dict[str, Any]:
+        """Everything a resume needs, and what loading the policy needs."""
+        return {
+            "config": to_dict(self.cfg),
+            "algo_name": self.cfg.algo.name,
+            "team": self.team.describe(),
+            "actor_record": actor_record(self.learner.actor),
+            "algo": self.learner.state_dict(),
+            "env": self.env.state_dict(),
+            "curriculum": self.curriculum.state_dict(),
+            "counters": {
+                "episodes": self.episodes,
+                "env_steps": self.env_steps,
+                "wall_s": self.wall_s,
+                "best": self.best,
+            },
+            "success_window": list(self.success_window),
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def save(self, name: str = "last.pt") -> Path:
+        """Write checkpoints/<name> atomically."""
+        path = self.run_dir / "checkpoints" / name
+        save_checkpoint(path, self.payload())
+        return path
+
+    def restore(self, blob: dict[str, Any], source: str = "checkpoint") -> None:
+        """Continue from a :meth:`payload` (CheckpointError if it belongs to another task)."""
+        if blob.get("team") != self.team.describe():
+            raise CheckpointError(
+                f"{source}: trained for {blob.get('team')}, this run's task is "
+                f"{self.team.describe()}"
+            )
+        try:
+            self.learner.load_state_dict(blob["algo"])
+            self.curriculum.load_state_dict(blob["curriculum"])
+            self.env.load_state_dict(blob["env"])
+        except (KeyError, RuntimeError, ValueError) as exc:
+            raise CheckpointError(f"{source}: does not fit this run ({exc})") from exc
+        self.state = self.env.state()
+        c = blob["counters"]
+        self.episodes, self.env_steps = int(c["episodes"]), int(c["env_steps"])
+        self.wall_s, self.best = float(c["wall_s"]), float(c["best"])
+        self.success_window = [float(x) for x in blob["success_window"]]
+        torch.set_rng_state(blob["torch_rng"])
+
+    # -- evaluation -----------------------------------------------------------------------
+
+    def evaluate(
+        self, opponent: PolicySpec, episodes: int, seed: int, record: bool = False
+    ) -> EvalResult:
+        """The learner's deterministic policy against ``opponent`` on the full task."""
+        key = (str(opponent), min(episodes, 4096))
+
+        def factory(n: int) -> PursuitEnv:
+            if (str(opponent), n) not in self._eval_envs:
+                env = PursuitEnv(self.scenario, num_envs=n)
+                attach(env, self.team.opponent, opponent)
+                self._eval_envs[(str(opponent), n)] = env
+            return self._eval_envs[(str(opponent), n)]
+
+        factory(key[1])  # fail early on a bad opponent
+        policy = LearnedPolicy(self.learner.actor)
+        return run_episodes(
+            factory,
+            lambda env: policy,
+            episodes,
+            seed=seed,
+            record=record,
+            progress=False,
+            team=self.team.name,
+        )
+
+    def score(self, res: EvalResult) -> float:
+        """This team's success in an evaluation (the evader's is escape)."""
+        return res.success_rate if self.team.name == "pursuer" else 1.0 - res.success_rate
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def _request_stop(self, signum: int, frame: FrameType | None) -> None:
+        self.stop_requested = True  # checkpoint and exit at the next loop boundary
+
+    def _stop_reason(self, iterations: int, max_iterations: int | None) -> str | None:
+        t = self.cfg.train
+        if self.stop_requested:
+            return "interrupted"
+        if t.time_limit_s is not None and self.wall_s >= t.time_limit_s:
+            return "time limit"
+        if max_iterations is not None and iterations >= max_iterations:
+            return "paused"
+        return None
+
+    def step(self) -> torch.Tensor:
+        """One batched env step and the learning due after it. Returns done [E]."""
+        env, team, learner = self.env, self.team, self.learner
+        obs = env.observations()
+        actions = learner.act(obs[team.name], self.state, explore=True)
+        next_obs, rewards, term, trunc, info = env.step({team.name: actions})
+        next_state = env.state()
+        learner.process_env_step(
+            env_step(
+                team, obs, self.state, actions, rewards, next_obs, next_state, term, trunc, info
+            )
+        )
+        self.state = next_state
+        losses = learner.update()
+        if not all(math.isfinite(v) for v in losses.values()):
+            raise TrainingDiverged(
+                f"non-finite loss at update {learner.updates}: {losses}; "
+                f"the last good checkpoint is {self.run_dir / 'checkpoints' / 'last.pt'}"
+                + ("" if (self.run_dir / "checkpoints" / "last.pt").exists() else " (none yet)")
+            )
+        if losses:
+            self.last_losses = losses
+        self.env_steps += env.num_envs
+        done = term | trunc
+        if bool(done.any()):
+            self._count_episodes(team.success(term, trunc)[done].float().tolist())
+        return done
+
+    def _count_episodes(self, wins: list[float]) -> None:
+        self.success_window = (self.success_window + wins)[-SUCCESS_WINDOW:]
+        self.episodes += len(wins)
+        if self.curriculum.record(wins):
+            apply_stage(self.env, self.curriculum.stage)
+
+    def run(self, max_iterations: int | None = None) -> dict[str, Any]:
+        """Train until total_episodes (or the time limit, Ctrl-C or SIGTERM). Returns a
+        summary; the last checkpoint is always saved."""
+        cfg, t = self.cfg, self.cfg.train
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+        logger = RunLogger(self.run_dir, METRIC_FIELDS)
+        handlers = {
+            s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)
+        }
+        bar = tqdm(
+            total=t.total_episodes,
+            initial=self.episodes,
+            desc=cfg.name,
+            disable=not self.progress,
+            dynamic_ncols=True,
+        )
+        next_eval = (self.episodes // t.eval_every + 1) * t.eval_every
+        iterations, status = 0, "finished"
+        start = time.perf_counter() - self.wall_s
+        try:
+            while self.episodes < t.total_episodes:
+                reason = self._stop_reason(iterations, max_iterations)
+                if reason is not None:
+                    status = reason
+                    break
+                before = self.episodes
+                self.step()
+                self.wall_s = time.perf_counter() - start
+                iterations += 1
+                if self.episodes > before:
+                    bar.update(self.episodes - before)
+                    rate = sum(self.success_window) / len(self.success_window)
+                    bar.set_postfix(success=f"{rate:.2f}", stage=self.curriculum.name)
+                if self.episodes >= next_eval:
+                    self._periodic_eval(logger)
+                    next_eval = (self.episodes // t.eval_every + 1) * t.eval_every
+            self.save()
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
+            bar.close()
+            logger.close()
+        return {
+            "status": status,
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "updates": self.learner.updates,
+            "wall_s": round(self.wall_s, 2),
+            "stage": self.curriculum.name,
+        }
+
+    def _periodic_eval(self, logger: RunLogger) -> None:
+        t = self.cfg.train
+        res = self.evaluate(self.opponent_spec, t.eval_episodes, seed=10_000)
+        rate = sum(self.success_window) / max(1, len(self.success_window))
+        row = {
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "updates": self.learner.updates,
+            "wall_s": round(self.wall_s, 2),
+            "stage": self.curriculum.stage,
+            "train_success": round(rate, 4),
+            "success_rate": res.success_rate,
+            "success_rate_lo": res.success_rate_ci[0],
+            "success_rate_hi": res.success_rate_ci[1],
+            "mean_success_steps": res.mean_success_steps or "",
+            **{k: round(v, 5) for k, v in self.last_losses.items() if k in METRIC_FIELDS},
+        }
+        logger.log(row, self.episodes)
+        self.save()
+        score = self.score(res)
+        if self.curriculum.final and score >= self.best:
+            self.best = score
+            self.save("best.pt")
+
+
+def new_run_dir(cfg: ExperimentConfig, root: str | Path = "runs") -> Path:
+    """runs/<name>-s<seed>-<time>."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path(root) / f"{cfg.name}-s{cfg.seed}-{stamp}"
+
+
+def final_opponents(runner: Runner) -> list[PolicySpec]:
+    """Who the final evaluation plays: the configured evaders, or an evader run's pursuers."""
+    if runner.team.name == "pursuer":
+        return list(runner.cfg.eval.evaders)
+    return [runner.opponent_spec]
+
+
+def finish_run(runner: Runner, episodes: int | None = None) -> dict:
+    """Final evaluation on the full task against each opponent, eval.json, learning curves."""
+    cfg = runner.cfg
+    n = episodes or cfg.eval.episodes
+    results: dict[str, Any] = {
+        "run": str(runner.run_dir),
+        "algo": cfg.algo.name,
+        "team": runner.team.name,
+        "scenario": cfg.scenario,
+        "seed": cfg.seed,
+        "train_episodes": runner.episodes,
+        "train_wall_s": round(runner.wall_s, 2),
+        "evaders" if runner.team.name == "pursuer" else "pursuers": {},
+    }
+    table = results["evaders" if runner.team.name == "pursuer" else "pursuers"]
+    for opp in final_opponents(runner):
+        try:
+            res = runner.evaluate(opp, n, seed=20_000)
+        except (ValueError, FileNotFoundError, CheckpointError) as exc:
+            table[str(opp)] = {"error": str(exc)}
+            continue
+        table[str(opp)] = res.summary()
+    rows = read_metrics(runner.run_dir)
+    results["episodes_to_convergence"] = episodes_to_convergence(rows)
+    (runner.run_dir / "eval.json").write_text(json.dumps(results, indent=2))
+    if rows:
+        plot_learning_curve(
+            rows,
+            runner.run_dir / "learning_curve.png",
+            x="episodes",
+            title=f"{cfg.name}: success vs training episodes",
+        )
+        plot_learning_curve(
+            rows,
+            runner.run_dir / "success_vs_wallclock.png",
+            x="wall_s",
+            title=f"{cfg.name}: success vs wall-clock",
+            xlabel="wall-clock (s)",
+        )
+    return results
+
+
+def resume_runner(run_dir: str | Path, progress: bool = True) -> Runner:
+    """Rebuild a Runner from run_dir/checkpoints/last.pt (CheckpointError if unusable)."""
+    run_dir = Path(run_dir)
+    path = run_dir / "checkpoints" / "last.pt"
+    blob = load_checkpoint(path)
+    try:
+        cfg = from_dict(ExperimentConfig, blob["config"], str(path))
+    except Exception as exc:
+        raise CheckpointError(f"{path}: checkpoint config unreadable ({exc})") from exc
+    runner = Runner(cfg, run_dir, progress=progress)
+    runner.restore(blob, str(path))
+    return runner
+
+
+__all__ = [
+    "METRIC_FIELDS",
+    "Runner",
+    "TrainingDiverged",
+    "episodes_to_convergence",
+    "finish_run",
+    "new_run_dir",
+    "resume_runner",
+]

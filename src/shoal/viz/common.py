@@ -1,0 +1,168 @@
+"""What every picture shares: the trajectory record's shape, its checks, the arena, the canvas.
+
+viz reads an episode by its fields only (:class:`TrajectoryLike`), so it never imports the
+evaluation code or the environment that produce one. Everything renders off-screen on
+matplotlib's Agg canvas (``Figure`` + ``FigureCanvasAgg``, no pyplot, no global backend switch,
+never ``show``). Units are SI: m, rad, s.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Rectangle
+
+__all__ = [
+    "OPERATIONAL_RADIUS_M",
+    "TrajectoryLike",
+    "check_trajectory",
+    "draw_arena",
+    "new_figure",
+    "outcome_text",
+    "save_figure",
+    "to_numpy",
+]
+
+OPERATIONAL_RADIUS_M = 2.0  # P2's operational area |p| < 2 m
+
+
+class TrajectoryLike(Protocol):
+    """One recorded episode, read by its fields (e.g. :class:`shoal.evaluate.Trajectory`).
+
+    poses: [T+1, N, 3] (x m, y m, psi rad), pursuers first, evaders from index n_pursuers.
+    actions: [T, N, A] float (continuous) or [T, N] integer (discrete action indices).
+    captured: whether the episode ended in a capture.
+    dt: decision step, s.
+    n_pursuers: how many of the N robots are pursuers.
+    pool: (width m, height m) of the pool, centred at the origin.
+    capture_radius: R_c, m.
+    model: the motion model's name (e.g. ``"datadriven"``, ``"tailbeat"``).
+    """
+
+    @property
+    def poses(self) -> torch.Tensor | np.ndarray: ...
+
+    @property
+    def actions(self) -> torch.Tensor | np.ndarray: ...
+
+    @property
+    def captured(self) -> bool: ...
+
+    @property
+    def dt(self) -> float: ...
+
+    @property
+    def n_pursuers(self) -> int: ...
+
+    @property
+    def pool(self) -> tuple[float, float]: ...
+
+    @property
+    def capture_radius(self) -> float: ...
+
+    @property
+    def model(self) -> str: ...
+
+
+def to_numpy(x: Any) -> np.ndarray:
+    """A tensor (detached, on the CPU) or array-like as a numpy array of the same shape."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def check_trajectory(traj: TrajectoryLike | None) -> tuple[np.ndarray, np.ndarray]:
+    """Validated (poses [T+1, N, 3] float64, actions [T, N, ...]) as numpy; T >= 1.
+
+    Raises ValueError for None, an empty episode, mismatched shapes, an n_pursuers that does
+    not fit N, or non-finite poses.
+    """
+    if traj is None:
+        raise ValueError("no trajectory to plot (got None; run_episodes(record=True) keeps one)")
+    poses = to_numpy(traj.poses).astype(np.float64)
+    actions = to_numpy(traj.actions)
+    if poses.ndim != 3 or poses.shape[-1] != 3:
+        raise ValueError(f"trajectory poses must be [T+1, N, 3], got shape {poses.shape}")
+    if poses.shape[0] < 2 or poses.shape[1] == 0 or actions.shape[0] == 0:
+        raise ValueError(
+            f"empty trajectory: poses {tuple(poses.shape)}, actions {tuple(actions.shape)} "
+            "(need at least one step and one robot)"
+        )
+    T, N = poses.shape[0] - 1, poses.shape[1]
+    if actions.shape[0] != T or actions.shape[1] != N:
+        raise ValueError(
+            f"trajectory actions must be [T={T}, N={N}, ...] to match poses {poses.shape}, "
+            f"got {actions.shape}"
+        )
+    if not 0 <= traj.n_pursuers <= N:
+        raise ValueError(f"n_pursuers={traj.n_pursuers} does not fit N={N} robots")
+    if not np.isfinite(poses).all():
+        raise ValueError("trajectory poses contain non-finite values")
+    return poses, actions
+
+
+def outcome_text(traj: TrajectoryLike, T: int) -> str:
+    """The episode's outcome in words, e.g. ``"captured in 21 steps (10.5 s)"``; T steps."""
+    t = T * traj.dt
+    if traj.captured:
+        return f"captured in {T} steps ({t:.1f} s)"
+    return f"not captured, {T} steps ({t:.1f} s)"
+
+
+def draw_arena(ax: Any, pool: tuple[float, float], margin: float = 0.15) -> None:
+    """Draw the pool (width, height) m centred at the origin and the dashed |p| = 2 m circle.
+
+    Also sets equal aspect, the limits (pool plus ``margin`` m each side) and the axis labels.
+    """
+    w, h = float(pool[0]), float(pool[1])
+    ax.add_patch(
+        Rectangle(
+            (-w / 2, -h / 2),
+            w,
+            h,
+            fill=True,
+            facecolor="#f2f8fc",
+            edgecolor="black",
+            linewidth=2.0,
+            zorder=0,
+        )
+    )
+    ax.add_patch(
+        Circle(
+            (0.0, 0.0),
+            OPERATIONAL_RADIUS_M,
+            fill=False,
+            linestyle="--",
+            edgecolor="0.45",
+            linewidth=1.2,
+            zorder=1,
+        )
+    )
+    ax.set_xlim(-w / 2 - margin, w / 2 + margin)
+    ax.set_ylim(-h / 2 - margin, h / 2 + margin)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+
+
+def new_figure(figsize: tuple[float, float], dpi: float = 100.0) -> Figure:
+    """An off-screen figure of ``figsize`` inches on its own Agg canvas (no pyplot state)."""
+    fig = Figure(figsize=figsize, dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_figure(fig: Figure, path: str | Path, dpi: int, **kw: Any) -> Path:
+    """Save ``fig`` to ``path`` (parent folders created) at ``dpi``; return the path.
+
+    kw: passed on to ``Figure.savefig`` (e.g. ``bbox_inches="tight"``).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi, **kw)
+    return path

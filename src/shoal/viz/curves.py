@@ -1,0 +1,94 @@
+"""Learning curves (PNG): success (or any metric) against training episodes or wall-clock time.
+
+One or several curves, each with a shaded interval when its rows carry one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shoal.viz.common import new_figure, save_figure
+
+__all__ = ["plot_learning_curve"]
+
+
+def _interval(rows: Sequence[Mapping[str, Any]], y: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(lo [R], hi [R]) of ``y`` from every row's ``{y}_lo``/``{y}_hi`` or ``{y}_ci``, else None."""
+    if all(f"{y}_lo" in r and f"{y}_hi" in r for r in rows):
+        return (
+            np.array([float(r[f"{y}_lo"]) for r in rows]),
+            np.array([float(r[f"{y}_hi"]) for r in rows]),
+        )
+    if all(f"{y}_ci" in r for r in rows):
+        ci = np.array([[float(v) for v in r[f"{y}_ci"]] for r in rows])
+        return ci[:, 0], ci[:, 1]
+    return None
+
+
+def plot_learning_curve(
+    rows: Sequence[Mapping[str, Any]] | Mapping[str, Sequence[Mapping[str, Any]]],
+    path: str | Path,
+    x: str = "episodes",
+    y: str = "success_rate",
+    title: str | None = None,
+    xlabel: str | None = None,
+    ylabel: str | None = None,
+    ylim: tuple[float, float] | None = None,
+    dpi: int = 120,
+) -> Path:
+    """Save a learning curve as a PNG and return its path.
+
+    rows: a list of dicts (e.g. evaluation rows with keys ``episodes``, ``wall_s``,
+    ``success_rate``, ``success_rate_lo``, ``success_rate_hi``), or a dict name -> such a list
+    for several curves (one legend entry each). The curve is ``y`` against ``x`` (sorted by x;
+    rows lacking either key are skipped); a shaded band is drawn when every row of a curve
+    has ``{y}_lo`` and ``{y}_hi`` (or a pair ``{y}_ci``). ``x="wall_s"`` gives success against
+    wall-clock seconds. Rates (y ending in ``_rate``) get y limits [0, 1] unless ``ylim`` is
+    given. Raises ValueError when no curve has a point.
+    """
+    if isinstance(rows, Mapping):
+        curves = {str(k): list(v) for k, v in rows.items()}
+    else:
+        curves = {"": list(rows)}
+    cleaned: dict[str, list[Mapping[str, Any]]] = {}
+    for name, rs in curves.items():
+        for r in rs:
+            if not isinstance(r, Mapping):
+                raise ValueError(f"learning-curve rows must be dicts, got {type(r).__name__}")
+        keep = [r for r in rs if r.get(x) is not None and r.get(y) is not None]
+        if keep:
+            cleaned[name] = sorted(keep, key=lambda r: float(r[x]))
+    if not cleaned:
+        raise ValueError(f"no learning-curve points: no row has both {x!r} and {y!r}")
+    fig = new_figure((6.4, 4.2))
+    ax = fig.add_subplot(1, 1, 1)
+    for n, (name, rs) in enumerate(cleaned.items()):
+        color = f"C{n % 10}"
+        xs = np.array([float(r[x]) for r in rs])
+        ys = np.array([float(r[y]) for r in rs])
+        ax.plot(xs, ys, "-o", color=color, ms=3.5, lw=1.8, label=name or None)
+        band = _interval(rs, y)
+        if band is not None:
+            ax.fill_between(xs, band[0], band[1], color=color, alpha=0.2, lw=0)
+    pretty = {
+        "episodes": "training episodes",
+        "wall_s": "wall-clock time (s)",
+        "success_rate": "capture success rate",
+    }
+    ax.set_xlabel(xlabel or pretty.get(x, x))
+    ax.set_ylabel(ylabel or pretty.get(y, y))
+    if ylim is not None:
+        ax.set_ylim(*ylim)
+    elif y.endswith("_rate"):
+        ax.set_ylim(-0.02, 1.02)
+    ax.grid(True, alpha=0.3)
+    if any(cleaned):
+        ax.legend(fontsize=9, loc="best")
+    if title:
+        ax.set_title(title)
+    out = save_figure(fig, path, dpi, bbox_inches="tight")
+    return out
