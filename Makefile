@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 OUT ?= runs/demo
 
-.PHONY: setup demo test lint format bench clean
+.PHONY: setup demo test lint format bench mutate clean
 
 setup: $(VENV)/.installed
 
@@ -34,6 +34,10 @@ test: lint
 format: setup
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
+
+# The data-path mutation check (tests/mutate.py): every listed bug must fail the fast suite.
+mutate: setup
+	OMP_NUM_THREADS=1 $(PY) tests/mutate.py
 
 bench: setup
 	$(PY) benchmarks/env_throughput.py

@@ -180,9 +180,7 @@ def env_factory(
     return factory
 
 
-def team_policy(
-    spec: PolicySpec, team: str, seed: int = 0
-) -> Callable[[PursuitEnv], Policy]:
+def team_policy(spec: PolicySpec, team: str, seed: int = 0) -> Callable[[PursuitEnv], Policy]:
     """``policy(env)`` for :func:`run_episodes`: the policy ``spec`` names for ``team``, a
     scripted one drawing from a generator seeded with ``seed``."""
 

@@ -102,6 +102,7 @@ class UdpListener(Generic[P]):
 
     @property
     def rejected(self) -> Counter[str]:
+        """The decoder's rejection counts by reason (docs/wire.md)."""
         return self.decoder.rejected
 
     def poll(self) -> list[P]:
@@ -403,6 +404,7 @@ class SerialCommandReader:
 
     @property
     def rejected(self) -> Counter[str]:
+        """Splitter and decoder rejection counts by reason, merged (a new Counter)."""
         return self.splitter.rejected + self.decoder.rejected
 
     def close(self) -> None:

@@ -203,6 +203,7 @@ class PosePacket:
         return None
 
     def robot_ids(self) -> tuple[int, ...]:
+        """The ids in packet order."""
         return tuple(r.id for r in self.robots)
 
 
@@ -273,6 +274,7 @@ class CommandFrame:
         return self.robot_id
 
     def robot_ids(self) -> tuple[int, ...]:
+        """The one addressed robot."""
         return (self.robot_id,)
 
     @property
@@ -349,9 +351,11 @@ class EStopPacket:
     version: int = ESTOP_VERSION
 
     def source(self) -> int | None:
+        """Sequence stream key: one stream per sender (None)."""
         return None
 
     def robot_ids(self) -> tuple[int, ...]:
+        """No robot ids: an e-stop addresses every robot."""
         return ()
 
 
@@ -474,6 +478,7 @@ class Decoder(Generic[P]):
 
     @property
     def total_rejected(self) -> int:
+        """Rejections of every reason together."""
         return sum(self.rejected.values())
 
 

@@ -13,8 +13,8 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from shoal.env.core import PursuitEnv
-from shoal.make import make_env
 from shoal.evaluate import run_episodes, wilson_interval
+from shoal.make import make_env
 from shoal.policies import EVADERS, PURSUERS, make_evader, make_pursuers
 from shoal.policies.pursuers import _assign, voronoi_targets
 

@@ -52,16 +52,18 @@ def params(trainer):
     }
 
 
-def test_resumed_run_matches_uninterrupted_run_bitwise(tmp_path):
-    full = Runner(tiny(), tmp_path / "full", progress=False)
+@pytest.mark.parametrize("evader", ["flee", "random"])
+def test_resumed_run_matches_uninterrupted_run_bitwise(tmp_path, evader):
+    full = Runner(tiny(evader=evader), tmp_path / "full", progress=False)
     full.run(max_iterations=60)
-    part = Runner(tiny(), tmp_path / "part", progress=False)
+    part = Runner(tiny(evader=evader), tmp_path / "part", progress=False)
     part.run(max_iterations=25)
     resumed = resume_runner(tmp_path / "part", progress=False)
     resumed.run(max_iterations=35)
     assert resumed.episodes == full.episodes and resumed.env_steps == full.env_steps
     assert resumed.curriculum.stage == full.curriculum.stage
     assert full.learner.updates > 0
+    assert torch.equal(resumed.env.pose, full.env.pose)  # the evader's RNG was restored too
     a, b = params(full), params(resumed)
     assert a.keys() == b.keys()
     for k in a:
@@ -136,9 +138,7 @@ def test_short_training_run_beats_a_random_team(tmp_path):
     learned = tr.evaluate("flee", 100, seed=1)
     rand = run_episodes(
         env_factory(tr.scenario, evader="flee"),
-        lambda env: make_pursuers(
-            "random", env.team("pursuer"), torch.Generator().manual_seed(0)
-        ),
+        lambda env: make_pursuers("random", env.team("pursuer"), torch.Generator().manual_seed(0)),
         100,
         seed=1,
         record=False,

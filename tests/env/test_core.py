@@ -14,10 +14,10 @@ import torch
 
 from shoal.config import ConfigError, load_scenario
 from shoal.env.core import PursuitEnv
-from shoal.make import make_env
-from shoal.train.curriculum import STAGE_FIELDS, Curriculum, apply_stage, stages_of
 from shoal.env.observations import LocalLayout, global_state
 from shoal.env.rewards import boundary_term, compute_rewards
+from shoal.make import make_env
+from shoal.train.curriculum import STAGE_FIELDS, Curriculum, apply_stage, stages_of
 
 HALF = torch.tensor([2.5, 2.0])  # the 5 m x 4 m pool, centred at the origin
 NOISE_FREE = {"sigma_v": 0.0, "sigma_omega": 0.0}

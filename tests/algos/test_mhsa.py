@@ -5,9 +5,8 @@ import math
 import pytest
 import torch
 
-from shoal.algos.ac import ActorCritic
 from helpers import TeamStub
-
+from shoal.algos.ac import ActorCritic
 from shoal.algos.buffers import Batch
 from shoal.algos.mhsa import MARLMHSA, attention
 from shoal.make import make_env

@@ -8,7 +8,6 @@ import torch
 from torch.nn import functional as F
 
 from helpers import TeamStub
-
 from shoal.algos.base import make_learner
 from shoal.algos.buffers import Batch
 from shoal.algos.maddpg import MADDPG
@@ -288,7 +287,10 @@ def test_batched_act_equals_each_agent_alone(spec):
 def test_angle_features_continuous_across_pi():
     o1 = torch.tensor([[0.0, 0.0, np.pi - 1e-4, 1.0, 2.0, -np.pi + 1e-4, 0.5]])
     o2 = torch.tensor([[0.0, 0.0, -np.pi + 1e-4, 1.0, 2.0, np.pi - 1e-4, 0.5]])
-    f1, f2 = GlobalLayout.for_dim(o1.shape[-1]).angle_features(o1), GlobalLayout.for_dim(o2.shape[-1]).angle_features(o2)
+    f1, f2 = (
+        GlobalLayout.for_dim(o1.shape[-1]).angle_features(o1),
+        GlobalLayout.for_dim(o2.shape[-1]).angle_features(o2),
+    )
     assert f1.shape == (1, 10)
     torch.testing.assert_close(f1, f2, atol=1e-3, rtol=0)
 

@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from shoal.make import make_env
 from shoal.env.pettingzoo import parallel_env
 from shoal.evaluate import run_episodes
+from shoal.make import make_env
 from shoal.policies import make_pursuers
 from shoal.policies.learned import ADVERSARIAL, load_adversarial
 

@@ -1,0 +1,155 @@
+"""The replay data path: only written rows are sampled, the ring wraps, dtypes and shapes hold,
+time-outs are stored as not done and bootstrap from the episode's final observation."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from shoal.algos.base import EnvStep, env_step
+from shoal.algos.buffers import Replay, ReplayBuffer, ReplaySettings
+from shoal.make import make_env
+
+
+def marked(n: int, start: int, P: int = 2, D: int = 3, S: int = 4) -> dict[str, torch.Tensor]:
+    """n transitions whose every field holds its row's marker start..start+n-1."""
+    m = torch.arange(start, start + n, dtype=torch.float32)
+    return {
+        "obs": m[:, None, None].expand(n, P, D).clone(),
+        "state": m[:, None].expand(n, S).clone(),
+        "actions": m.long()[:, None].expand(n, P).clone(),
+        "rewards": m[:, None].expand(n, P).clone(),
+        "next_obs": (m + 0.5)[:, None, None].expand(n, P, D).clone(),
+        "next_state": (m + 0.5)[:, None].expand(n, S).clone(),
+        "done": (m % 2),
+    }
+
+
+def test_sampling_draws_only_written_rows():
+    buf = ReplayBuffer(100, 2, 3, 4, (), discrete=True)
+    buf.add(**marked(5, start=1))  # markers 1..5; unwritten rows hold zeros
+    batch = buf.sample(2000, torch.Generator().manual_seed(0))
+    seen = set(batch.obs[:, 0, 0].tolist())
+    assert seen == {1.0, 2.0, 3.0, 4.0, 5.0}
+    # every field of a sampled transition comes from the same row
+    assert torch.equal(batch.state[:, 0], batch.obs[:, 0, 0])
+    assert torch.equal(batch.next_obs[:, 0, 0], batch.obs[:, 0, 0] + 0.5)
+    assert torch.equal(batch.done, batch.obs[:, 0, 0] % 2)
+
+
+def test_ring_wraps_around_and_keeps_the_newest():
+    buf = ReplayBuffer(5, 2, 3, 4, (), discrete=True)
+    buf.add(**marked(3, start=1))
+    buf.add(**marked(4, start=4))  # 1..7 written into 5 rows: 6 and 7 overwrite 1 and 2
+    assert (len(buf), buf.pos) == (5, 2)
+    assert buf.data["obs"][:, 0, 0].tolist() == [6.0, 7.0, 3.0, 4.0, 5.0]
+    seen = set(buf.sample(500, torch.Generator().manual_seed(1)).obs[:, 0, 0].tolist())
+    assert seen == {3.0, 4.0, 5.0, 6.0, 7.0}
+    with pytest.raises(ValueError, match="capacity"):
+        buf.add(**marked(6, start=0))
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_dtypes_and_shapes(discrete):
+    shape = () if discrete else (2,)
+    buf = ReplayBuffer(10, 3, 7, 16, shape, discrete)
+    items = {
+        "obs": torch.randn(4, 3, 7),
+        "state": torch.randn(4, 16),
+        "actions": torch.randint(0, 28, (4, 3)) if discrete else torch.rand(4, 3, 2),
+        "rewards": torch.randn(4, 3),
+        "next_obs": torch.randn(4, 3, 7),
+        "next_state": torch.randn(4, 16),
+        "done": torch.zeros(4),
+    }
+    buf.add(**items)
+    b = buf.sample(8, torch.Generator().manual_seed(0))
+    assert b.obs.shape == (8, 3, 7) and b.state.shape == (8, 16)
+    assert b.actions.shape == (8, 3, *shape)
+    assert b.actions.dtype == (torch.long if discrete else torch.float32)
+    assert b.rewards.shape == (8, 3) and b.done.shape == (8,) and b.done.dtype == torch.float32
+
+
+def test_state_dict_round_trip_and_empty_buffer():
+    buf = ReplayBuffer(10, 2, 3, 4, (), discrete=True)
+    with pytest.raises(ValueError, match="empty"):
+        buf.sample(1)
+    buf.add(**marked(7, start=1))
+    other = ReplayBuffer(10, 2, 3, 4, (), discrete=True)
+    other.load_state_dict(buf.state_dict())
+    assert (other.pos, other.size) == (buf.pos, buf.size)
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    assert torch.equal(buf.sample(20, g1).obs, other.sample(20, g2).obs)
+
+
+def handmade_step(E: int = 4) -> EnvStep:
+    """Env 0 goes on, env 1 is captured (terminated), env 2 times out, env 3 goes on."""
+    return EnvStep(
+        obs=torch.full((E, 2, 3), 1.0),
+        state=torch.full((E, 4), 1.0),
+        actions=torch.zeros(E, 2, dtype=torch.long),
+        rewards=torch.ones(E, 2),
+        next_obs=torch.full((E, 2, 3), 2.0),  # after auto-reset for envs 1 and 2
+        next_state=torch.full((E, 4), 2.0),
+        terminated=torch.tensor([False, True, False, False]),
+        truncated=torch.tensor([False, False, True, False]),
+        final_obs=torch.full((E, 2, 3), 9.0),
+        final_state=torch.full((E, 4), 9.0),
+    )
+
+
+def test_add_step_stores_time_outs_as_not_done_and_final_observations():
+    buf = ReplayBuffer(10, 2, 3, 4, (), discrete=True)
+    buf.add_step(handmade_step())
+    assert buf.data["done"][:4].tolist() == [0.0, 1.0, 0.0, 0.0]  # the time-out is not done
+    # finished envs bootstrap from their episode's last observation, not the reset one
+    assert buf.data["next_obs"][:4, 0, 0].tolist() == [2.0, 9.0, 9.0, 2.0]
+    assert buf.data["next_state"][:4, 0].tolist() == [2.0, 9.0, 9.0, 2.0]
+
+
+def test_env_step_from_a_real_env_uses_the_final_observation_at_time_outs():
+    env = make_env("p2", num_envs=3, evader="flee", actions="discrete", max_steps=2)
+    team = env.team("pursuer")
+    obs, _ = env.reset(seed=0)
+    state = env.state()
+    buf = ReplayBuffer(20, 3, team.obs_dim, team.state_dim, (), discrete=True)
+    for _ in range(2):
+        a = env.sample_actions()
+        nxt, rew, term, trunc, info = env.step(a)
+        step = env_step(team, obs, state, a, rew, nxt, env.state(), term, trunc, info)
+        buf.add_step(step)
+        obs, state = nxt, env.state()
+    done = term | trunc
+    assert bool(trunc.all()) and not bool(term.any())  # 2 steps: every env timed out
+    rows = buf.data["next_obs"][3:6]
+    assert torch.equal(rows[done], info["final_observation"]["pursuer"][done])
+    assert not torch.equal(rows, nxt["pursuer"])  # not the post-reset observations
+    assert buf.data["done"][3:6].tolist() == [0.0, 0.0, 0.0]
+    assert torch.equal(buf.data["rewards"][3:6], rew[:, team.agents])
+
+
+def test_replay_warm_up_and_schedule():
+    env = make_env("p2", num_envs=2, evader="flee", actions="discrete")
+    team = env.team("pursuer")
+    rep = Replay(ReplaySettings(batch_size=4, warmup_steps=4, updates_per_step=3), team, seed=0)
+    step = env_step(
+        team,
+        *_one_step(env),
+    )
+    assert rep.warming_up and list(rep.batches()) == []
+    rep.store(step)
+    assert rep.warming_up
+    rep.store(step)
+    assert not rep.warming_up
+    batches = list(rep.batches())
+    assert len(batches) == 3 and all(b.obs.shape == (4, 3, team.obs_dim) for b in batches)
+    a = rep.random_actions(torch.zeros(50, 3, team.obs_dim))
+    assert a.dtype == torch.long and 0 <= int(a.min()) and int(a.max()) < team.n_actions
+
+
+def _one_step(env):
+    obs, _ = env.reset(seed=0)
+    state = env.state()
+    a = env.sample_actions()
+    nxt, rew, term, trunc, info = env.step(a)
+    return obs, state, a, rew, nxt, env.state(), term, trunc, info
