@@ -27,6 +27,7 @@ demo: setup
 lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
 
 test: lint
 	OMP_NUM_THREADS=1 $(PY) -m pytest

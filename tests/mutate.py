@@ -109,7 +109,9 @@ def run_suite(timeout: float) -> tuple[bool, float, str]:
         env={**__import__("os").environ, "OMP_NUM_THREADS": "1"},
     )
     lines = [ln for ln in proc.stdout.splitlines() if ln.strip()]
-    return proc.returncode == 0, time.perf_counter() - t0, lines[-1] if lines else ""
+    failed = [ln for ln in lines if ln.startswith(("FAILED", "ERROR"))]
+    last = failed[0] if failed else (lines[-1] if lines else "")
+    return proc.returncode == 0, time.perf_counter() - t0, last
 
 
 def apply(m: Mutation) -> tuple[Path, str]:

@@ -1,10 +1,12 @@
-"""Run logs: a CSV always, TensorBoard events when the package is importable."""
+"""Run logs: metrics.csv always, TensorBoard events beside it (run_dir/tensorboard)."""
 
 from __future__ import annotations
 
 import csv
 from pathlib import Path
 from typing import Any
+
+from torch.utils.tensorboard import SummaryWriter
 
 
 class RunLogger:
@@ -18,12 +20,7 @@ class RunLogger:
         self._csv = csv.DictWriter(self._fh, fieldnames=fields, extrasaction="ignore")
         if new:
             self._csv.writeheader()
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(Path(run_dir) / "tensorboard"))
-        except Exception:  # tensorboard missing: CSV still works
-            self.tb = None
+        self.tb: SummaryWriter | None = SummaryWriter(str(Path(run_dir) / "tensorboard"))
 
     def log(self, row: dict[str, Any], step: int) -> None:
         self._csv.writerow(row)

@@ -130,8 +130,27 @@ def test_episodes_to_convergence():
 
 @pytest.mark.slow
 def test_short_training_run_beats_a_random_team(tmp_path):
+    # the flagship learner for 300 episodes on the curriculum's first task (wide capture
+    # radius, slow evader), where 300 episodes are enough to learn to chase: measured 31 %
+    # against the random team's 2 % (the full task needs thousands of episodes)
+    wide_net = {
+        "actions": "discrete",
+        "boundary_weight": 0.1,
+        "capture_radius": 0.6,
+        "evader_speed_factor": 0.6,
+        "evader_yaw_factor": 1.0,
+    }
     cfg = load_experiment(
-        None, {"train": {"total_episodes": 300, "eval_every": 300, "eval_episodes": 50}}
+        None,
+        {
+            "scenario_overrides": wide_net,
+            "train": {
+                "total_episodes": 300,
+                "eval_every": 300,
+                "eval_episodes": 50,
+                "curriculum": False,
+            },
+        },
     )
     tr = Runner(cfg, tmp_path / "run", progress=False)
     tr.run()
@@ -144,4 +163,4 @@ def test_short_training_run_beats_a_random_team(tmp_path):
         record=False,
         progress=False,
     )
-    assert learned.success_rate >= rand.success_rate + 0.1
+    assert learned.success_rate >= rand.success_rate + 0.15

@@ -1,0 +1,1 @@
+"""The learners: one file per algorithm on the shared interface of :mod:`shoal.algos.base`."""
