@@ -53,6 +53,7 @@ def nest(flat: dict[str, Any]) -> dict[str, Any]:
 
 
 def deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """A copy of ``base`` with ``top`` merged in: nested dicts merge, other values replace."""
     out = dict(base)
     for k, v in top.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
@@ -158,6 +159,7 @@ def to_dict(obj: Any) -> Any:
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:
+    """The mapping in the YAML file ``path`` ({} if empty); ConfigError if missing or invalid."""
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text())
@@ -262,10 +264,12 @@ class ScenarioConfig:
             raise ValueError("sigma_v and sigma_omega must be >= 0")
 
     def replace(self, **changes: Any) -> ScenarioConfig:
+        """A copy with ``changes`` applied (validated again)."""
         return dataclasses.replace(self, **changes)
 
 
 def scenario_names() -> list[str]:
+    """The shipped scenario names (configs/<name>.yaml), sorted."""
     return sorted(p.name[:-5] for p in CONFIG_DIR.iterdir() if p.name.endswith(".yaml"))
 
 
@@ -302,6 +306,8 @@ def load_scenario(
 
 @dataclass(frozen=True)
 class AlgoSection:
+    """Which learner trains (a registered algorithm name) and its ``params``."""
+
     name: str = "mhsa"
     params: dict[str, Any] = field(default_factory=dict)  # validated by the algorithm's Config
 
@@ -332,12 +338,16 @@ class TrainSection:
 
 @dataclass(frozen=True)
 class EvalSection:
+    """The final evaluation: episodes per opponent and the scripted evaders played."""
+
     episodes: int = 200
     evaders: list[str] = field(default_factory=lambda: ["flee", "sampling"])
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
+    """One training run: seed, scenario (with overrides), opponent, learner, train, eval."""
+
     name: str = "p2_mhsa"
     seed: int = 0
     scenario: str = "p2"

@@ -118,3 +118,37 @@ def test_resume_of_a_finished_run_finishes_at_once(run_dir, tmp_path):
     for k, v in before["algo"]["actor"].items():
         assert torch.equal(v, after["algo"]["actor"][k])
     assert (copy / "eval.json").exists()
+
+
+def test_evader_run_trains_evaluates_renders_and_exports(run_dir, tmp_path, capsys):
+    """The self-play recipe's evader side: every command works on an evader run."""
+    ev = tmp_path / "evader"
+    words = [w for w in TINY if not w.startswith("algo.params.heads")]
+    assert (
+        main(["train", "p2_evader", *words, f"train.opponent_run={run_dir}", "--out", str(ev)]) == 0
+    )
+    report = json.loads((ev / "eval.json").read_text())
+    assert report["team"] == "evader" and str(run_dir) in report["pursuers"]
+    capsys.readouterr()
+    out = tmp_path / "ev.json"
+    args = ["eval", str(ev), "--episodes", "12", "--seed", "3", "--json", str(out)]
+    assert main([*args, "scenario_overrides.max_steps=15"]) == 2  # eval takes scenario fields
+    assert main([*args, "max_steps=15"]) == 0
+    one = json.loads(out.read_text())
+    assert one["team"] == "evader" and one["episodes"] == 12 and one["pursuers"] == str(run_dir)
+    assert main([*args, "max_steps=15"]) == 0  # deterministic for a seed
+    assert json.loads(out.read_text())["success_rate"] == one["success_rate"]
+    assert main(["eval", str(ev), "--episodes", "6", "--pursuers", "voronoi"]) == 0
+    assert "vs voronoi" in capsys.readouterr().out
+    assert main(["eval", str(ev), "--evader", "flee"]) == 2
+    assert "pass --pursuers" in capsys.readouterr().err
+    assert main(["render", str(ev), "--out", str(tmp_path / "pics")]) == 0
+    assert (tmp_path / "pics" / "trajectory.png").stat().st_size > 0
+    assert (tmp_path / "pics" / "episode.gif").stat().st_size > 0
+    actor = tmp_path / "ev.pt"
+    assert main(["export-evader", str(ev), "--out", str(actor)]) == 0
+    assert main(["export-evader", str(run_dir), "--out", str(tmp_path / "p.pt")]) == 2
+    sim = tmp_path / "sim"
+    argv = ["simulate", "--evader", str(actor), "--episodes", "4", "--no-gif", "--no-progress"]
+    assert main([*argv, "--out", str(sim), "max_steps=15", "actions=discrete"]) == 0
+    assert json.loads((sim / "summary.json").read_text())["episodes"] == 4

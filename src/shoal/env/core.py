@@ -483,7 +483,9 @@ class PursuitEnv:
             parts.append(self._team_actions(t, a))
         return torch.cat(parts, dim=1)
 
-    def step(self, actions: Any = None):
+    def step(
+        self, actions: Any = None
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, dict[str, Any]]:
         """Advance every env one decision step (dt seconds).
 
         actions: the external team's actions ([E, n, 2] continuous / [E, n] discrete), or a

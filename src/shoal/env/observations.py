@@ -44,9 +44,12 @@ class LocalLayout:
 
     @property
     def dim(self) -> int:
+        """Observation length 4 + 6 + 6 K (self, target, K slots of 5 and their mask)."""
         return SELF_DIM + TARGET_DIM + self.n_slots * (SLOT_DIM + 1)
 
-    def split(self, obs: torch.Tensor):
+    def split(
+        self, obs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """obs [..., dim] -> (self [..., 4], target [..., 6], slots [..., K, 5], mask [..., K])."""
         s = obs[..., :SELF_DIM]
         t = obs[..., SELF_DIM : SELF_DIM + TARGET_DIM]
@@ -165,7 +168,9 @@ def _distance(dx: torch.Tensor, dy: torch.Tensor, out: torch.Tensor) -> torch.Te
 class _LocalPlan:
     """Scratch tensors and views of local_observations for one (E, N, dtype, device, mask)."""
 
-    def __init__(self, E: int, N: int, dtype, device, mask_evader: bool) -> None:
+    def __init__(
+        self, E: int, N: int, dtype: torch.dtype, device: torch.device, mask_evader: bool
+    ) -> None:
         P, K = N - 1, N - 2
         self.src, self.dst = _local_pairs(P, device)
         M = self.src.shape[0]
@@ -225,7 +230,9 @@ class _LocalPlan:
         )
 
 
-def _local_plan(E: int, N: int, dtype, device, mask_evader: bool) -> _LocalPlan:
+def _local_plan(
+    E: int, N: int, dtype: torch.dtype, device: torch.device, mask_evader: bool
+) -> _LocalPlan:
     cache = getattr(_PLANS, "cache", None)
     if cache is None:
         cache = _PLANS.cache = {}
@@ -318,7 +325,9 @@ def global_state(pose: torch.Tensor) -> torch.Tensor:
     return feats.view(E, 4 * N)
 
 
-def decode_positions(obs: torch.Tensor, kind: str, n_slots: int):
+def decode_positions(
+    obs: torch.Tensor, kind: str, n_slots: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """World-frame positions from observations, for scripted policies.
 
     Returns (own pose [..., 3], target xy [..., 2], slot xy [..., K, 2], slot mask [..., K]).
@@ -331,7 +340,7 @@ def decode_positions(obs: torch.Tensor, kind: str, n_slots: int):
         psi = torch.atan2(s[..., 3], s[..., 2])
         c, sn = torch.cos(psi), torch.sin(psi)
 
-        def to_world(fx, fy):
+        def to_world(fx: torch.Tensor, fy: torch.Tensor) -> torch.Tensor:
             return torch.stack([s[..., 0] + c * fx - sn * fy, s[..., 1] + sn * fx + c * fy], -1)
 
         own = torch.stack([s[..., 0], s[..., 1], psi], -1)
@@ -366,7 +375,17 @@ class Rows:
 
     __slots__ = ("E", "n", "xy", "psi", "c", "s", "slots", "mask")
 
-    def __init__(self, E, n, xy, psi, c, s, slots, mask) -> None:
+    def __init__(
+        self,
+        E: int,
+        n: int,
+        xy: torch.Tensor,
+        psi: torch.Tensor,
+        c: torch.Tensor,
+        s: torch.Tensor,
+        slots: torch.Tensor,
+        mask: torch.Tensor,
+    ) -> None:
         self.E, self.n = E, n
         self.xy, self.psi, self.c, self.s = xy, psi, c, s
         self.slots, self.mask = slots, mask
@@ -375,7 +394,7 @@ class Rows:
 _COLS_CACHE: dict[tuple, torch.Tensor] = {}
 
 
-def _columns(kind: str, dim: int, n_slots: int, device) -> torch.Tensor:
+def _columns(kind: str, dim: int, n_slots: int, device: torch.device | str) -> torch.Tensor:
     """Observation columns decode_rows reads: local: x, y, cos, sin, the slots' dx (K), dy
     (K) and the mask (K); global: every column."""
     key = (kind, dim, n_slots, torch.device(device))

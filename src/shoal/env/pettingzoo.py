@@ -100,9 +100,11 @@ class ShoalParallelEnv(ParallelEnv):
     # -- spaces -----------------------------------------------------------------------------
 
     def observation_space(self, agent: str) -> spaces.Space:
+        """``agent``'s observation space: ``Box(float32, (D,))``."""
         return self.observation_spaces[agent]
 
     def action_space(self, agent: str) -> spaces.Space:
+        """``agent``'s action space: ``Box(-1, 1, (2,))`` or ``Discrete(model.n_discrete)``."""
         return self.action_spaces[agent]
 
     # -- conversion -------------------------------------------------------------------------
@@ -114,7 +116,13 @@ class ShoalParallelEnv(ParallelEnv):
             out["evader_0"] = _np32(obs["evader"][0, 0])
         return out
 
-    def _infos(self, pose: torch.Tensor, captured: bool, left=None, steps: int = 0) -> dict:
+    def _infos(
+        self,
+        pose: torch.Tensor,
+        captured: bool,
+        left: torch.Tensor | None = None,
+        steps: int = 0,
+    ) -> dict:
         pose_np = _np32(pose[0])  # [N, 3]
         left_np = np.zeros(len(pose_np), bool) if left is None else left[0].cpu().numpy()
         return {
@@ -127,7 +135,7 @@ class ShoalParallelEnv(ParallelEnv):
             for a, i in self._index.items()
         }
 
-    def _action(self, agent: str, a: Any):
+    def _action(self, agent: str, a: Any) -> np.ndarray | int:
         """One agent's action -> np array (2,) float32 (continuous) or int (discrete)."""
         if self.core.discrete:
             arr = np.asarray(a)
@@ -163,7 +171,15 @@ class ShoalParallelEnv(ParallelEnv):
         self._state = None
         return self._obs_dict(obs), self._infos(info["pose"], False)
 
-    def step(self, actions: dict[str, Any]):
+    def step(
+        self, actions: dict[str, Any]
+    ) -> tuple[
+        dict[str, np.ndarray],
+        dict[str, float],
+        dict[str, bool],
+        dict[str, bool],
+        dict[str, dict],
+    ]:
         """Advance one decision step (dt s) with one action per live agent.
 
         Returns (obs {agent: [D] float32}, rewards {agent: float}, terminations {agent: bool},
@@ -218,9 +234,11 @@ class ShoalParallelEnv(ParallelEnv):
         return _np32(self.core.state()[0])
 
     def render(self) -> None:
+        """No rendering (``render_modes`` is empty): returns None."""
         return None
 
     def close(self) -> None:
+        """Nothing to release."""
         pass
 
 

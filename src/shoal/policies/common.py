@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import torch
 
+from shoal.env.core import Team
 from shoal.env.observations import Rows, decode_positions
 from shoal.robot.tracker import TrackerGains, _waypoint_velocity, track
 
 _HALF_CACHE: dict[tuple, torch.Tensor] = {}
 
 
-def _half_pool(pool, device, shape: tuple[int, ...] = (2,)) -> torch.Tensor:
+def _half_pool(
+    pool: tuple[float, float], device: torch.device | str, shape: tuple[int, ...] = (2,)
+) -> torch.Tensor:
     """The pool's half extents (m) as a cached tensor of ``shape`` (2 elements)."""
     key = (tuple(pool), torch.device(device), shape)
     if key not in _HALF_CACHE:
@@ -18,7 +21,9 @@ def _half_pool(pool, device, shape: tuple[int, ...] = (2,)) -> torch.Tensor:
     return _HALF_CACHE[key]
 
 
-def _pool_box(pool, device) -> tuple[torch.Tensor, torch.Tensor]:
+def _pool_box(
+    pool: tuple[float, float], device: torch.device | str
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(-half, half) [2, 1] each, cached: the pool's corners for clamping rows [2, R]."""
     half = _half_pool(pool, device, (2, 1))
     key = (tuple(pool), torch.device(device), "-")
@@ -27,12 +32,16 @@ def _pool_box(pool, device) -> tuple[torch.Tensor, torch.Tensor]:
     return _HALF_CACHE[key], half
 
 
-def decode(ctx, obs: torch.Tensor):
+def decode(
+    ctx: Team, obs: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(own pose [E, n, 3], target xy [E, n, 2], slots xy [E, n, K, 2], mask [E, n, K])."""
     return decode_positions(obs, ctx.obs_kind, ctx.n_slots)
 
 
-def steer(ctx, own: torch.Tensor, waypoint: torch.Tensor, cruise: float = 0.45) -> torch.Tensor:
+def steer(
+    ctx: Team, own: torch.Tensor, waypoint: torch.Tensor, cruise: float = 0.45
+) -> torch.Tensor:
     """Drive each robot toward its waypoint [E, n, 2] through the backstepping tracker."""
     half = _half_pool(ctx.pool, own.device)
     waypoint = torch.maximum(torch.minimum(waypoint, half), -half)
@@ -40,7 +49,10 @@ def steer(ctx, own: torch.Tensor, waypoint: torch.Tensor, cruise: float = 0.45) 
     return track(ctx.model, own, waypoint, ctx.limits, discrete=ctx.discrete, gains=gains)
 
 
-def random_actions(ctx, n_envs: int, generator: torch.Generator | None, device) -> torch.Tensor:
+def random_actions(
+    ctx: Team, n_envs: int, generator: torch.Generator | None, device: torch.device | str
+) -> torch.Tensor:
+    """Uniform valid actions for ``ctx``: grid indices [n_envs, n] or [n_envs, n, 2] in [-1, 1]."""
     if ctx.discrete:
         return torch.randint(
             0, ctx.model.n_discrete, (n_envs, ctx.n_agents), generator=generator, device=device
@@ -48,13 +60,13 @@ def random_actions(ctx, n_envs: int, generator: torch.Generator | None, device) 
     return torch.rand(n_envs, ctx.n_agents, 2, generator=generator, device=device) * 2 - 1
 
 
-def wall_distances(xy: torch.Tensor, pool) -> torch.Tensor:
+def wall_distances(xy: torch.Tensor, pool: tuple[float, float]) -> torch.Tensor:
     """Distances [..., 4] from xy [..., 2] to the walls (+x, -x, +y, -y), m."""
     hx, hy = pool[0] / 2, pool[1] / 2
     return torch.stack([hx - xy[..., 0], xy[..., 0] + hx, hy - xy[..., 1], xy[..., 1] + hy], -1)
 
 
-def steer_rows(ctx, rows: Rows, waypoint: torch.Tensor, cruise: float = 0.45) -> torch.Tensor:
+def steer_rows(ctx: Team, rows: Rows, waypoint: torch.Tensor, cruise: float = 0.45) -> torch.Tensor:
     """:func:`steer` toward waypoints [2, R]: actions [E, n, 2] (continuous) or [E, n]."""
     waypoint = torch.clamp(waypoint, *_pool_box(ctx.pool, waypoint.device))
     gains = TrackerGains(cruise_speed=cruise, slow_radius=0.05)

@@ -9,6 +9,7 @@ from collections.abc import Callable
 
 import torch
 
+from shoal.env.core import Team
 from shoal.env.observations import decode_rows
 from shoal.policies.common import (
     _half_pool,
@@ -19,7 +20,9 @@ from shoal.policies.common import (
 )
 
 
-def stationary(ctx, generator=None):
+def stationary(
+    ctx: Team, generator: torch.Generator | None = None
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """Holds its place: declared in :data:`HOLDS_POSITION`, so the env keeps its pose.
 
     Its actions (``model.hold_index()``, the slowest, tightest command: f = 0.5 Hz, b = +30 deg
@@ -35,7 +38,9 @@ def stationary(ctx, generator=None):
     return act
 
 
-def random(ctx, generator=None):
+def random(
+    ctx: Team, generator: torch.Generator | None = None
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """Uniformly random valid actions."""
 
     def act(obs: torch.Tensor) -> torch.Tensor:
@@ -44,7 +49,13 @@ def random(ctx, generator=None):
     return act
 
 
-def _flee_rows(ctx, xy, slots, mask, wall_gain: float = 0.5):
+def _flee_rows(
+    ctx: Team,
+    xy: torch.Tensor,
+    slots: torch.Tensor,
+    mask: torch.Tensor,
+    wall_gain: float = 0.5,
+) -> torch.Tensor:
     """Unit escape direction [2, R] on rows (inverse-square repulsion from the pursuers and
     the walls): xy [2, R], slots [2, K, R], mask [K, R]."""
     d = xy[:, None] - slots  # away from each pursuer
@@ -60,7 +71,9 @@ def _flee_rows(ctx, xy, slots, mask, wall_gain: float = 0.5):
     return total.div_(torch.mul(tx, tx).addcmul_(ty, ty).sqrt_().clamp_(min=1e-6))
 
 
-def flee(ctx, generator=None):
+def flee(
+    ctx: Team, generator: torch.Generator | None = None
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """Repulsion from every pursuer (inverse-square) plus wall repulsion, at full speed."""
 
     def act(obs: torch.Tensor) -> torch.Tensor:
@@ -72,13 +85,13 @@ def flee(ctx, generator=None):
 
 
 def sampling(
-    ctx,
-    generator=None,
+    ctx: Team,
+    generator: torch.Generator | None = None,
     first_steps: int = 1,
     later_steps: int = 5,
     wall_margin: float = 0.4,
     wall_weight: float = 2.0,
-):
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """Pick the command that maximises the minimum predicted distance to the pursuers.
 
     Candidates are two-part plans: any grid command for ``first_steps`` steps, then one of the
@@ -135,7 +148,9 @@ EVADERS: dict[str, Callable] = {
 HOLDS_POSITION = frozenset({"stationary"})
 
 
-def make_evader(name: str, ctx, generator: torch.Generator | None = None):
+def make_evader(
+    name: str, ctx: Team, generator: torch.Generator | None = None
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """A scripted evader by name, for the evader team ``ctx`` (a :class:`Team`)."""
     if name not in EVADERS:
         raise ValueError(f"unknown evader {name!r}; choose one of {', '.join(EVADERS)}")

@@ -15,34 +15,43 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from shoal.env.core import Team
 from shoal.policies.common import decode, random_actions, steer
 
 
-def team_positions(ctx, obs: torch.Tensor):
+def team_positions(
+    ctx: Team, obs: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Own poses [E, P, 3], evader xy [E, P, 2] and teammates' xy [E, P, K, 2] with mask."""
     return decode(ctx, obs)
 
 
-def random(ctx, generator=None):
+def random(
+    ctx: Team, generator: torch.Generator | None = None
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """Uniformly random valid actions."""
 
-    def act(obs):
+    def act(obs: torch.Tensor) -> torch.Tensor:
         return random_actions(ctx, obs.shape[0], generator, obs.device)
 
     return act
 
 
-def pure_pursuit(ctx, generator=None):
+def pure_pursuit(
+    ctx: Team, generator: torch.Generator | None = None
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """Every pursuer heads straight for the evader."""
 
-    def act(obs):
+    def act(obs: torch.Tensor) -> torch.Tensor:
         own, evader, _, _ = team_positions(ctx, obs)
         return steer(ctx, own, evader)
 
     return act
 
 
-def pronav(ctx, generator=None, max_speed: float = 0.6):
+def pronav(
+    ctx: Team, generator: torch.Generator | None = None, max_speed: float = 0.6
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """Constant bearing: aim at the intercept point of the evader's estimated velocity.
 
     The evader's velocity is estimated by differencing its observed position between calls
@@ -51,7 +60,7 @@ def pronav(ctx, generator=None, max_speed: float = 0.6):
     state: dict[str, torch.Tensor] = {}
     speed = 0.3  # pursuer's nominal speed, m/s
 
-    def act(obs):
+    def act(obs: torch.Tensor) -> torch.Tensor:
         own, evader, _, _ = team_positions(ctx, obs)
         prev = state.get("prev")
         if prev is None or prev.shape != evader.shape:
@@ -74,7 +83,9 @@ def pronav(ctx, generator=None, max_speed: float = 0.6):
     return act
 
 
-def voronoi_targets(pursuers: torch.Tensor, evader: torch.Tensor, pool) -> torch.Tensor:
+def voronoi_targets(
+    pursuers: torch.Tensor, evader: torch.Tensor, pool: tuple[float, float]
+) -> torch.Tensor:
     """Voronoi-partition waypoints [E, P, 2] (batched, no loops over envs or agents).
 
     pursuers [E, P, 2], evader [E, 2] (m). The evader's cell is the pool rectangle cut by the
@@ -110,10 +121,12 @@ def voronoi_targets(pursuers: torch.Tensor, evader: torch.Tensor, pool) -> torch
     return torch.where(shared[..., None], mid, evader[:, None].expand(E, P, 2))
 
 
-def voronoi(ctx, generator=None):
+def voronoi(
+    ctx: Team, generator: torch.Generator | None = None
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """Move to the midpoint of the edge shared with the evader's bounded Voronoi cell."""
 
-    def act(obs):
+    def act(obs: torch.Tensor) -> torch.Tensor:
         own, evader, mates, mask = team_positions(ctx, obs)
         E, P = own.shape[:2]
         # Each pursuer builds the partition from what it sees: itself and visible teammates
@@ -150,7 +163,9 @@ def _assign(cost: torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(out, device=cost.device)
 
 
-def encircle(ctx, generator=None, shrink: float = 0.55):
+def encircle(
+    ctx: Team, generator: torch.Generator | None = None, shrink: float = 0.55
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """Slots evenly spaced on a circle around the evader, assigned by Hungarian matching.
 
     The circle's radius follows the team (``shrink`` x the mean distance to the evader), so the
@@ -159,7 +174,7 @@ def encircle(ctx, generator=None, shrink: float = 0.55):
     pursuer 0's observation of its teammates.
     """
 
-    def act(obs):
+    def act(obs: torch.Tensor) -> torch.Tensor:
         own, evader, _, _ = team_positions(ctx, obs)
         E, P = own.shape[:2]
         pos = own[..., :2]
@@ -190,7 +205,9 @@ PURSUERS: dict[str, Callable] = {
 }
 
 
-def make_pursuers(name: str, ctx, generator: torch.Generator | None = None):
+def make_pursuers(
+    name: str, ctx: Team, generator: torch.Generator | None = None
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """A scripted pursuer team by name, for the pursuer team's context."""
     if name not in PURSUERS:
         raise ValueError(f"unknown pursuer team {name!r}; choose one of {', '.join(PURSUERS)}")

@@ -98,7 +98,14 @@ class CPG:
         # A stopped tail (f = 0) holds still at its offset.
         self.amplitude = torch.where(self.freq[:, None] > 0, amp, torch.zeros_like(amp))
 
-    def _deriv(self, phi, r, dr, x, dx):
+    def _deriv(
+        self,
+        phi: torch.Tensor,
+        r: torch.Tensor,
+        dr: torch.Tensor,
+        x: torch.Tensor,
+        dx: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         # sin(phi_j - phi_i - lag_ij), summed over neighbours j, weighted by r_j.
         phase_diff = phi[:, None, :] - phi[:, :, None] - self.lag_matrix  # [B, i, j]
         coupling = (self.p.coupling * self.adj * r[:, None, :] * torch.sin(phase_diff)).sum(-1)

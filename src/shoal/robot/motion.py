@@ -106,19 +106,24 @@ class ModelSettings(Protocol):
     """The fields :func:`build_model` reads; a :class:`shoal.config.ScenarioConfig` has them."""
 
     @property
-    def model(self) -> str: ...  # one of MODEL_NAMES
+    def model(self) -> str:
+        """The motion model's name, one of :data:`MODEL_NAMES`."""
 
     @property
-    def dt(self) -> float: ...  # s
+    def dt(self) -> float:
+        """Decision step, s."""
 
     @property
-    def sigma_v(self) -> float: ...  # m/s, data-driven model's speed noise
+    def sigma_v(self) -> float:
+        """The data-driven model's speed noise (std), m/s."""
 
     @property
-    def sigma_omega(self) -> float: ...  # rad/s, data-driven model's yaw-rate noise
+    def sigma_omega(self) -> float:
+        """The data-driven model's yaw-rate noise (std), rad/s."""
 
     @property
-    def dynamics_weights(self) -> str | None: ...  # fitted F_s weights; None = shipped
+    def dynamics_weights(self) -> str | None:
+        """Path of fitted F_s weights; None uses the shipped ones."""
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,16 @@ class TrackerGains:
     slow_radius: float = 0.3  # m, reference speed ramps down inside this distance
 
 
-def _errors(x, y, psi, c, s, rx, ry, rpsi):
+def _errors(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    psi: torch.Tensor,
+    c: torch.Tensor,
+    s: torch.Tensor,
+    rx: torch.Tensor,
+    ry: torch.Tensor,
+    rpsi: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Robot-frame errors (e_x, e_y, e_theta) of a reference (rx, ry, rpsi) seen from a robot
     at (x, y, psi) with c, s = cos psi, sin psi; every argument broadcastable, [...]."""
     dx = rx - x
@@ -68,7 +77,16 @@ def backstepping(
     return v, omega
 
 
-def _waypoint_velocity(x, y, psi, c, s, tx, ty, gains: TrackerGains):
+def _waypoint_velocity(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    psi: torch.Tensor,
+    c: torch.Tensor,
+    s: torch.Tensor,
+    tx: torch.Tensor,
+    ty: torch.Tensor,
+    gains: TrackerGains,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`waypoint_velocity` on separate components (c, s = cos psi, sin psi), [...] each.
 
     Written for few kernel launches: the scripted policies call it every env step.
@@ -118,7 +136,10 @@ def track(
 
 
 def circle_reference(
-    t: torch.Tensor | float, radius: float, speed: float, center=(0.0, 0.0)
+    t: torch.Tensor | float,
+    radius: float,
+    speed: float,
+    center: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[torch.Tensor, float, float]:
     """Pose [..., 3] on a counter-clockwise circle at time t (s), with its (v_r, omega_r)."""
     t = torch.as_tensor(t, dtype=torch.float32)

@@ -1,4 +1,4 @@
-# The flagship: Actor-critic without attention (ablation) on P2 (3 pursuers, data-driven model with noise), discrete actions.
+# P2's ablation: actor-critic without attention on P2 (3 pursuers, data-driven model with noise), discrete actions.
 name: p2_ac
 seed: 0
 scenario: p2
