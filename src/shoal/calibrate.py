@@ -14,6 +14,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from shoal.config import ScenarioConfig
 from shoal.env.core import PursuitEnv
 from shoal.evaluate import EvalResult, env_factory, run_episodes, team_policy
 from shoal.policies import EVADERS, PURSUERS
@@ -42,7 +43,7 @@ def calibration_rows(n_pursuers: int) -> list[CalibrationRow]:
     return rows
 
 
-def _cell(r) -> str:
+def _cell(r: EvalResult) -> str:
     lo, hi = r.success_rate_ci
     steps = "-" if r.mean_success_steps is None else f"{r.mean_success_steps:.1f}"
     return f"{100 * r.success_rate:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] / {steps}"
@@ -101,7 +102,7 @@ def _targets(results: dict, rows: list[CalibrationRow], evaders: list[str]) -> l
 
 def calibration_section(
     heading: str,
-    cfg,
+    cfg: ScenarioConfig,
     results: dict,
     rows: list[CalibrationRow],
     evaders: list[str],

@@ -213,7 +213,6 @@ class ScenarioConfig:
     name: str = "p2"
     version: int = 1
     n_pursuers: int = 3
-    n_evaders: int = 1
     model: Literal["datadriven", "tailbeat"] = "datadriven"
     actions: Literal["continuous", "discrete"] = "continuous"
     observation: Literal["local", "global"] = "local"
@@ -252,8 +251,6 @@ class ScenarioConfig:
     def __post_init__(self) -> None:
         if not 1 <= self.n_pursuers <= 16:
             raise ValueError(f"n_pursuers must be in 1..16, got {self.n_pursuers}")
-        if self.n_evaders != 1:
-            raise ValueError(f"n_evaders: only 1 evader is supported, got {self.n_evaders}")
         positive = ("dt", "capture_radius", "sensing_range", "max_steps", "area_radius")
         for name in positive:
             if getattr(self, name) <= 0:

@@ -50,6 +50,9 @@ class Trajectory:
 
 @dataclass
 class EvalResult:
+    """What :func:`run_episodes` measured: success (capture) rate with its 95 % Wilson interval,
+    mean steps and time (s) to capture over the successes, and optionally one trajectory."""
+
     episodes: int
     success_rate: float
     success_rate_ci: tuple[float, float]

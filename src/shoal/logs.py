@@ -23,6 +23,7 @@ class RunLogger:
         self.tb: SummaryWriter | None = SummaryWriter(str(Path(run_dir) / "tensorboard"))
 
     def log(self, row: dict[str, Any], step: int) -> None:
+        """Append ``row`` to metrics.csv and its numbers (not ``episodes``) at ``step`` to TB."""
         self._csv.writerow(row)
         self._fh.flush()
         if self.tb is not None:
@@ -31,6 +32,7 @@ class RunLogger:
                     self.tb.add_scalar(k, v, step)
 
     def close(self) -> None:
+        """Close metrics.csv and the TensorBoard writer."""
         self._fh.close()
         if self.tb is not None:
             self.tb.close()

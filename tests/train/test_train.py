@@ -1,6 +1,9 @@
 """Training: resume exactness, checkpoints, divergence handling, a short run that learns."""
 
 import math
+import signal
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -164,3 +167,43 @@ def test_short_training_run_beats_a_random_team(tmp_path):
         progress=False,
     )
     assert learned.success_rate >= rand.success_rate + 0.15
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_mid_run_checkpoints_and_resume_is_bitwise(tmp_path, monkeypatch, sig):
+    """Ctrl-C (SIGINT) or SIGTERM at step 20 through the runner's real handler: the run stops
+    with a checkpoint, and the resumed run ends bitwise equal to an uninterrupted one."""
+    cfg = tiny(evader="random")
+    full = Runner(cfg, tmp_path / "full", progress=False)
+    full.run(max_iterations=50)
+    part = Runner(cfg, tmp_path / "part", progress=False)
+    real_step = part.step
+    calls = {"n": 0}
+
+    def step():
+        calls["n"] += 1
+        if calls["n"] == 20:
+            signal.raise_signal(sig)  # delivered to the handler Runner.run installed
+        return real_step()
+
+    monkeypatch.setattr(part, "step", step)
+    out = part.run(max_iterations=50)
+    assert out["status"] == "interrupted" and calls["n"] == 20
+    resumed = resume_runner(tmp_path / "part", progress=False)
+    resumed.run(max_iterations=30)
+    assert resumed.env_steps == full.env_steps
+    a, b = params(full), params(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert torch.equal(resumed.env.pose, full.env.pose)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+
+
+def test_core_env_imports_nothing_above_it():
+    code = (
+        "import sys, shoal.env.core; "
+        "bad = [m for m in sys.modules if m.startswith(('shoal.algos', 'shoal.policies', "
+        "'shoal.train', 'shoal.evaluate', 'shoal.viz', 'shoal.cli', 'shoal.make'))]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr

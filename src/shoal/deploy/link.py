@@ -133,6 +133,7 @@ class UdpListener(Generic[P]):
         return self.sock.fileno()
 
     def close(self) -> None:
+        """Close the socket."""
         self.sock.close()
 
     def __enter__(self) -> UdpListener[P]:
@@ -214,6 +215,7 @@ class UdpSender:
         return packet if self.send(encode_estop(packet)) else None
 
     def close(self) -> None:
+        """Close the socket."""
         self.sock.close()
 
     def __enter__(self) -> UdpSender:
@@ -361,6 +363,7 @@ class SerialCommandLink:
         self._flush = True
 
     def close(self) -> None:
+        """Close the serial port."""
         self.port.close()
 
     def __enter__(self) -> SerialCommandLink:
@@ -408,6 +411,7 @@ class SerialCommandReader:
         return self.splitter.rejected + self.decoder.rejected
 
     def close(self) -> None:
+        """Close the serial port."""
         self.port.close()
 
     def __enter__(self) -> SerialCommandReader:

@@ -388,11 +388,14 @@ class Packet(Protocol):
     """What a :class:`Decoder` needs of a decoded packet."""
 
     @property
-    def seq(self) -> int: ...
+    def seq(self) -> int:
+        """Sequence number, modulo 2**32."""
 
-    def source(self) -> int | None: ...
+    def source(self) -> int | None:
+        """Sequence stream key (a robot id, or None for one stream)."""
 
-    def robot_ids(self) -> tuple[int, ...]: ...
+    def robot_ids(self) -> tuple[int, ...]:
+        """The robot ids the packet carries, in packet order."""
 
 
 P = TypeVar("P", bound=Packet)

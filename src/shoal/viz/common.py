@@ -45,28 +45,36 @@ class TrajectoryLike(Protocol):
     """
 
     @property
-    def poses(self) -> torch.Tensor | np.ndarray: ...
+    def poses(self) -> torch.Tensor | np.ndarray:
+        """Poses [T+1, N, 3] (x m, y m, psi rad), pursuers first."""
 
     @property
-    def actions(self) -> torch.Tensor | np.ndarray: ...
+    def actions(self) -> torch.Tensor | np.ndarray:
+        """Actions [T, N, A] float (continuous) or [T, N] integer grid indices."""
 
     @property
-    def captured(self) -> bool: ...
+    def captured(self) -> bool:
+        """Whether the episode ended in a capture."""
 
     @property
-    def dt(self) -> float: ...
+    def dt(self) -> float:
+        """Decision step, s."""
 
     @property
-    def n_pursuers(self) -> int: ...
+    def n_pursuers(self) -> int:
+        """How many of the N robots are pursuers."""
 
     @property
-    def pool(self) -> tuple[float, float]: ...
+    def pool(self) -> tuple[float, float]:
+        """(width m, height m) of the pool, centred at the origin."""
 
     @property
-    def capture_radius(self) -> float: ...
+    def capture_radius(self) -> float:
+        """Capture radius R_c, m."""
 
     @property
-    def model(self) -> str: ...
+    def model(self) -> str:
+        """The motion model's name (e.g. ``"datadriven"``, ``"tailbeat"``)."""
 
 
 def to_numpy(x: Any) -> np.ndarray:
