@@ -9,7 +9,7 @@ Cases
                    ``env.sample_actions()``, at E = 1, 256, 4096, under ``torch.no_grad``.
 * ``shoal-pz``     the PettingZoo adapter ``shoal.env.pettingzoo.parallel_env(scenario="p2",
                    evader="flee")`` at 1 env, ``action_space(agent).sample()``, reset when
-                   ``env.agents`` is empty (skipped with a note when it is not importable).
+                   ``env.agents`` is empty.
 * ``mpe2``         PettingZoo MPE2 ``simple_tag_v3.parallel_env`` with 3 adversaries, 1 good
                    agent, 0 obstacles, continuous actions, a very large ``max_cycles``; 1 env
                    only (MPE2 is not batched; larger sizes are reported as N/A).
@@ -42,6 +42,9 @@ from dataclasses import asdict, dataclass, field
 from importlib import metadata
 
 import torch
+
+from shoal.env.core import make_env
+from shoal.env.pettingzoo import parallel_env
 
 SIZES = (1, 256, 4096)
 P2_MAX_STEPS = 120
@@ -121,8 +124,6 @@ def random_parallel_stepper(env) -> Callable[[], None]:
 
 def shoal_case(num_envs: int, evader: str = "flee") -> Callable[[], Callable[[], None]]:
     def build():
-        from shoal.env.core import make_env
-
         env = make_env("p2", num_envs=num_envs, evader=evader)
         env.reset(seed=0)
 
@@ -136,11 +137,6 @@ def shoal_case(num_envs: int, evader: str = "flee") -> Callable[[], Callable[[],
 
 def shoal_pz_case() -> Callable[[], Callable[[], None]]:
     def build():
-        try:
-            from shoal.env.pettingzoo import parallel_env
-        except ImportError as exc:
-            raise ImportError(f"shoal.env.pettingzoo not importable ({exc})") from exc
-
         env = parallel_env(scenario="p2", evader="flee")
         return random_parallel_stepper(env)
 
@@ -150,7 +146,7 @@ def shoal_pz_case() -> Callable[[], Callable[[], None]]:
 def mpe2_case() -> Callable[[], Callable[[], None]]:
     def build():
         try:
-            from mpe2 import simple_tag_v3
+            from mpe2 import simple_tag_v3  # noqa: PLC0415 - optional extra (bench), may be absent
         except ImportError as exc:
             raise ImportError(f"mpe2 not installed ({exc}); pip install mpe2") from exc
 
@@ -169,7 +165,7 @@ def mpe2_case() -> Callable[[], Callable[[], None]]:
 def vmas_case(num_envs: int) -> Callable[[], Callable[[], None]]:
     def build():
         try:
-            import vmas
+            import vmas  # noqa: PLC0415 - optional extra (bench), may be absent
         except ImportError as exc:
             raise ImportError(f"vmas not installed ({exc}); pip install vmas") from exc
 

@@ -10,11 +10,23 @@ from typing import Any
 
 import torch
 
+PACKAGE_DIR = Path(__file__).resolve().parent  # the installed shoal package
+
 SCHEMA_VERSION = 2  # 2: learners own their data (replay inside "algo"), actor records, env state
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing, corrupt, truncated or of another schema."""
+
+
+def inside_package(path: str | Path) -> bool:
+    """True for a path inside the installed shoal package: its shipped data files (weights,
+    tables, configs) are read-only to the tools, which write elsewhere."""
+    try:
+        Path(path).resolve().relative_to(PACKAGE_DIR)
+    except ValueError:
+        return False
+    return True
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:

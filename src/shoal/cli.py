@@ -21,7 +21,7 @@ from typing import Any
 import torch
 
 from shoal.calibrate import replace_section, run_calibration
-from shoal.checkpoint import CheckpointError, atomic_write
+from shoal.checkpoint import CheckpointError, atomic_write, inside_package
 from shoal.config import (
     ConfigError,
     load_experiment,
@@ -30,7 +30,7 @@ from shoal.config import (
 )
 from shoal.evaluate import EvalResult, env_factory, run_episodes, team_policy
 from shoal.make import evader_names, pursuer_names
-from shoal.policies.learned import PACKAGE_DIR, TrainedTeam, export_actor, load_policy
+from shoal.policies.learned import TrainedTeam, export_actor, load_policy
 from shoal.robot.dynamics import DEFAULT_TABLE
 from shoal.robot.fit import DataError, fit_dynamics, load_trials, plot_fit, save_weights
 from shoal.train.runner import (
@@ -62,19 +62,11 @@ def _fail(msg: str) -> int:
 # -- checks made before any work ----------------------------------------------------------------
 
 
-def _inside_package(path: Path) -> bool:
-    try:
-        path.resolve().relative_to(PACKAGE_DIR.resolve())
-    except ValueError:
-        return False
-    return True
-
-
 def _writable_target(path: Path, what: str, is_dir: bool) -> None:
     """BadInput unless ``path`` can be written as a file (or folder) without touching
     anything else: not inside the installed package, not of the other kind, and its nearest
     existing ancestor is a writable folder."""
-    if _inside_package(path):
+    if inside_package(path):
         raise BadInput(f"{what} {path}: inside the installed shoal package; write elsewhere")
     if path.exists():
         if is_dir and not path.is_dir():

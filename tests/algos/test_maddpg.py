@@ -11,7 +11,10 @@ from helpers import TeamStub
 from shoal.algos.base import make_learner
 from shoal.algos.buffers import Batch
 from shoal.algos.maddpg import MADDPG
+from shoal.config import CONFIG_DIR, ConfigError, load_experiment
 from shoal.env.observations import GlobalLayout
+from shoal.policies.learned import load_policy
+from shoal.train.runner import Runner
 
 torch.set_num_threads(1)
 
@@ -296,8 +299,6 @@ def test_angle_features_continuous_across_pi():
 
 
 def test_config_validation_and_defaults():
-    from shoal.config import ConfigError
-
     cfg = make().cfg
     assert (cfg.hidden, cfg.lr_actor, cfg.lr_critic, cfg.gamma, cfg.tau) == (
         64,
@@ -315,10 +316,6 @@ def test_config_validation_and_defaults():
 
 
 def test_trainer_smoke_and_load_policy(tmp_path):
-    from shoal.config import CONFIG_DIR, load_experiment
-    from shoal.policies.learned import load_policy
-    from shoal.train.runner import Runner
-
     cfg = load_experiment(
         CONFIG_DIR / "experiments" / "p1_maddpg.yaml",
         {

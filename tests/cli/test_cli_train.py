@@ -1,6 +1,7 @@
 """`shoal train | eval | render | export-evader` end to end on a tiny run."""
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -104,8 +105,6 @@ def test_render_and_errors(run_dir, tmp_path, capsys):
 
 
 def test_resume_of_a_finished_run_finishes_at_once(run_dir, tmp_path):
-    import shutil
-
     copy = tmp_path / "copy"
     shutil.copytree(run_dir, copy)
     before = torch.load(copy / "checkpoints" / "last.pt", weights_only=True)

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from shoal.checkpoint import CheckpointError, load_checkpoint
-from shoal.config import load_experiment
+from shoal.config import deep_merge, load_experiment
+from shoal.env.pettingzoo import parallel_env
 from shoal.evaluate import env_factory, run_episodes
 from shoal.policies import make_pursuers
 from shoal.policies.learned import load_policy
@@ -41,8 +42,6 @@ TINY = {
 
 
 def tiny(**extra):
-    from shoal.config import deep_merge
-
     return load_experiment(None, deep_merge(TINY, extra) if extra else TINY)
 
 
@@ -110,8 +109,6 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     obs = tr.env.observations()["pursuer"]
     assert torch.equal(policy.policy_for(tr.team)(obs), tr.learner.actor.mode(obs))
     # and through the PettingZoo adapter's observation dict
-    from shoal.env.pettingzoo import parallel_env
-
     pz = parallel_env("p2", actions="discrete", max_steps=15)
     observations, _ = pz.reset(seed=3)
     actions = policy.act(observations)

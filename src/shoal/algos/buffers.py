@@ -8,7 +8,7 @@ next_obs [n, D], the global state and next state [S], and ``done`` = terminated.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -180,6 +180,13 @@ class Replay:
             return
         for _ in range(self.settings.updates_per_step):
             yield self.buffer.sample(self.settings.batch_size, self.gen)
+
+    def update(self, learn: Callable[[Batch], dict[str, float]]) -> dict[str, float]:
+        """Run ``learn`` on every minibatch due now; the last one's losses ({} if none)."""
+        losses: dict[str, float] = {}
+        for batch in self.batches():
+            losses = learn(batch)
+        return losses
 
     def state_dict(self) -> dict[str, Any]:
         """Buffer contents and the sampling RNG."""

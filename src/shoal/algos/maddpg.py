@@ -219,10 +219,7 @@ class MADDPG:
 
     def update(self) -> dict[str, float]:
         """The gradient updates due after the last step ({} while warming up)."""
-        losses: dict[str, float] = {}
-        for batch in self.replay.batches():
-            losses = self.learn(batch)
-        return losses
+        return self.replay.update(self.learn)
 
     def learn(self, batch: Batch) -> dict[str, float]:
         """One critic and one actor step for every agent on ``batch``; soft target updates."""

@@ -196,10 +196,7 @@ class MARLMHSA:
 
     def update(self) -> dict[str, float]:
         """The gradient updates due after the last step ({} while warming up)."""
-        losses: dict[str, float] = {}
-        for batch in self.replay.batches():
-            losses = self.learn(batch)
-        return losses
+        return self.replay.update(self.learn)
 
     # -- learning -----------------------------------------------------------------------------
 

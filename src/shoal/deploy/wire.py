@@ -389,7 +389,7 @@ class Packet(Protocol):
 
     @property
     def seq(self) -> int:
-        """Sequence number, modulo 2**32."""
+        """The packet's u32 sequence number (wraps at 2**32)."""
 
     def source(self) -> int | None:
         """Sequence stream key (a robot id, or None for one stream)."""

@@ -16,13 +16,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from shoal.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from shoal.checkpoint import CheckpointError, inside_package, load_checkpoint, save_checkpoint
 from shoal.config import ConfigError, ExperimentConfig, from_dict
 from shoal.env.core import Team
 from shoal.policies.actors import Actor, build_actor
 
 ADVERSARIAL = Path(str(resources.files("shoal.policies") / "data" / "adversarial.pt"))
-PACKAGE_DIR = Path(str(resources.files("shoal")))
 
 
 class LearnedPolicy:
@@ -179,7 +178,7 @@ def export_actor(run_dir: str | Path, out: str | Path) -> Path:
     loadable wherever a learned policy is named (``evader=path/to/file.pt``). Refuses to
     write inside the installed package (its shipped files are read-only to the tools)."""
     out = Path(out)
-    if _inside_package(out):
+    if inside_package(out):
         raise ValueError(
             f"{out}: refusing to overwrite a file shipped with shoal; write elsewhere "
             "(and pass that path where an evader is named)"
@@ -197,14 +196,6 @@ def export_actor(run_dir: str | Path, out: str | Path) -> Path:
         },
     )
     return out
-
-
-def _inside_package(path: Path) -> bool:
-    try:
-        path.resolve().relative_to(PACKAGE_DIR.resolve())
-    except ValueError:
-        return False
-    return True
 
 
 def load_actor_file(path: str | Path, team: Team) -> LearnedPolicy:
