@@ -3,6 +3,11 @@
 Every record is a frozen-ish dataclass; :func:`from_dict` builds one from plain data, coercing
 scalars and failing with a :class:`ConfigError` that names the key, the source and the allowed
 keys or values. Dotted overrides (``train.total_episodes=2000``) reach nested records.
+
+Numbers are checked in one place, :func:`check_fields` (run by every :class:`Record` when it
+is built, and by :func:`from_dict` for any other record): every float is finite, and every
+number a record lists in its ``RANGES`` table lies in its :class:`Range`. YAML files are read
+with a safe loader that also refuses duplicate keys, and an empty file is an error.
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ import typing
 from dataclasses import dataclass, field, fields, is_dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal, TypeVar, get_args, get_origin
+from typing import Any, ClassVar, Literal, TypeVar, get_args, get_origin
 
 import yaml
 
@@ -27,14 +32,155 @@ class ConfigError(ValueError):
     """A config value or key is invalid; the message names the key and the source."""
 
 
+class FieldError(ConfigError):
+    """A record field holds a bad value; :func:`from_dict` adds the source and the section."""
+
+    def __init__(self, key: str, detail: str) -> None:
+        super().__init__(f"{key}: {detail}")
+        self.key = key
+        self.detail = detail
+
+
+# -- numbers: finite and in range, checked in one place ------------------------------------------
+
+
+@dataclass(frozen=True)
+class Range:
+    """The allowed values of a number field: ``lo`` / ``hi`` bounds (None: unbounded), each
+    closed unless ``*_open``."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def __contains__(self, value: float) -> bool:
+        if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):
+            return False
+        return self.hi is None or (value < self.hi if self.hi_open else value <= self.hi)
+
+    def __str__(self) -> str:
+        if self.lo is not None and self.hi is not None:
+            return (
+                f"in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}"
+                f"{')' if self.hi_open else ']'}"
+            )
+        if self.lo is not None:
+            return f"{'>' if self.lo_open else '>='} {self.lo:g}"
+        if self.hi is not None:
+            return f"{'<' if self.hi_open else '<='} {self.hi:g}"
+        return "any finite number"
+
+
+POSITIVE = Range(0.0, lo_open=True)
+NON_NEGATIVE = Range(0.0)
+AT_LEAST_ONE = Range(1.0)
+UNIT = Range(0.0, 1.0)  # a fraction or a probability
+
+
+def _numbers(key: str, value: Any) -> list[tuple[str, int | float]]:
+    """The numbers of a field value: itself, or the items of a list or tuple (not dicts or
+    records: those are checked by their own record)."""
+    if isinstance(value, bool):
+        return []
+    if isinstance(value, int | float):
+        return [(key, value)]
+    if isinstance(value, list | tuple):
+        return [(k, v) for i, item in enumerate(value) for k, v in _numbers(f"{key}[{i}]", item)]
+    return []
+
+
+def check_fields(record: Any) -> None:
+    """FieldError unless every float of ``record`` is finite and every number in its class's
+    ``RANGES`` (merged along the class hierarchy) lies in its :class:`Range`."""
+    ranges: dict[str, Range] = {}
+    for klass in reversed(type(record).__mro__):
+        ranges.update(vars(klass).get("RANGES", {}))
+    for f in fields(record):
+        allowed = ranges.get(f.name)
+        for key, v in _numbers(f.name, getattr(record, f.name)):
+            if isinstance(v, float) and not math.isfinite(v):
+                raise FieldError(
+                    key, f"{v!r} is not a finite number; allowed: {allowed or 'a finite number'}"
+                )
+            if allowed is not None and v not in allowed:
+                raise FieldError(key, f"{v!r} is out of range; allowed: {allowed}")
+
+
+@dataclass(frozen=True)
+class Record:
+    """Base of the config records: building one runs :func:`check_fields`. A subclass lists
+    its number ranges in ``RANGES``; one with its own ``__post_init__`` calls this one first."""
+
+    RANGES: ClassVar[dict[str, Range]] = {}
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+# -- YAML --------------------------------------------------------------------------------------
+
+
+class _DuplicateKey(yaml.YAMLError):
+    def __init__(self, key: Any, line: int) -> None:
+        super().__init__(f"duplicate key {key!r} (line {line})")
+        self.key, self.line = key, line
+
+
+class StrictLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a mapping holding the same key twice (YAML itself
+    keeps the last one, which hides a typo or a bad merge of two configs)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        """The mapping of ``node``; _DuplicateKey on a repeated scalar key."""
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            if not isinstance(key_node, yaml.ScalarNode) or key_node.tag.endswith(":merge"):
+                continue  # merge keys (<<) may be overridden; complex keys are left to yaml
+            key = self.construct_object(key_node)
+            if key in seen:
+                raise _DuplicateKey(key, key_node.start_mark.line + 1)
+            seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
+def yaml_text(text: str, source: str) -> Any:
+    """Parse YAML ``text`` safely (duplicate keys refused); ConfigError naming ``source``."""
+    try:
+        return yaml.load(text, Loader=StrictLoader)  # a SafeLoader subclass: safe
+    except _DuplicateKey as exc:
+        raise ConfigError(
+            f"{source}: duplicate key {exc.key!r} (line {exc.line}); each key may appear once"
+        ) from None
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        raise ConfigError(f"{source}: not valid YAML ({where}{exc.problem})") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: not valid YAML ({_first_line(exc)})") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
 def parse_overrides(items: list[str] | None) -> dict[str, Any]:
-    """``["a.b=1", "c=p2"]`` -> ``{"a.b": 1, "c": "p2"}`` (values parsed as YAML scalars)."""
+    """``["a.b=1", "c=p2"]`` -> ``{"a.b": 1, "c": "p2"}`` (values parsed as YAML scalars).
+
+    ConfigError for a word without ``=``, an empty key, a key given twice or a value that is
+    not valid YAML."""
     out: dict[str, Any] = {}
     for item in items or []:
         if "=" not in item:
             raise ConfigError(f"override {item!r}: expected key=value")
         key, _, raw = item.partition("=")
-        out[key.strip()] = yaml.safe_load(raw) if raw.strip() else ""
+        key = key.strip()
+        if not key:
+            raise ConfigError(f"override {item!r}: expected key=value, the key is empty")
+        if key in out:
+            raise ConfigError(f"override {key!r} given twice; give each key once")
+        out[key] = yaml_text(raw, f"override {item!r}") if raw.strip() else ""
     return out
 
 
@@ -142,6 +288,9 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "<config>", pref
     kwargs = {k: _coerce(v, hints[k], f"{prefix}{k}", source) for k, v in data.items()}
     try:
         obj = cls(**kwargs)
+        check_fields(obj)  # a Record checked itself; this covers any other record too
+    except FieldError as exc:
+        raise ConfigError(f"{source}: {prefix}{exc.key}: {exc.detail}") from None
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{source}: {prefix.rstrip('.') or cls.__name__}: {exc}") from exc
     return obj
@@ -158,19 +307,25 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
-def load_yaml(path: str | Path) -> dict[str, Any]:
-    """The mapping in the YAML file ``path`` ({} if empty); ConfigError if missing or invalid."""
+def load_yaml(path: str | Path, source: str | None = None) -> dict[str, Any]:
+    """The mapping in the YAML file ``path``; ConfigError (naming ``source``, default the
+    path) if it is missing, unreadable, empty, not valid YAML, has a duplicate key or holds
+    no mapping."""
     path = Path(path)
+    source = source or str(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        text = path.read_text()
     except FileNotFoundError:
-        raise ConfigError(f"{path}: file not found") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+        raise ConfigError(f"{source}: file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{source}: is a folder, expected a YAML file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{source}: cannot read ({_first_line(exc)})") from None
+    data = yaml_text(text, source)
     if data is None:
-        return {}
+        raise ConfigError(f"{source}: empty file; expected a mapping of config keys")
     if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping at top level")
+        raise ConfigError(f"{source}: expected a mapping at top level, got {type(data).__name__}")
     return data
 
 
@@ -180,8 +335,15 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
-class StageConfig:
+class StageConfig(Record):
     """One curriculum stage: the task parameters it sets (None keeps the scenario's value)."""
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "capture_radius": POSITIVE,
+        "evader_speed_factor": POSITIVE,
+        "evader_yaw_factor": POSITIVE,
+        "spawn_min_separation": NON_NEGATIVE,
+    }
 
     name: str = "stage"
     capture_radius: float | None = None
@@ -191,8 +353,14 @@ class StageConfig:
 
 
 @dataclass(frozen=True)
-class CurriculumConfig:
+class CurriculumConfig(Record):
     """Stages from easy to the full task; the last stage is the scenario itself."""
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "threshold": UNIT,
+        "window": AT_LEAST_ONE,
+        "schedule": NON_NEGATIVE,
+    }
 
     stages: list[StageConfig] = field(default_factory=list)
     threshold: float = 0.8  # rolling success rate that advances a stage
@@ -201,14 +369,40 @@ class CurriculumConfig:
 
 
 @dataclass(frozen=True)
-class ScenarioConfig:
+class ScenarioConfig(Record):
     """A pursuit scenario (SPEC 2). Units: m, s, rad; ``*_factor`` are multipliers.
 
     The field defaults are the default scenario, p2: the one source of its figures
     (configs/p2.yaml names it and adds its curriculum; other scenarios list what differs).
     ``pursuer_*`` / ``evader_*`` build each team's :class:`shoal.robot.spec.Agility`; P1's
-    turning-radius figures are carried by ``*_dd_min`` (SPEC 1.2a).
+    turning-radius figures are carried by ``*_dd_min`` (SPEC 1.2a). Every float is finite;
+    ``RANGES`` gives the allowed values of the numbers.
     """
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "version": AT_LEAST_ONE,
+        "n_pursuers": Range(1, 16),
+        "dt": POSITIVE,
+        "max_steps": AT_LEAST_ONE,
+        "pool": POSITIVE,
+        "capture_radius": POSITIVE,
+        "sensing_range": POSITIVE,
+        "spawn_min_separation": NON_NEGATIVE,
+        "spawn_wall_margin": NON_NEGATIVE,
+        "sigma_v": NON_NEGATIVE,
+        "sigma_omega": NON_NEGATIVE,
+        **{
+            f"{team}_{name}": POSITIVE
+            for team in ("pursuer", "evader")
+            for name in ("speed_factor", "yaw_factor", "omega_max", "dd_min")
+        },
+        "capture_bonus": NON_NEGATIVE,
+        "alpha": NON_NEGATIVE,
+        "beta": NON_NEGATIVE,
+        "boundary_weight": NON_NEGATIVE,
+        "area_radius": POSITIVE,
+        "area_soft_radius": POSITIVE,
+    }
 
     name: str = "p2"
     version: int = 1
@@ -249,16 +443,12 @@ class ScenarioConfig:
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
 
     def __post_init__(self) -> None:
-        if not 1 <= self.n_pursuers <= 16:
-            raise ValueError(f"n_pursuers must be in 1..16, got {self.n_pursuers}")
-        positive = ("dt", "capture_radius", "sensing_range", "max_steps", "area_radius")
-        for name in positive:
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        super().__post_init__()  # every number finite and in RANGES
         if min(self.pool) <= 2 * self.spawn_wall_margin:
-            raise ValueError(f"pool {self.pool} too small for spawn_wall_margin")
-        if self.sigma_v < 0 or self.sigma_omega < 0:
-            raise ValueError("sigma_v and sigma_omega must be >= 0")
+            raise ValueError(
+                f"pool {list(self.pool)} too small for spawn_wall_margin "
+                f"{self.spawn_wall_margin}: each side must exceed twice the margin"
+            )
 
     def replace(self, **changes: Any) -> ScenarioConfig:
         """A copy with ``changes`` applied (validated again)."""
@@ -289,7 +479,10 @@ def load_scenario(
                 raise ConfigError(
                     f"unknown scenario {text!r}; known scenarios: {', '.join(scenario_names())}"
                 )
-            data, source = yaml.safe_load(path.read_text()) or {}, f"configs/{text}.yaml"
+            data, source = (
+                load_yaml(Path(str(path)), f"configs/{text}.yaml"),
+                f"configs/{text}.yaml",
+            )
     if overrides:
         data = deep_merge(data, nest(overrides))
         source = f"{source} (with overrides)"
@@ -302,7 +495,7 @@ def load_scenario(
 
 
 @dataclass(frozen=True)
-class AlgoSection:
+class AlgoSection(Record):
     """Which learner trains (a registered algorithm name) and its ``params``."""
 
     name: str = "mhsa"
@@ -310,8 +503,17 @@ class AlgoSection:
 
 
 @dataclass(frozen=True)
-class TrainSection:
+class TrainSection(Record):
     """How long and how a run trains (the learner's own settings are ``algo.params``)."""
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "total_episodes": AT_LEAST_ONE,
+        "num_envs": AT_LEAST_ONE,
+        "eval_every": AT_LEAST_ONE,
+        "eval_episodes": AT_LEAST_ONE,
+        "time_limit_s": POSITIVE,
+        "threads": AT_LEAST_ONE,
+    }
 
     total_episodes: int = 3000
     num_envs: int = 32
@@ -321,35 +523,34 @@ class TrainSection:
     time_limit_s: float | None = None  # stop (and checkpoint) after this much training time
     threads: int = 1  # torch threads; 1 is fastest for these small networks on 2 cores
     team: Literal["pursuer", "evader"] = "pursuer"
-    opponent_run: str | None = None  # evader training: run folder of the learned pursuers
-
-    def __post_init__(self) -> None:
-        for name in ("total_episodes", "num_envs", "eval_every", "eval_episodes", "threads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.time_limit_s is not None and not (
-            math.isfinite(self.time_limit_s) and self.time_limit_s > 0
-        ):
-            raise ValueError(f"time_limit_s must be a positive number, got {self.time_limit_s}")
+    # evader training: who plays the pursuers (a run folder, a scripted team, or a pool
+    # {spec: weight} / [spec, ...] of them, see shoal.make)
+    opponent_run: str | list[str] | dict[str, float] | None = None
 
 
 @dataclass(frozen=True)
-class EvalSection:
+class EvalSection(Record):
     """The final evaluation: episodes per opponent and the scripted evaders played."""
+
+    RANGES: ClassVar[dict[str, Range]] = {"episodes": AT_LEAST_ONE}
 
     episodes: int = 200
     evaders: list[str] = field(default_factory=lambda: ["flee", "sampling"])
 
 
 @dataclass(frozen=True)
-class ExperimentConfig:
+class ExperimentConfig(Record):
     """One training run: seed, scenario (with overrides), opponent, learner, train, eval."""
+
+    RANGES: ClassVar[dict[str, Range]] = {"seed": NON_NEGATIVE}
 
     name: str = "p2_mhsa"
     seed: int = 0
     scenario: str = "p2"
     scenario_overrides: dict[str, Any] = field(default_factory=dict)
-    evader: str = "flee"  # the opponent during training (pursuer team) / ignored for evader
+    # the opponent while the pursuers train: an evader name, a run folder, an actor file, or a
+    # pool {spec: weight} / [spec, ...] drawn per episode per env slot (see shoal.make)
+    evader: str | list[str] | dict[str, float] = "flee"
     algo: AlgoSection = field(default_factory=AlgoSection)
     train: TrainSection = field(default_factory=TrainSection)
     eval: EvalSection = field(default_factory=EvalSection)
@@ -360,8 +561,8 @@ def load_experiment(
 ) -> ExperimentConfig:
     """An experiment from YAML (default: configs/experiments/p2_mhsa.yaml) plus overrides."""
     if path is None:
-        path = CONFIG_DIR / "experiments" / "p2_mhsa.yaml"
-        data, source = yaml.safe_load(path.read_text()) or {}, "configs/experiments/p2_mhsa.yaml"
+        source = "configs/experiments/p2_mhsa.yaml"
+        data = load_yaml(Path(str(CONFIG_DIR / "experiments" / "p2_mhsa.yaml")), source)
     else:
         p = Path(path)
         if not p.exists() and (CONFIG_DIR / "experiments" / f"{path}.yaml").is_file():

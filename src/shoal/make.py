@@ -7,6 +7,8 @@ A policy spec is one of:
 * ``adversarial`` (the shipped learned evader);
 * a training run folder (its ``checkpoints/last.pt``) or an exported actor file (``.pt``);
 * any callable from the team's observations [E, n, D] to its actions;
+* a pool of them, ``{spec: weight, ...}`` or ``[spec, ...]`` (equal weights): one member is
+  drawn per episode per env slot (:class:`~shoal.policies.mixture.MixturePolicy`);
 * ``"agent"`` or ``None``: the caller plays the team.
 """
 
@@ -23,9 +25,17 @@ from shoal.env.core import Policy, PursuitEnv, Team
 from shoal.env.core import make_env as make_core_env
 from shoal.policies.evaders import EVADERS, HOLDS_POSITION, make_evader
 from shoal.policies.learned import load_actor_file, load_adversarial, load_policy
+from shoal.policies.mixture import MixturePolicy
 from shoal.policies.pursuers import PURSUERS, make_pursuers
 
-PolicySpec = str | Path | Callable[[torch.Tensor], torch.Tensor] | None
+PolicySpec = (
+    str
+    | Path
+    | Callable[[torch.Tensor], torch.Tensor]
+    | list[str]
+    | dict[str, float]
+    | None
+)
 LEARNED_EVADERS = ("adversarial",)
 
 
@@ -48,6 +58,8 @@ def resolve_policy(
     """
     if callable(spec):
         return spec, False
+    if isinstance(spec, list | tuple | dict):
+        return resolve_mixture(spec, team, generator), False
     if not isinstance(spec, str | Path):
         raise ValueError(f"{team.name} policy: expected a name, a path or a callable, got {spec!r}")
     text = str(spec)
@@ -68,6 +80,33 @@ def resolve_policy(
         f"unknown {team.name} {'' if team.name == 'evader' else 'team '}{text!r}; choose one "
         f"of {', '.join(names)}, a run folder or an exported actor file"
     )
+
+
+def resolve_mixture(
+    spec: list[str] | tuple[str, ...] | dict[str, float],
+    team: Team,
+    generator: torch.Generator | None = None,
+) -> MixturePolicy:
+    """A pool of policies (``{spec: weight}`` or ``[spec, ...]``), one drawn per episode per
+    env slot. Members that hold their robots in place (``stationary``) are refused: the env
+    holds a whole team or none."""
+    items = list(spec.items()) if isinstance(spec, dict) else [(s, 1.0) for s in spec]
+    if not items:
+        raise ValueError(f"{team.name} pool: empty; name at least one policy")
+    members, names = [], []
+    for name, _ in items:
+        if isinstance(name, list | tuple | dict):
+            raise ValueError(f"{team.name} pool: members must be names or paths, got {name!r}")
+        policy, holds = resolve_policy(name, team, generator)
+        if holds:
+            raise ValueError(f"{team.name} pool: {name!r} holds its place; it cannot be pooled")
+        members.append(policy)
+        names.append(str(name))
+    try:
+        weights = [float(w) for _, w in items]
+    except (TypeError, ValueError):
+        raise ValueError(f"{team.name} pool: weights must be numbers, got {spec!r}") from None
+    return MixturePolicy(members, weights, names, generator)
 
 
 def attach(env: PursuitEnv, team: str, spec: PolicySpec) -> None:
@@ -101,6 +140,7 @@ def make_env(
 __all__ = [
     "PolicySpec",
     "attach",
+    "resolve_mixture",
     "evader_names",
     "make_env",
     "pursuer_names",

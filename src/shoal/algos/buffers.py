@@ -10,11 +10,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 
 from shoal.algos.base import EnvStep
+from shoal.config import AT_LEAST_ONE, NON_NEGATIVE, Range, Record
 from shoal.env.core import Team
 
 
@@ -120,20 +121,21 @@ class ReplayBuffer:
 
 
 @dataclass(frozen=True)
-class ReplaySettings:
-    """The off-policy learners' data settings (part of their ``algo.params``)."""
+class ReplaySettings(Record):
+    """The off-policy learners' data settings (part of their ``algo.params``); numbers are
+    checked against ``RANGES`` by :func:`shoal.config.check_fields`."""
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "batch_size": AT_LEAST_ONE,
+        "buffer_size": AT_LEAST_ONE,
+        "warmup_steps": NON_NEGATIVE,
+        "updates_per_step": AT_LEAST_ONE,
+    }
 
     batch_size: int = 512
     buffer_size: int = 200_000
     warmup_steps: int = 2000  # transitions collected (with random actions) before learning
     updates_per_step: int = 1  # gradient updates per batched env step
-
-    def __post_init__(self) -> None:
-        for name in ("batch_size", "buffer_size", "updates_per_step"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.warmup_steps < 0:
-            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
 
 
 class Replay:

@@ -40,6 +40,7 @@ random draws come from the learner's own generator.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -54,6 +55,7 @@ from shoal.algos.base import (
 )
 from shoal.algos.buffers import Batch, Replay, ReplaySettings
 from shoal.algos.nets import one_hot_or_value, soft_update
+from shoal.config import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, UNIT, Range
 from shoal.env.core import Team
 from shoal.policies.actors import BatchedMLP, MADDPGActor
 
@@ -113,6 +115,21 @@ class MADDPG:
     class Config(ReplaySettings):
         """Hyper-parameters (and the replay settings of :class:`ReplaySettings`)."""
 
+        RANGES: ClassVar[dict[str, Range]] = {
+            "hidden": AT_LEAST_ONE,
+            "lr_actor": POSITIVE,
+            "lr_critic": POSITIVE,
+            "gamma": UNIT,
+            "tau": Range(0.0, 1.0, lo_open=True),
+            "noise_std": NON_NEGATIVE,
+            "noise_final": NON_NEGATIVE,
+            "noise_decay_updates": NON_NEGATIVE,
+            "gumbel_temperature": POSITIVE,
+            "grad_clip": POSITIVE,
+            "reward_scale": POSITIVE,
+            "action_reg": NON_NEGATIVE,
+        }
+
         hidden: int = 64
         lr_actor: float = 1e-3
         lr_critic: float = 1e-3
@@ -126,13 +143,6 @@ class MADDPG:
         reward_scale: float = 0.1  # p1's +100 capture bonus is large
         action_reg: float = 1e-3  # lambda on the actor pre-activation u^2
         angle_features: bool = True  # global obs: actors read cos/sin of the angles
-
-        def __post_init__(self) -> None:
-            super().__post_init__()
-            if self.gumbel_temperature <= 0:
-                raise ValueError("gumbel_temperature must be > 0")
-            if self.noise_std < 0 or self.noise_final < 0 or self.noise_decay_updates < 0:
-                raise ValueError("noise_std, noise_final and noise_decay_updates must be >= 0")
 
     def __init__(self, team: Team, cfg: Config, seed: int = 0, num_envs: int = 1) -> None:
         self.spec = team

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -48,6 +49,7 @@ from shoal.algos.base import (
 )
 from shoal.algos.buffers import Batch, Replay, ReplaySettings
 from shoal.algos.nets import one_hot_or_value, soft_update
+from shoal.config import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, UNIT, Range
 from shoal.env.core import Team
 from shoal.policies.actors import Actor, ObsEncoder, mlp
 
@@ -151,6 +153,20 @@ class MARLMHSA:
     class Config(ReplaySettings):
         """Hyper-parameters (and the replay settings of :class:`ReplaySettings`)."""
 
+        RANGES: ClassVar[dict[str, Range]] = {
+            "hidden": AT_LEAST_ONE,
+            "heads": AT_LEAST_ONE,
+            "attn_reg": NON_NEGATIVE,
+            "gamma": UNIT,
+            "tau": Range(0.0, 1.0, lo_open=True),
+            "lr_actor": POSITIVE,
+            "lr_critic": POSITIVE,
+            "alpha": NON_NEGATIVE,
+            "grad_clip": POSITIVE,
+            "baseline_samples": AT_LEAST_ONE,
+            "reward_scale": POSITIVE,
+        }
+
         hidden: int = 64
         heads: int = 4
         attn_reg: float = 1e-3  # lambda, attention-logit regularisation
@@ -162,6 +178,13 @@ class MARLMHSA:
         grad_clip: float = 10.0
         baseline_samples: int = 8  # continuous actions: samples of the sampled baseline
         reward_scale: float = 1.0
+
+        def __post_init__(self) -> None:
+            super().__post_init__()
+            if self.hidden % self.heads:
+                raise ValueError(
+                    f"hidden ({self.hidden}) must be divisible by heads ({self.heads})"
+                )
 
     def __init__(self, team: Team, cfg: Config, seed: int = 0, num_envs: int = 1) -> None:
         self.spec = team
