@@ -40,6 +40,13 @@ from shoal.train.runner import (
     new_run_dir,
     resume_runner,
 )
+from shoal.train.selfplay import (
+    EXPLOIT_BUDGET_EPISODES,
+    Interrupted,
+    SelfPlayPlan,
+    exploit,
+    selfplay,
+)
 from shoal.viz import animate_episode, plot_trajectory
 
 EXIT_BAD_INPUT = 2
@@ -413,6 +420,84 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- robustness: selfplay, exploit --------------------------------------------------------------
+
+
+def cmd_selfplay(args: argparse.Namespace) -> int:
+    """Population self-play: rounds of pursuers vs the evader pool, then a best response."""
+    out = Path(args.out)
+    try:
+        _writable_target(out, "--out", is_dir=True)
+        _check_positive("--rounds", args.rounds)
+        _check_positive("--crossplay-episodes", args.crossplay_episodes)
+        pool = [p.strip() for p in args.pool.split(",") if p.strip()]
+        overrides = _overrides(args.overrides)
+        # validate both configs and the pool before any training
+        load_experiment(args.config, {**overrides, "evader": pool})
+        load_experiment(args.evader_config, {"train.opponent_run": "voronoi"})
+        plan = SelfPlayPlan(
+            pursuer_config=str(args.config),
+            evader_config=str(args.evader_config),
+            rounds=args.rounds,
+            pool=pool,
+            seed=args.seed,
+            pursuer_overrides=overrides,
+            evader_overrides={},
+            crossplay_episodes=args.crossplay_episodes,
+        )
+        result = selfplay(plan, out)
+    except Interrupted as exc:
+        print(f"interrupted in {exc}; continue with the same command (it resumes)")
+        return 0
+    except (BadInput, ConfigError, CheckpointError, ValueError) as exc:
+        return _fail(_one_line(exc))
+    width = max(len(n) for n in result["pursuers"])
+    print(f"{'capture rate':<{width}}  " + "  ".join(f"{e[-22:]:>22}" for e in result["evaders"]))
+    for name, row in zip(result["pursuers"], result["capture_rate"], strict=True):
+        print(f"{name:<{width}}  " + "  ".join(f"{v:>22.1%}" for v in row))
+    print(f"-> {out}/crossplay.json, {out}/crossplay.png, {out}/evader_latest.pt")
+    return 0
+
+
+def cmd_exploit(args: argparse.Namespace) -> int:
+    """Exploitability: a fresh best-response evader against a frozen team, then its capture
+    rate against that evader."""
+    out = Path(args.out) if args.out else Path("runs") / f"exploit-{Path(args.team).name}"
+    try:
+        _writable_target(out, "--out", is_dir=True)
+        if args.json:
+            _writable_target(Path(args.json), "--json", is_dir=False)
+        _check_positive("--budget-episodes", args.budget_episodes)
+        _check_positive("--episodes", args.episodes)
+        if not Path(args.team).is_dir() and args.team not in pursuer_names():
+            raise BadInput(
+                f"team {args.team!r}: not a run folder nor a scripted team "
+                f"({', '.join(pursuer_names())})"
+            )
+        res = exploit(
+            args.team,
+            out,
+            args.budget_episodes,
+            args.seed,
+            args.episodes,
+            overrides=_overrides(args.overrides),
+        )
+    except Interrupted as exc:
+        print(f"interrupted in {exc}; continue with the same command (it resumes)")
+        return 0
+    except (BadInput, ConfigError, CheckpointError, ValueError) as exc:
+        return _fail(_one_line(exc))
+    lo, hi = res["success_rate_ci"]
+    print(
+        f"{args.team}: capture {res['success_rate']:.1%} [{lo:.1%}, {hi:.1%}] against a "
+        f"best-response evader ({args.budget_episodes} training episodes, seed {args.seed}, "
+        f"{res['train_wall_s']:.0f} s) -> {out}"
+    )
+    if args.json:
+        atomic_write(Path(args.json), lambda p: p.write_text(json.dumps(res, indent=2)))
+    return 0
+
+
 # -- parser -----------------------------------------------------------------------------------
 
 
@@ -541,6 +626,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hidden", type=int, default=16, help="hidden width of the MLP")
     p.add_argument("--iters", type=int, default=3000, help="optimiser iterations")
     p.set_defaults(func=cmd_fit_dynamics)
+
+    p = sub.add_parser(
+        "selfplay",
+        help="population self-play: pursuers vs the evader pool, then a best-response evader",
+    )
+    p.add_argument("config", help="the pursuers' experiment (e.g. p2_mhsa)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="pursuer experiment fields")
+    p.add_argument("--rounds", type=int, default=2, help="rounds (default 2)")
+    p.add_argument("--out", required=True, help="self-play folder (rerun to resume)")
+    p.add_argument(
+        "--pool", default="flee,sampling", help="initial evader pool, comma-separated specs"
+    )
+    p.add_argument("--evader-config", default="p2_evader", help="the evaders' experiment")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--crossplay-episodes", type=int, default=200)
+    p.set_defaults(func=cmd_selfplay)
+
+    p = sub.add_parser(
+        "exploit",
+        help="exploitability: capture rate against a best-response evader trained from scratch",
+    )
+    p.add_argument("team", help="a pursuer run folder or a scripted team (voronoi, pronav, ...)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="scenario fields")
+    p.add_argument(
+        "--budget-episodes",
+        type=int,
+        default=EXPLOIT_BUDGET_EPISODES,
+        help=f"training episodes of the best response (default {EXPLOIT_BUDGET_EPISODES})",
+    )
+    p.add_argument("--episodes", type=int, default=500, help="evaluation episodes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="folder of the evader's run (default runs/exploit-<team>)")
+    p.add_argument("--json", help="write the result to this JSON file")
+    p.set_defaults(func=cmd_exploit)
     return parser
 
 

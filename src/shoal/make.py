@@ -29,12 +29,7 @@ from shoal.policies.mixture import MixturePolicy
 from shoal.policies.pursuers import PURSUERS, make_pursuers
 
 PolicySpec = (
-    str
-    | Path
-    | Callable[[torch.Tensor], torch.Tensor]
-    | list[str]
-    | dict[str, float]
-    | None
+    str | Path | Callable[[torch.Tensor], torch.Tensor] | list[str] | dict[str, float] | None
 )
 LEARNED_EVADERS = ("adversarial",)
 

@@ -1,9 +1,14 @@
-"""The off-policy data path: a replay buffer, and :class:`Replay` (warm-up, storing env
-steps with their time-outs, the update schedule) shared by the replay learners.
+"""The learners' data paths.
 
-A transition holds one team's view: obs [n, D], actions [n] (discrete) or [n, A], rewards [n],
-next_obs [n, D], the global state and next state [S], and ``done`` = terminated. A time-out
-(truncated) is *not* done: its target bootstraps from the episode's final observation.
+Off-policy: a replay buffer, and :class:`Replay` (warm-up, storing env steps with their
+time-outs, the update schedule) shared by the replay learners. A transition holds one team's
+view: obs [n, D], actions [n] (discrete) or [n, A], rewards [n], next_obs [n, D], the global
+state and next state [S], and ``done`` = terminated. A time-out (truncated) is *not* done: its
+target bootstraps from the episode's final observation.
+
+On-policy: :class:`RolloutBuffer`, T consecutive batched env steps in time order (MAPPO,
+COMA), with terminated and truncated kept apart and each step's bootstrap observation and
+state (the episode's final ones where the env auto-reset).
 """
 
 from __future__ import annotations
@@ -198,3 +203,114 @@ class Replay:
         """Inverse of :meth:`state_dict`."""
         self.buffer.load_state_dict(state["buffer"])
         self.gen.set_state(state["gen"])
+
+
+class RolloutBuffer:
+    """T consecutive batched env steps of one team, in time order: the on-policy data path.
+
+    Fields are [T, E, ...]: obs [T, E, n, D], state [T, E, S], actions [T, E, n] (long) or
+    [T, E, n, A], rewards [T, E, n], next_obs [T, E, n, D] and next_state [T, E, S] (what
+    follows each step *in its own episode*: the final observation where the env finished and
+    auto-reset, see :meth:`EnvStep.bootstrap_obs`), terminated and truncated [T, E] (float 0/1,
+    kept apart: a capture ends the return, a time-out bootstraps from V(final state)).
+    Step t + 1 continues step t's episode exactly where step t is not done, so returns may
+    run backwards over the rows; they must stop at every done row.
+    """
+
+    FIELDS = (
+        "obs",
+        "state",
+        "actions",
+        "rewards",
+        "next_obs",
+        "next_state",
+        "terminated",
+        "truncated",
+    )
+
+    def __init__(
+        self,
+        steps: int,
+        num_envs: int,
+        n_agents: int,
+        obs_dim: int,
+        state_dim: int,
+        action_shape: tuple[int, ...],
+        discrete: bool,
+    ) -> None:
+        if steps < 1 or num_envs < 1:
+            raise ValueError(f"rollout needs steps >= 1 and num_envs >= 1, got {steps}, {num_envs}")
+        T, E, P = steps, num_envs, n_agents
+        self.steps, self.num_envs = T, E
+        self.data = {
+            "obs": torch.zeros(T, E, P, obs_dim),
+            "state": torch.zeros(T, E, state_dim),
+            "actions": torch.zeros(
+                T, E, P, *action_shape, dtype=torch.long if discrete else torch.float32
+            ),
+            "rewards": torch.zeros(T, E, P),
+            "next_obs": torch.zeros(T, E, P, obs_dim),
+            "next_state": torch.zeros(T, E, state_dim),
+            "terminated": torch.zeros(T, E),
+            "truncated": torch.zeros(T, E),
+        }
+        self.pos = 0
+
+    def __len__(self) -> int:
+        """Batched env steps held (0 .. T)."""
+        return self.pos
+
+    @property
+    def full(self) -> bool:
+        """True once T steps are held: time to learn, then :meth:`clear`."""
+        return self.pos == self.steps
+
+    def add_step(self, step: EnvStep) -> None:
+        """Append one batched env step ([E, ...] fields); ValueError when full or when E
+        differs from the buffer's."""
+        if self.full:
+            raise ValueError(f"rollout is full ({self.steps} steps): learn and clear it first")
+        if step.obs.shape[0] != self.num_envs:
+            raise ValueError(
+                f"rollout holds {self.num_envs} envs, the step has {step.obs.shape[0]}"
+            )
+        next_obs, next_state = step.bootstrap_obs()
+        items = {
+            "obs": step.obs,
+            "state": step.state,
+            "actions": step.actions,
+            "rewards": step.rewards,
+            "next_obs": next_obs,
+            "next_state": next_state,
+            "terminated": step.terminated,
+            "truncated": step.truncated & ~step.terminated,  # a capture on the last step ends it
+        }
+        for k in self.FIELDS:
+            self.data[k][self.pos] = items[k].detach().to(self.data[k].dtype).cpu()
+        self.pos += 1
+
+    def clear(self) -> None:
+        """Forget the held steps (the tensors are reused)."""
+        self.pos = 0
+
+    def state_dict(self) -> dict[str, Any]:
+        """The held rows and the position."""
+        n = self.pos
+        return {
+            "pos": n,
+            "steps": self.steps,
+            "num_envs": self.num_envs,
+            **{k: self.data[k][:n].clone() for k in self.FIELDS},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Inverse of :meth:`state_dict` (same T and E)."""
+        if (int(state["steps"]), int(state["num_envs"])) != (self.steps, self.num_envs):
+            raise ValueError(
+                f"rollout of {state['steps']} steps x {state['num_envs']} envs in the "
+                f"checkpoint, this learner's is {self.steps} x {self.num_envs}"
+            )
+        n = int(state["pos"])
+        for k in self.FIELDS:
+            self.data[k][:n] = state[k]
+        self.pos = n

@@ -1,8 +1,10 @@
 """Fit the data-driven dynamics F_s: (f, b) -> (v, omega) to motion trials (SPEC 1.2b).
 
 The fit and its leave-one-out check run as one batched computation: model 0 sees every
-point, model k (k = 1..P) sees all but point k-1, all trained together by one optimiser
-(Adam is per-parameter, so the models stay independent).
+point, model g (g = 1..G) sees all but the g-th distinct command (f, b), all trained together
+by one optimiser (Adam is per-parameter, so the models stay independent). Repeated trials of
+one command are left out together, so duplicated rows cannot make the check look better than
+it is, and a fit needs at least MIN_POINTS distinct commands.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from shoal.robot.dynamics import DynamicsNet, ForwardModel
 
 REQUIRED_COLUMNS = ("f_hz", "b_deg", "v", "omega")
 MIN_ROWS = 6
+MIN_POINTS = 6  # distinct (f, b) commands: fewer cannot pin down a surface over the box
 # Sane ranges for a trial of a CPG-driven fish; values outside are almost surely unit mistakes.
 SANE = {"f_hz": (0.05, 5.0), "b_deg": (-90.0, 90.0), "v": (-3.0, 3.0), "omega": (-10.0, 10.0)}
 
@@ -39,6 +42,18 @@ class Trials:
 
     def __len__(self) -> int:
         return int(self.f_hz.shape[0])
+
+    def groups(self) -> torch.Tensor:
+        """Group index [P] long of each row: rows with the same command (f, b) share one,
+        numbered in order of first appearance (so distinct rows are 0..P-1)."""
+        index: dict[tuple[float, float], int] = {}
+        keys = zip(self.f_hz.tolist(), self.b_deg.tolist(), strict=True)
+        return torch.tensor([index.setdefault(k, len(index)) for k in keys], dtype=torch.long)
+
+    @property
+    def n_points(self) -> int:
+        """Number of distinct commands (f, b)."""
+        return int(self.groups().max()) + 1 if len(self) else 0
 
 
 def load_trials(path: str | Path) -> Trials:
@@ -89,7 +104,18 @@ def load_trials(path: str | Path) -> Trials:
     if len(cols["f_hz"]) < MIN_ROWS:
         raise DataError(f"{path}: {len(cols['f_hz'])} data rows, at least {MIN_ROWS} are needed")
     t = {c: torch.tensor(v, dtype=torch.float32) for c, v in cols.items()}
-    return Trials(t["f_hz"], t["b_deg"], t["v"], t["omega"])
+    trials = Trials(t["f_hz"], t["b_deg"], t["v"], t["omega"])
+    _check_points(trials, str(path))
+    return trials
+
+
+def _check_points(trials: Trials, source: str) -> None:
+    n = trials.n_points
+    if n < MIN_POINTS:
+        raise DataError(
+            f"{source}: {len(trials)} data rows but only {n} distinct (f_hz, b_deg) "
+            f"command(s); at least {MIN_POINTS} distinct commands are needed"
+        )
 
 
 @dataclass
@@ -141,16 +167,27 @@ def fit_dynamics(
     seed: int = 0,
     leave_one_out: bool = True,
 ) -> FitResult:
-    """Fit F_s (and, batched alongside, P leave-one-out refits). Deterministic for a seed."""
+    """Fit F_s (and, batched alongside, one leave-one-out refit per distinct command (f, b),
+    leaving out every trial of it). Deterministic for a seed.
+
+    Raises ValueError for ``hidden`` or ``iters`` < 1 and DataError for fewer than
+    MIN_POINTS distinct commands.
+    """
+    for name, value in (("hidden", hidden), ("iters", iters)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    _check_points(trials, "trials")
     torch.manual_seed(seed)
     P = len(trials)
-    M = 1 + (P if leave_one_out else 0)
+    group = trials.groups()  # [P]
+    G = int(group.max()) + 1
+    M = 1 + (G if leave_one_out else 0)
     net = DynamicsNet(n_models=M, hidden=hidden, seed=seed)
     x = DynamicsNet.normalise(trials.f_hz, trials.b_deg)[None].expand(M, P, 2).contiguous()
     y = torch.stack([trials.v, trials.omega], dim=-1)  # [P, 2]
     mask = torch.ones(M, P)
-    if leave_one_out:
-        mask[1:] -= torch.eye(P)
+    if leave_one_out:  # model g + 1 never sees a trial of command g
+        mask[1:] -= (group[None] == torch.arange(G)[:, None]).float()
     opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=iters, eta_min=lr * 0.01)
     scale = net.out_scale
@@ -164,7 +201,7 @@ def fit_dynamics(
     with torch.no_grad():
         out = net(x)  # [M, P, 2]
     pred = out[0]
-    loo_pred = out[1:][torch.arange(P), torch.arange(P)] if leave_one_out else pred
+    loo_pred = out[1 + group, torch.arange(P)] if leave_one_out else pred
     rmse = ((pred - y) ** 2).mean(0).sqrt()
     loo = ((loo_pred - y) ** 2).mean(0).sqrt()
     single = DynamicsNet(n_models=1, hidden=hidden)

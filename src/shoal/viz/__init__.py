@@ -19,7 +19,7 @@ matplotlib's Agg canvas. Units are SI: m, rad, s, Hz.
 
 from shoal.viz.animation import animate_episode, frame_times
 from shoal.viz.common import TrajectoryLike
-from shoal.viz.curves import plot_learning_curve
+from shoal.viz.curves import plot_crossplay, plot_learning_curve
 from shoal.viz.fish import (
     EVADER_COLOR,
     FishShape,
@@ -37,6 +37,7 @@ __all__ = [
     "animate_episode",
     "fish_shape",
     "frame_times",
+    "plot_crossplay",
     "plot_learning_curve",
     "plot_trajectory",
     "robot_colors",

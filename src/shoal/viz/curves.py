@@ -13,7 +13,7 @@ import numpy as np
 
 from shoal.viz.common import new_figure, save_figure
 
-__all__ = ["plot_learning_curve"]
+__all__ = ["plot_crossplay", "plot_learning_curve"]
 
 
 def _interval(rows: Sequence[Mapping[str, Any]], y: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -92,3 +92,34 @@ def plot_learning_curve(
         ax.set_title(title)
     out = save_figure(fig, path, dpi, bbox_inches="tight")
     return out
+
+
+def plot_crossplay(
+    matrix: Sequence[Sequence[float | None]],
+    rows: Sequence[str],
+    cols: Sequence[str],
+    path: str | Path,
+    title: str | None = None,
+    dpi: int = 120,
+) -> Path:
+    """Save a cross-play heat-map (capture rate of pursuer generation i against evader
+    generation j, in [0, 1]; None for a cell not played) as a PNG and return its path."""
+    m = np.array([[np.nan if v is None else float(v) for v in r] for r in matrix], dtype=float)
+    if m.shape != (len(rows), len(cols)) or m.size == 0:
+        raise ValueError(f"cross-play matrix {m.shape} does not match {len(rows)} x {len(cols)}")
+    fig = new_figure((1.6 + 1.1 * len(cols), 1.4 + 0.7 * len(rows)))
+    ax = fig.add_subplot(1, 1, 1)
+    im = ax.imshow(m, vmin=0.0, vmax=1.0, cmap="viridis", aspect="auto")
+    for i in range(m.shape[0]):
+        for j in range(m.shape[1]):
+            if np.isfinite(m[i, j]):
+                color = "black" if m[i, j] > 0.6 else "white"
+                ax.text(j, i, f"{m[i, j]:.0%}", ha="center", va="center", color=color, fontsize=9)
+    ax.set_xticks(range(len(cols)), labels=list(cols), rotation=30, ha="right", fontsize=8)
+    ax.set_yticks(range(len(rows)), labels=list(rows), fontsize=8)
+    ax.set_xlabel("evader")
+    ax.set_ylabel("pursuers")
+    fig.colorbar(im, ax=ax, label="capture rate")
+    if title:
+        ax.set_title(title)
+    return save_figure(fig, path, dpi, bbox_inches="tight")

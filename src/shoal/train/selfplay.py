@@ -1,0 +1,227 @@
+"""Population self-play and exploitability (SPEC 4, 5): robust pursuers, measured honestly.
+
+``selfplay`` is fictitious self-play in the simplest PSRO form: round k trains the pursuers
+against the current evader pool (the initial pool plus every earlier round's best-response
+evader, with equal weights: the uniform meta-strategy of fictitious play), then trains a
+best-response evader against those frozen pursuers and adds it to the pool. Every phase is a
+normal run folder (``DIR/round<k>/pursuers``, ``DIR/round<k>/evader``); a phase that has its
+``eval.json`` is done, one with only a checkpoint is resumed, so the whole command can be
+stopped and restarted at any point. At the end (and after every round) it writes the
+cross-play matrix (every pursuer generation against every evader generation and the initial
+pool's members, capture rate) as ``crossplay.json`` and ``crossplay.png``, each round's
+learning curves, and ``evader_latest.pt`` (the last evader's actor, usable as
+``evader=DIR/evader_latest.pt``).
+
+``exploit`` trains a fresh best-response evader from scratch against a frozen team (a run
+folder or a scripted team) with a fixed budget and reports the team's capture rate against it:
+the lower, the more exploitable.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from shoal.checkpoint import atomic_write
+from shoal.config import ExperimentConfig, load_experiment, to_dict
+from shoal.evaluate import env_factory, run_episodes, team_policy
+from shoal.make import PolicySpec
+from shoal.policies.learned import export_actor
+from shoal.train.runner import Runner, finish_run, resume_runner
+from shoal.viz import plot_crossplay
+
+EVADER_CONFIG = "p2_evader"
+DEFAULT_POOL = ("flee", "sampling")
+EXPLOIT_BUDGET_EPISODES = 12_000  # the documented default budget of `shoal exploit`
+
+
+class Interrupted(RuntimeError):
+    """A phase was stopped (Ctrl-C / SIGTERM) after saving its checkpoint."""
+
+
+def run_phase(
+    cfg: ExperimentConfig, run_dir: Path, progress: bool = True, log: Callable = print
+) -> dict[str, Any]:
+    """Train ``cfg`` in ``run_dir`` to the end (resuming a checkpoint there), then its final
+    evaluation; returns its eval.json. A finished phase (eval.json present) is read back."""
+    done = run_dir / "eval.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    if (run_dir / "checkpoints" / "last.pt").is_file():
+        runner = resume_runner(run_dir, progress=progress)
+        log(f"  resuming {run_dir} at episode {runner.episodes}")
+    else:
+        runner = Runner(cfg, run_dir, progress=progress)
+        log(f"  training {run_dir} ({cfg.name}, {cfg.train.team} team)")
+    summary = runner.run()
+    if summary["status"] == "interrupted":
+        raise Interrupted(str(run_dir))
+    return finish_run(runner)
+
+
+@dataclass
+class SelfPlayPlan:
+    """What a self-play run does (saved as DIR/selfplay.json, checked on restart)."""
+
+    pursuer_config: str
+    evader_config: str
+    rounds: int
+    pool: list[str]
+    seed: int
+    pursuer_overrides: dict[str, Any]
+    evader_overrides: dict[str, Any]
+    crossplay_episodes: int
+
+
+def _pursuer_cfg(plan: SelfPlayPlan, k: int, pool: list[str]) -> ExperimentConfig:
+    over = {**plan.pursuer_overrides, "seed": plan.seed + 100 * k, "evader": list(pool)}
+    return load_experiment(plan.pursuer_config, over)
+
+
+def _evader_cfg(plan: SelfPlayPlan, k: int, pursuers: Path, scenario: dict) -> ExperimentConfig:
+    over = {
+        **plan.evader_overrides,
+        "seed": plan.seed + 100 * k + 1,
+        "scenario_overrides": scenario,
+        "train.opponent_run": str(pursuers),
+    }
+    return load_experiment(plan.evader_config, over)
+
+
+def crossplay(
+    pursuers: list[tuple[str, PolicySpec]],
+    evaders: list[tuple[str, PolicySpec]],
+    cfg: ExperimentConfig,
+    episodes: int,
+    seed: int = 30_000,
+) -> dict[str, Any]:
+    """Capture rate of every pursuer team against every evader on ``cfg``'s full task."""
+    matrix: list[list[float]] = []
+    for _, pspec in pursuers:
+        row = []
+        for _, espec in evaders:
+            res = run_episodes(
+                env_factory(cfg.scenario, cfg.scenario_overrides, evader=espec),
+                team_policy(pspec, "pursuer", seed),
+                episodes,
+                seed=seed,
+                record=False,
+                progress=False,
+            )
+            row.append(res.success_rate)
+        matrix.append(row)
+    return {
+        "pursuers": [n for n, _ in pursuers],
+        "evaders": [n for n, _ in evaders],
+        "capture_rate": matrix,
+        "episodes": episodes,
+        "seed": seed,
+    }
+
+
+def selfplay(plan: SelfPlayPlan, out: Path, progress: bool = True, log: Callable = print) -> dict:
+    """Run (or continue) the self-play of ``plan`` in ``out``; returns the cross-play record."""
+    out.mkdir(parents=True, exist_ok=True)
+    record = out / "selfplay.json"
+    if record.is_file():
+        saved = json.loads(record.read_text())
+        if saved != to_dict(plan):
+            raise ValueError(
+                f"{out} holds a self-play with other settings ({record}); use another --out"
+            )
+    else:
+        atomic_write(record, lambda p: p.write_text(json.dumps(to_dict(plan), indent=2)))
+    pool = list(plan.pool)
+    gens: list[tuple[str, Path, Path]] = []
+    t0 = time.perf_counter()
+    for k in range(plan.rounds):
+        pdir, edir = out / f"round{k}" / "pursuers", out / f"round{k}" / "evader"
+        log(f"round {k}: pursuers against {pool}")
+        pcfg = _pursuer_cfg(plan, k, pool)
+        run_phase(pcfg, pdir, progress, log)
+        log(f"round {k}: best-response evader against {pdir}")
+        run_phase(_evader_cfg(plan, k, pdir, pcfg.scenario_overrides), edir, progress, log)
+        pool.append(str(edir))
+        gens.append((f"round{k}", pdir, edir))
+        result = _write_crossplay(plan, pcfg, gens, out)
+        log(f"round {k} done ({time.perf_counter() - t0:.0f} s): capture rates {result}")
+    export_actor(gens[-1][2], out / "evader_latest.pt")
+    return json.loads((out / "crossplay.json").read_text())
+
+
+def _write_crossplay(
+    plan: SelfPlayPlan, cfg: ExperimentConfig, gens: list[tuple[str, Path, Path]], out: Path
+) -> list[list[float]]:
+    pursuers = [(f"{g} pursuers", str(p)) for g, p, _ in gens]
+    evaders = [(name, name) for name in plan.pool] + [(f"{g} evader", str(e)) for g, _, e in gens]
+    res = crossplay(pursuers, evaders, cfg, plan.crossplay_episodes)
+    atomic_write(out / "crossplay.json", lambda p: p.write_text(json.dumps(res, indent=2)))
+    plot_crossplay(
+        res["capture_rate"],
+        res["pursuers"],
+        res["evaders"],
+        out / "crossplay.png",
+        title="self-play: capture rate, pursuer generation x evader",
+    )
+    return res["capture_rate"]
+
+
+def exploit(
+    team: str,
+    out: Path,
+    budget_episodes: int = EXPLOIT_BUDGET_EPISODES,
+    seed: int = 0,
+    episodes: int = 500,
+    evader_config: str = EVADER_CONFIG,
+    overrides: dict[str, Any] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train a best-response evader from scratch against the frozen ``team`` (a pursuer run
+    folder or a scripted team name) for ``budget_episodes`` training episodes (no time limit),
+    then measure the team's capture rate against it over ``episodes`` episodes.
+
+    For a run folder the task is the run's own scenario; a scripted team plays the evader
+    config's scenario with ``overrides``.
+    """
+    scenario: dict[str, Any] = dict(overrides or {})
+    run = Path(team)
+    if run.is_dir():
+        base = json.loads(json.dumps(to_dict(load_run_config(run))))
+        scenario = {**base["scenario_overrides"], **scenario}
+    cfg = load_experiment(
+        evader_config,
+        {
+            "seed": seed,
+            "scenario_overrides": scenario,
+            "train.opponent_run": team,
+            "train.total_episodes": budget_episodes,
+            "train.time_limit_s": None,
+            "eval.episodes": episodes,
+        },
+    )
+    t0 = time.perf_counter()
+    report = run_phase(cfg, out / "evader", progress)
+    res = report["pursuers"][str(team)]
+    summary = {
+        "team": team,
+        "success_rate": res["success_rate"],
+        "success_rate_ci": res["success_rate_ci"],
+        "mean_success_steps": res["mean_success_steps"],
+        "episodes": res["episodes"],
+        "budget_episodes": budget_episodes,
+        "seed": seed,
+        "evader_run": str(out / "evader"),
+        "train_wall_s": report["train_wall_s"],
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+    atomic_write(out / "exploit.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    return summary
+
+
+def load_run_config(run: Path) -> ExperimentConfig:
+    """A run folder's experiment config (its config.yaml)."""
+    return load_experiment(run / "config.yaml")

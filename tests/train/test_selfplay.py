@@ -1,0 +1,86 @@
+"""Self-play rounds, their resumption, the cross-play record, and exploitability (tiny runs)."""
+
+from __future__ import annotations
+
+import json
+
+from shoal.cli import main
+from shoal.config import load_experiment
+from shoal.train.runner import Runner
+from shoal.train.selfplay import SelfPlayPlan, exploit, selfplay
+
+TINY = {
+    "train.total_episodes": 16,
+    "train.num_envs": 4,
+    "train.eval_every": 8,
+    "train.eval_episodes": 4,
+    "eval.episodes": 6,
+    "algo.params.warmup_steps": 32,
+    "algo.params.batch_size": 16,
+    "algo.params.buffer_size": 2000,
+    "algo.params.hidden": 16,
+    "algo.params.heads": 2,
+    "train.time_limit_s": None,
+}
+SCEN = {"scenario_overrides.max_steps": 12}
+
+
+def test_selfplay_round_writes_its_record_and_resumes(tmp_path):
+    plan = SelfPlayPlan(
+        pursuer_config="p2_mhsa",
+        evader_config="p2_evader",
+        rounds=1,
+        pool=["flee", "sampling"],
+        seed=0,
+        pursuer_overrides={**TINY, **SCEN},
+        evader_overrides=dict(TINY),
+        crossplay_episodes=8,
+    )
+    out = tmp_path / "sp"
+    # a pursuer phase already started (as after a Ctrl-C): self-play resumes it
+    cfg = load_experiment("p2_mhsa", {**TINY, **SCEN, "evader": ["flee", "sampling"]})
+    Runner(cfg, out / "round0" / "pursuers", progress=False).run(max_iterations=5)
+    logs: list[str] = []
+    res = selfplay(plan, out, progress=False, log=logs.append)
+    assert any("resuming" in line for line in logs)
+    assert res["pursuers"] == ["round0 pursuers"]
+    assert res["evaders"] == ["flee", "sampling", "round0 evader"]
+    assert all(0.0 <= v <= 1.0 for v in res["capture_rate"][0]) and res["episodes"] == 8
+    for name in ("crossplay.json", "crossplay.png", "evader_latest.pt", "selfplay.json"):
+        assert (out / name).stat().st_size > 0, name
+    evader_cfg = json.loads((out / "round0" / "evader" / "eval.json").read_text())
+    assert evader_cfg["team"] == "evader"
+    # the pursuers of round 0 trained against the pool; a rerun does nothing and agrees
+    again = selfplay(plan, out, progress=False, log=logs.append)
+    assert again == res
+    # another plan into the same folder is refused
+    other = SelfPlayPlan(**{**plan.__dict__, "rounds": 3})
+    try:
+        selfplay(other, out, progress=False)
+    except ValueError as exc:
+        assert "other settings" in str(exc)
+    else:
+        raise AssertionError("a changed plan was accepted")
+
+
+def test_exploit_against_a_scripted_team(tmp_path):
+    res = exploit(
+        "pure-pursuit",
+        tmp_path / "ex",
+        budget_episodes=16,
+        seed=1,
+        episodes=10,
+        overrides={"max_steps": 12},
+    )
+    assert res["team"] == "pure-pursuit" and res["budget_episodes"] == 16 and res["seed"] == 1
+    lo, hi = res["success_rate_ci"]
+    assert lo <= res["success_rate"] <= hi and res["episodes"] == 10
+    saved = json.loads((tmp_path / "ex" / "exploit.json").read_text())
+    assert saved["success_rate"] == res["success_rate"]
+
+
+def test_exploit_command_line_errors(tmp_path, capsys):
+    assert main(["exploit", "nope", "--out", str(tmp_path / "x")]) == 2
+    assert "not a run folder nor a scripted team" in capsys.readouterr().err
+    assert main(["exploit", "voronoi", "--budget-episodes", "0", "--out", str(tmp_path)]) == 2
+    assert not (tmp_path / "evader").exists()
