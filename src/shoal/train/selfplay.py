@@ -36,7 +36,7 @@ from shoal.viz import plot_crossplay
 
 EVADER_CONFIG = "p2_evader"
 DEFAULT_POOL = ("flee", "sampling")
-EXPLOIT_BUDGET_EPISODES = 12_000  # the documented default budget of `shoal exploit`
+EXPLOIT_BUDGET_EPISODES = 8_000  # the documented default budget of `shoal exploit`
 
 
 class Interrupted(RuntimeError):

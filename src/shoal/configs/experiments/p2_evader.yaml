@@ -1,21 +1,28 @@
-# Self-play, evader side: train the adversarial evader against learned pursuers.
-# Recipe (docs/learning.md): train the pursuers (p2_mhsa), then this config with
-# train.opponent_run pointing at that run; export with `shoal export-evader RUN`.
+# Self-play, evader side: a best-response evader against frozen pursuers (a run folder, a
+# scripted team such as voronoi, or a pool of them), with P2's learner on the evader's side.
+# Used by `shoal selfplay` and `shoal exploit`; by hand:
+#   shoal train p2_evader train.opponent_run=runs/p2_mhsa --out runs/p2_evader
+# boundary_weight 0.1 as for the pursuers: with P2's full boundary term (up to 10 per step)
+# the evader is paid to stay inside the 2 m area, where it is caught, and learns nothing
+# (measured: 100 % capture after 2000 episodes). The episode budget is large because a losing
+# evader's episodes are short: against a p2_mhsa team the capture rate fell to ~5 % after
+# ~3500 episodes (85 s of training on one core).
 name: p2_evader
 seed: 0
 scenario: p2
-scenario_overrides: {actions: discrete}
+scenario_overrides: {actions: discrete, boundary_weight: 0.1}
 algo:
   name: mhsa
   params: {hidden: 64, heads: 4, gamma: 0.95, tau: 0.01, lr_actor: 0.001, lr_critic: 0.001,
            alpha: 0.03}
 train:
   team: evader
-  opponent_run: null   # required: a pursuer run folder, e.g. runs/p2_mhsa
-  total_episodes: 2000
+  opponent_run: null   # required: pursuers (a run folder, a scripted team or a pool)
+  total_episodes: 6000
+  time_limit_s: 600
   num_envs: 32
   curriculum: false
-  eval_every: 250
+  eval_every: 500
   eval_episodes: 100
 eval:
   episodes: 200
