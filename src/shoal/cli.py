@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -34,6 +35,7 @@ from shoal.policies.learned import TrainedTeam, export_actor, load_policy
 from shoal.robot.dynamics import DEFAULT_TABLE
 from shoal.robot.fit import DataError, fit_dynamics, load_trials, plot_fit, save_weights
 from shoal.train.runner import (
+    RunFolderBusy,
     Runner,
     TrainingDiverged,
     finish_run,
@@ -126,13 +128,21 @@ def _print_eval(name: str, summary: dict) -> None:
 # -- train ------------------------------------------------------------------------------------
 
 
+def _check_fresh(run_dir: Path) -> None:
+    if (run_dir / "checkpoints" / "last.pt").exists():
+        raise BadInput(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train a team (or resume a run), evaluate it, write its run folder."""
+    """Train a team (or resume a run), evaluate it, write its run folder. The run folder is
+    locked from before the first write to the end of the final evaluation."""
+    runner: Runner | None = None
     try:
         if args.resume:
             if args.config or args.overrides or args.out:
                 raise BadInput("--resume takes no config, --out or overrides (the run's own)")
             runner = resume_runner(args.resume)
+            runner.lock()
             print(
                 f"resuming {args.resume} at episode {runner.episodes} "
                 f"(stage {runner.curriculum.name})"
@@ -141,17 +151,25 @@ def cmd_train(args: argparse.Namespace) -> int:
             cfg = load_experiment(args.config, _overrides(args.overrides))
             run_dir = Path(args.out) if args.out else new_run_dir(cfg)
             _writable_target(run_dir, "--out", is_dir=True)
-            if (run_dir / "checkpoints" / "last.pt").exists():
-                raise BadInput(
-                    f"{run_dir} already holds a run; use --resume {run_dir} or another --out"
-                )
+            _check_fresh(run_dir)
             runner = Runner(cfg, run_dir)
+            runner.lock()
+            _check_fresh(run_dir)  # again, now that no other training can start one here
             print(
                 f"training {cfg.name} ({cfg.algo.name}, {cfg.train.team} team, on "
                 f"{cfg.scenario}, seed {cfg.seed}) -> {run_dir}"
             )
-    except (BadInput, ConfigError, CheckpointError, ValueError) as exc:
+    except (BadInput, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
+        if runner is not None:
+            runner.unlock()
         return _fail(_one_line(exc))
+    try:
+        return _train(runner)
+    finally:
+        runner.unlock()
+
+
+def _train(runner: Runner) -> int:
     try:
         summary = runner.run()
     except TrainingDiverged as exc:
@@ -449,7 +467,7 @@ def cmd_selfplay(args: argparse.Namespace) -> int:
     except Interrupted as exc:
         print(f"interrupted in {exc}; continue with the same command (it resumes)")
         return 0
-    except (BadInput, ConfigError, CheckpointError, ValueError) as exc:
+    except (BadInput, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
         return _fail(_one_line(exc))
     width = max(len(n) for n in result["pursuers"])
     print(f"{'capture rate':<{width}}  " + "  ".join(f"{e[-22:]:>22}" for e in result["evaders"]))
@@ -485,7 +503,7 @@ def cmd_exploit(args: argparse.Namespace) -> int:
     except Interrupted as exc:
         print(f"interrupted in {exc}; continue with the same command (it resumes)")
         return 0
-    except (BadInput, ConfigError, CheckpointError, ValueError) as exc:
+    except (BadInput, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
         return _fail(_one_line(exc))
     lo, hi = res["success_rate_ci"]
     print(
@@ -687,6 +705,11 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     finally:
         torch.set_num_threads(previous)  # main() is also called in-process (tests)
+        if argv is None:
+            # the command is over (a stopped run has saved its checkpoint) and the process
+            # only exits now: a second Ctrl-C here would break the interpreter's exit
+            # handlers with a traceback, so from here on it is ignored
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 if __name__ == "__main__":

@@ -400,6 +400,7 @@ class ScenarioConfig(Record):
         "alpha": NON_NEGATIVE,
         "beta": NON_NEGATIVE,
         "boundary_weight": NON_NEGATIVE,
+        "time_penalty": NON_NEGATIVE,
         "area_radius": POSITIVE,
         "area_soft_radius": POSITIVE,
     }
@@ -438,6 +439,9 @@ class ScenarioConfig(Record):
     # Multiplier on the p2 boundary term r_sub (and on beta for p1). 1.0 is the paper's
     # reward; the flagship training config lowers it (docs/learning.md says why).
     boundary_weight: float = 1.0
+    # Per decision step: subtracted from every pursuer, added to the evader. 0.0 is the
+    # papers' reward; a positive value pays the pursuers for shorter captures.
+    time_penalty: float = 0.0
     area_radius: float = 2.0  # P2's operational area |p| < 2 m
     area_soft_radius: float = 1.5
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)

@@ -263,6 +263,11 @@ def test_p2_rewards_on_hand_placed_positions():
     assert r[0, 0].item() == pytest.approx(10 - 0.15 * 0.2, abs=1e-5)
     assert r[0, 1].item() == pytest.approx(expect[1], abs=1e-5)
     assert r[0, 3].item() == pytest.approx(-10 + 0.15 * 0.2, abs=1e-5)
+    # the time term: taken from every pursuer, given to the evader, every step
+    timed = compute_rewards(
+        "p2", pos, d, torch.tensor([True]), stay, 3, beta=10.0, time_penalty=0.25, **kw
+    )
+    torch.testing.assert_close(timed - r, torch.tensor([[-0.25, -0.25, -0.25, 0.25]]))
 
 
 def test_p2_rewards_through_step():

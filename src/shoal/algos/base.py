@@ -146,6 +146,9 @@ ALGORITHMS = {
     "mhsa": ("shoal.algos.mhsa", "MARLMHSA"),
     "ac": ("shoal.algos.ac", "ActorCritic"),
     "maddpg": ("shoal.algos.maddpg", "MADDPG"),
+    "mappo": ("shoal.algos.mappo", "MAPPO"),
+    "qmix": ("shoal.algos.qmix", "QMIX"),
+    "coma": ("shoal.algos.coma", "COMA"),
 }
 
 

@@ -529,6 +529,7 @@ class PursuitEnv:
             c.area_soft_radius,
             c.area_radius,
             c.boundary_weight,
+            c.time_penalty,
         )
         self.steps += 1
         terminated = captured

@@ -42,10 +42,13 @@ def compute_rewards(
     soft: float = 1.5,
     hard: float = 2.0,
     boundary_weight: float = 1.0,
+    time_penalty: float = 0.0,
 ) -> torch.Tensor:
     """Rewards [E, N] (pursuers, then the evader).
 
     ``boundary_weight`` scales the boundary term (p2's r_sub, p1's beta); 1.0 is the paper's.
+    ``time_penalty`` is taken from every pursuer and given to the evader on every step (0.0,
+    the papers' reward, by default).
 
     pos [E, N, 2] m; d_pe [E, P] pursuer-evader distances (m); captured [E] bool;
     left_pool [E, N] bool, robots whose move would have left the pool (before clamping).
@@ -69,4 +72,7 @@ def compute_rewards(
     torch.sub(bonus, torch.mul(d_pe, alpha), out=out[:, :P])
     evader = torch.mul(d_pe.amin(1), alpha, out=out[:, P])  # -capture_bonus on capture
     evader.sub_(torch.where(captured, capture_bonus, 0.0))
+    if time_penalty:
+        out[:, :P] -= time_penalty
+        out[:, P] += time_penalty
     return out.sub_(boundary)

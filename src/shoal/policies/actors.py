@@ -247,7 +247,59 @@ class MADDPGActor(nn.Module):
         return u.argmax(-1) if self.discrete else torch.tanh(u)
 
 
-ACTORS: dict[str, type[nn.Module]] = {"Actor": Actor, "MADDPGActor": MADDPGActor}
+class QUtility(nn.Module):
+    """Per-agent utilities Q_i(o_i, .) [..., A] on the mean-embedding encoder, shared by a
+    team's agents (QMIX's agent network): an MLP, no recurrence. Acting takes argmax Q.
+
+    Discrete actions only. Like :class:`Actor` its weights do not depend on the number of
+    slots, so it is rebuilt for another team size the same way.
+    """
+
+    def __init__(
+        self,
+        obs_kind: str,
+        obs_dim: int,
+        n_slots: int,
+        hidden: int,
+        n_actions: int,
+        discrete: bool = True,
+    ) -> None:
+        super().__init__()
+        if not discrete:
+            raise ValueError("QUtility scores a discrete action set (discrete=True)")
+        self._spec = dict(
+            obs_kind=obs_kind,
+            obs_dim=obs_dim,
+            n_slots=n_slots,
+            hidden=hidden,
+            n_actions=n_actions,
+            discrete=True,
+        )
+        self.discrete = True
+        self.n_actions = n_actions
+        self.encoder = ObsEncoder(obs_kind, obs_dim, n_slots, hidden)
+        self.head = mlp([hidden, hidden, n_actions])
+
+    def spec(self) -> dict[str, Any]:
+        """Keyword arguments that rebuild this network (for :func:`build_actor`)."""
+        return dict(self._spec)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs [..., D] -> utilities Q [..., A]."""
+        return self.head(self.encoder(obs))
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """The greedy action argmax_a Q(o, a): indices [...]."""
+        return self(obs).argmax(-1)
+
+
+ACTORS: dict[str, type[nn.Module]] = {
+    "Actor": Actor,
+    "MADDPGActor": MADDPGActor,
+    "QUtility": QUtility,
+}
+# Actors on the mean embedding of local observations: rebuilt for any team size.
+RESIZABLE = ("Actor", "QUtility")
 
 
 def actor_record(actor: nn.Module) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from torch import nn
 from shoal.checkpoint import CheckpointError, inside_package, load_checkpoint, save_checkpoint
 from shoal.config import ConfigError, ExperimentConfig, from_dict
 from shoal.env.core import Team
-from shoal.policies.actors import Actor, build_actor
+from shoal.policies.actors import RESIZABLE, Actor, build_actor
 
 ADVERSARIAL = Path(str(resources.files("shoal.policies") / "data" / "adversarial.pt"))
 
@@ -71,7 +71,7 @@ def fit_actor_to_team(record: dict[str, Any], weights: dict, team: Team, source:
             "set actions= to match"
         )
     changes: dict[str, Any] = {}
-    if record["kind"] == "Actor" and team.obs_kind == "local":
+    if record["kind"] in RESIZABLE and team.obs_kind == "local":
         changes = {"n_slots": team.n_slots, "obs_dim": team.obs_dim}
     elif int(kw["obs_dim"]) != team.obs_dim or int(kw.get("n_agents", team.n_agents)) != (
         team.n_agents

@@ -49,6 +49,21 @@ def wrap_angle(a: torch.Tensor) -> torch.Tensor:
     return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
+def unicycle(
+    pose: torch.Tensor, v: torch.Tensor, omega: torch.Tensor, dt: torch.Tensor | float
+) -> torch.Tensor:
+    """The data-driven model's integration of (v m/s, omega rad/s) [..., N] over dt s
+    (a float or [..., N]) from pose [..., N, 3], with the midpoint heading::
+
+        psi' = psi + omega dt,  p' = p + v dt [cos(psi + omega dt / 2), sin(psi + omega dt / 2)]
+    """
+    heading = pose[..., 2] + 0.5 * omega * dt
+    x = pose[..., 0] + v * dt * torch.cos(heading)
+    y = pose[..., 1] + v * dt * torch.sin(heading)
+    psi = wrap_angle(pose[..., 2] + omega * dt)
+    return torch.stack([x, y, psi], dim=-1)
+
+
 class MotionModel(Protocol):
     """What every caller of a motion model may use; both models below satisfy it.
 
@@ -362,17 +377,25 @@ class DataDrivenModel:
         noise: bool = True,
     ) -> torch.Tensor:
         """pose [..., N, 3], action [..., N, 2] (continuous) or [..., N] (discrete index)."""
+        v, w = self.noisy_velocities(action, limits, generator, noise)
+        return unicycle(pose, v, w, self.dt)
+
+    def noisy_velocities(
+        self,
+        action: torch.Tensor,
+        limits: Limits,
+        generator: torch.Generator | None = None,
+        noise: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(v m/s, omega rad/s) [..., N] of one step: :meth:`velocities` plus the Gaussian
+        noise (sigma_v, sigma_omega) drawn from ``generator`` (one draw [..., N, 2])."""
         vw = self.velocities(action, limits)
         v, w = vw[..., 0], vw[..., 1]
         if noise and (self.sigma_v > 0 or self.sigma_omega > 0):
-            eps = torch.randn(vw.shape, generator=generator, device=pose.device)
+            eps = torch.randn(vw.shape, generator=generator, device=vw.device)
             v = v + self.sigma_v * eps[..., 0]
             w = w + self.sigma_omega * eps[..., 1]
-        heading = pose[..., 2] + 0.5 * w * self.dt
-        x = pose[..., 0] + v * self.dt * torch.cos(heading)
-        y = pose[..., 1] + v * self.dt * torch.sin(heading)
-        psi = wrap_angle(pose[..., 2] + w * self.dt)
-        return torch.stack([x, y, psi], dim=-1)
+        return v, w
 
     def max_step_length(self, limits: Limits, noise_sigmas: float = 5.0) -> torch.Tensor:
         """Largest displacement of one step, [N] m (fastest grid speed plus 5 sigma of noise)."""

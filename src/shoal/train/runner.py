@@ -7,14 +7,23 @@ A run folder holds config.yaml (resolved), metrics.csv, tensorboard/, checkpoint
 best.pt}, eval.json and plots. ``--resume`` restores every piece of state (the learner's
 networks, optimisers, data and RNG, the env's state including its policies' RNG, the
 curriculum), so a resumed run ends with bitwise the same parameters as an uninterrupted one.
+
+One training at a time owns a run folder: :meth:`Runner.lock` takes an OS lock on
+run_dir/.lock (``flock``; it dies with the process, so a killed run leaves no stale lock), and
+a second training into the folder gets :class:`RunFolderBusy`. A run starts by tidying what a
+kill -9 can leave behind: temp files of an interrupted checkpoint write, and metrics.csv rows
+logged after the checkpoint it continues from.
 Either team can learn; the other is played by the env (a scripted, shipped or learned policy,
 see :mod:`shoal.make`).
 """
 
 from __future__ import annotations
 
+import csv
+import fcntl
 import json
 import math
+import os
 import signal
 import time
 from pathlib import Path
@@ -26,8 +35,8 @@ import yaml
 from tqdm.auto import tqdm
 
 from shoal.algos.base import env_step, make_learner
-from shoal.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from shoal.config import ExperimentConfig, from_dict, load_scenario, to_dict
+from shoal.checkpoint import CheckpointError, atomic_write, load_checkpoint, save_checkpoint
+from shoal.config import ConfigError, ExperimentConfig, from_dict, load_scenario, load_yaml, to_dict
 from shoal.env.core import PursuitEnv
 from shoal.evaluate import EvalResult, run_episodes
 from shoal.logs import RunLogger, read_metrics
@@ -57,6 +66,94 @@ SUCCESS_WINDOW = 200  # training episodes in the rolling success rate shown and 
 
 class TrainingDiverged(RuntimeError):
     """A loss became non-finite; the last good checkpoint is kept."""
+
+
+class RunFolderBusy(RuntimeError):
+    """Another training (another process, or another Runner here) owns the run folder."""
+
+
+LOCK_NAME = ".lock"
+
+
+class RunLock:
+    """An exclusive ``flock`` on ``run_dir/.lock`` (the file holds the owner's pid).
+
+    The OS drops the lock when the process ends, however it ends, so a killed run leaves no
+    stale lock; the file itself stays (removing it would let two trainings lock two files).
+    """
+
+    def __init__(self, run_dir: Path) -> None:
+        self.path = run_dir / LOCK_NAME
+        self.fd: int | None = None
+
+    def acquire(self) -> None:
+        """Take the lock (creating the folder and the lock file); RunFolderBusy if taken."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.read(fd, 32).decode(errors="replace").strip()
+            os.close(fd)
+            raise RunFolderBusy(
+                f"{self.path.parent}: another training is using this run folder"
+                + (f" (pid {owner})" if owner.isdigit() else "")
+                + "; wait for it to end, or train into another --out"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd = fd
+
+    def release(self) -> None:
+        """Give the lock back (closing the file drops it)."""
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+    @property
+    def held(self) -> bool:
+        """True while this object holds the lock."""
+        return self.fd is not None
+
+    def __del__(self) -> None:
+        self.release()
+
+
+def _first_difference(a: Any, b: Any, key: str = "") -> str | None:
+    """The dotted key of the first difference between two plain-data trees, or None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in list(a) + [k for k in b if k not in a]:
+            diff = _first_difference(a.get(k), b.get(k), f"{key}.{k}" if key else str(k))
+            if diff is not None:
+                return diff
+        return None
+    return None if a == b else (key or "<top level>")
+
+
+def _check_same_run(run_dir: Path, blob: dict[str, Any], source: str) -> None:
+    """CheckpointError unless the checkpoint's config is the run folder's config.yaml (a
+    checkpoint copied in from another run must not take the folder over)."""
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        return
+    try:
+        folder = load_yaml(path)
+    except ConfigError as exc:
+        raise CheckpointError(f"{path}: unreadable ({exc}); refusing to resume") from None
+    ours = yaml.safe_load(yaml.safe_dump(blob.get("config"), sort_keys=False))
+    diff = _first_difference(ours, folder)
+    if diff is not None:
+        raise CheckpointError(
+            f"{source}: belongs to another run: its config has {diff}={_lookup(ours, diff)!r}, "
+            f"{path} has {diff}={_lookup(folder, diff)!r}; refusing to resume (nothing was "
+            "written)"
+        )
+
+
+def _lookup(tree: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        tree = tree.get(part) if isinstance(tree, dict) else None
+    return tree
 
 
 def episodes_to_convergence(rows: list[dict[str, float]], tol: float = 0.05) -> int | None:
@@ -104,6 +201,50 @@ class Runner:
         self.last_losses: dict[str, float] = {}
         self.stop_requested = False
         self._eval_envs: dict[tuple[str, int], PursuitEnv] = {}
+        self._lock = RunLock(self.run_dir)
+
+    # -- the run folder -------------------------------------------------------------------
+
+    def lock(self) -> bool:
+        """Own the run folder (RunFolderBusy if another training does). Returns True if this
+        call took the lock, False if this runner held it already. Nothing else is written."""
+        if self._lock.held:
+            return False
+        self._lock.acquire()
+        return True
+
+    def unlock(self) -> None:
+        """Give the run folder back (the lock also goes with the process, or this runner)."""
+        self._lock.release()
+
+    def _tidy(self) -> None:
+        """Remove what a kill -9 can leave: temp files of a checkpoint write, and metrics rows
+        logged after the checkpoint this run continues from (they would be logged again)."""
+        for tmp in (self.run_dir / "checkpoints").glob(".*.pt.*.tmp"):
+            tmp.unlink(missing_ok=True)
+        path = self.run_dir / "metrics.csv"
+        if not path.is_file():
+            return
+        with path.open(newline="") as fh:
+            rows = list(csv.reader(fh))
+        if not rows or "episodes" not in rows[0]:
+            return
+        col = rows[0].index("episodes")
+
+        def keep(row: list[str]) -> bool:
+            try:
+                return float(row[col]) <= self.episodes
+            except (IndexError, ValueError):
+                return False  # a row cut short by the kill
+
+        kept = [rows[0]] + [r for r in rows[1:] if keep(r)]
+        if len(kept) < len(rows):
+
+            def write(tmp: Path) -> None:
+                with tmp.open("w", newline="") as fh:
+                    csv.writer(fh).writerows(kept)
+
+            atomic_write(path, write)
 
     @property
     def opponent_spec(self) -> PolicySpec:
@@ -245,10 +386,20 @@ class Runner:
 
     def run(self, max_iterations: int | None = None) -> dict[str, Any]:
         """Train until total_episodes (or the time limit, Ctrl-C or SIGTERM). Returns a
-        summary; the last checkpoint is always saved."""
+        summary; the last checkpoint is always saved. Takes the run folder's lock unless the
+        runner holds it (and then gives back only a lock it took)."""
+        cfg = self.cfg
+        took = self.lock()  # before anything is written
+        try:
+            self._tidy()
+            (self.run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+            return self._loop(max_iterations)
+        finally:
+            if took:
+                self.unlock()
+
+    def _loop(self, max_iterations: int | None) -> dict[str, Any]:
         cfg, t = self.cfg, self.cfg.train
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
         logger = RunLogger(self.run_dir, METRIC_FIELDS)
         handlers = {
             s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)
@@ -334,7 +485,17 @@ def final_opponents(runner: Runner) -> list[PolicySpec]:
 
 
 def finish_run(runner: Runner, episodes: int | None = None) -> dict:
-    """Final evaluation on the full task against each opponent, eval.json, learning curves."""
+    """Final evaluation on the full task against each opponent, eval.json, learning curves
+    (under the run folder's lock: taken here unless the runner holds it)."""
+    took = runner.lock()
+    try:
+        return _finish(runner, episodes)
+    finally:
+        if took:
+            runner.unlock()
+
+
+def _finish(runner: Runner, episodes: int | None) -> dict:
     cfg = runner.cfg
     n = episodes or cfg.eval.episodes
     results: dict[str, Any] = {
@@ -376,7 +537,9 @@ def finish_run(runner: Runner, episodes: int | None = None) -> dict:
 
 
 def resume_runner(run_dir: str | Path, progress: bool = True) -> Runner:
-    """Rebuild a Runner from run_dir/checkpoints/last.pt (CheckpointError if unusable)."""
+    """Rebuild a Runner from run_dir/checkpoints/last.pt. Writes nothing: CheckpointError if
+    the checkpoint is unusable, belongs to another run (its config is not the folder's
+    config.yaml) or to another task; :meth:`Runner.run` then tidies the folder."""
     run_dir = Path(run_dir)
     path = run_dir / "checkpoints" / "last.pt"
     blob = load_checkpoint(path)
@@ -384,6 +547,7 @@ def resume_runner(run_dir: str | Path, progress: bool = True) -> Runner:
         cfg = from_dict(ExperimentConfig, blob["config"], str(path))
     except Exception as exc:
         raise CheckpointError(f"{path}: checkpoint config unreadable ({exc})") from exc
+    _check_same_run(run_dir, blob, str(path))
     runner = Runner(cfg, run_dir, progress=progress)
     runner.restore(blob, str(path))
     return runner
@@ -391,6 +555,8 @@ def resume_runner(run_dir: str | Path, progress: bool = True) -> Runner:
 
 __all__ = [
     "METRIC_FIELDS",
+    "RunFolderBusy",
+    "RunLock",
     "Runner",
     "TrainingDiverged",
     "episodes_to_convergence",
