@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from shoal.cli import main
 from shoal.config import load_experiment
 from shoal.train.runner import Runner
@@ -77,6 +79,8 @@ def test_exploit_against_a_scripted_team(tmp_path):
     assert lo <= res["success_rate"] <= hi and res["episodes"] == 10
     saved = json.loads((tmp_path / "ex" / "exploit.json").read_text())
     assert saved["success_rate"] == res["success_rate"]
+    with pytest.raises(ValueError, match="other settings"):  # another budget, same folder
+        exploit("pure-pursuit", tmp_path / "ex", budget_episodes=24, seed=1, episodes=10)
 
 
 def test_exploit_command_line_errors(tmp_path, capsys):

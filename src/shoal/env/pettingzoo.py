@@ -255,5 +255,10 @@ def parallel_env(
     ``reset()`` that is given none. ``overrides`` are scenario fields (e.g. ``max_steps=50``,
     ``actions="discrete"``), validated by :func:`shoal.make.make_env`.
     """
+    if "num_envs" in overrides:  # not a scenario field: say what to use instead
+        raise ValueError(
+            f"parallel_env(num_envs={overrides['num_envs']!r}): the PettingZoo adapter is one "
+            "env; for a batch of envs use shoal.make_env(scenario, num_envs=...)"
+        )
     core = make_env(scenario, num_envs=1, evader=evader, **overrides)
     return ShoalParallelEnv(core, seed=seed)

@@ -1,0 +1,179 @@
+"""The deployment runtime's settings: a typed record read from ``deploy.yaml`` (SPEC 6).
+
+Like every config of the project (:mod:`shoal.config`): plain YAML read with the safe loader,
+unknown keys fail naming the allowed ones, numbers are checked once against their ranges, and
+every error names the key and the file. Times are seconds, in the session's scaled time when a
+``speedup`` is set (see :class:`DeployConfig`).
+
+Example (docs/deploy.md has the full table)::
+
+    robots: {1: 0, 2: 1, 3: 2, 4: 3}   # tracker/radio id -> env agent slot (pursuers, evader)
+    serial: /dev/ttyUSB0
+    pose_port: 9870
+    estop_port: 9871
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+from shoal.config import (
+    NON_NEGATIVE,
+    POSITIVE,
+    ConfigError,
+    Range,
+    Record,
+    deep_merge,
+    from_dict,
+    load_yaml,
+    nest,
+)
+from shoal.robot.dynamics import B_RANGE_DEG, F_RANGE_HZ
+
+PORT = Range(0, 65535)
+
+
+@dataclass(frozen=True)
+class DeployConfig(Record):
+    """Everything the runtime needs besides the policy folder.
+
+    robots: tracker/radio robot id (0..255) -> env agent slot (0..P-1 the pursuers, P the
+        evader, the env's agent order). Every agent of the scenario needs an id: the
+        observation of one robot is built from every robot's pose. Only the policy's team is
+        commanded; the others are tracked.
+    pose_host / pose_port: where the tracker's pose datagrams arrive (bound to 127.0.0.1
+        unless told otherwise). estop_host / estop_port: the e-stop button's datagrams
+        (port 0 picks a free port; ``estop: false`` turns the UDP e-stop off).
+    serial: the radio's serial port (a device path or a pyserial URL: ``loop://``,
+        ``socket://host:port``); baudrate.
+    decision_dt_s: decision period (None: the policy's dt, the rate it was trained at).
+    stale_pose_s: a robot whose last good pose is older stops (f = 0, STOP).
+    feed_loss_s: no pose packet accepted for this long stops every robot.
+    pool_margin_m: a pose farther than this outside the pool is implausible.
+    pool: (width, height) m of the pool, centred at the origin (None: the policy's scenario).
+    max_speed_m_s: fastest plausible robot speed (None: the robot spec's top speed x the
+        fastest agent's speed factor x ``speed_margin``); speeds are measured over at least
+        ``speed_window_s`` so tracker jitter over a few ms is not read as speed.
+    stop_repeat_s: while a robot is stopped its STOP frame is repeated at this period (a lost
+        frame costs one period, not a decision step).
+    link_rate_hz / link_burst: per-robot frame budget of the serial link (normal frames).
+    f_range_hz / b_max_rad: the CPG's command box: every command is clamped into it.
+    max_df_hz / max_db_rad: optional slew limits per decision step (None: off, so the
+        runtime plays exactly what the policy asks, as in simulation).
+    backend: ``onnx`` (onnxruntime, default) or ``torch`` (the same actor in torch).
+    stop_on_capture: end the session (STOP to every robot) when the tracked poses show a
+        capture; max_steps: end after this many decisions (None: run until stopped).
+    speedup: run the session this many times faster than real time (the dry-run's virtual
+        robots only): every duration above is in scaled seconds, i.e. divided by speedup on
+        the wall clock, and so are the link's rates multiplied.
+    status: draw the live status lines (only ever on a terminal).
+    log: the session log (JSON lines; None: ``sessions/deploy-<time>.jsonl``).
+    """
+
+    robots: dict[int, int] = field(default_factory=dict)
+    pose_host: str = "127.0.0.1"
+    pose_port: int = 9870
+    estop: bool = True
+    estop_host: str = "127.0.0.1"
+    estop_port: int = 9871
+    serial: str = ""
+    baudrate: int = 115200
+    decision_dt_s: float | None = None
+    stale_pose_s: float = 0.3
+    feed_loss_s: float = 0.5
+    pool: tuple[float, float] | None = None
+    pool_margin_m: float = 0.1
+    max_speed_m_s: float | None = None
+    speed_margin: float = 2.0
+    speed_window_s: float = 0.05
+    stop_repeat_s: float = 0.1
+    link_rate_hz: float = 20.0
+    link_burst: float = 2.0
+    f_range_hz: tuple[float, float] = F_RANGE_HZ
+    b_max_rad: float = math.radians(B_RANGE_DEG[1])
+    max_df_hz: float | None = None
+    max_db_rad: float | None = None
+    backend: Literal["onnx", "torch"] = "onnx"
+    stop_on_capture: bool = True
+    max_steps: int | None = None
+    speedup: float = 1.0
+    status: bool = True
+    log: str | None = None
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "pose_port": PORT,
+        "estop_port": PORT,
+        "baudrate": Range(300, 10_000_000),
+        "decision_dt_s": POSITIVE,
+        "stale_pose_s": POSITIVE,
+        "feed_loss_s": POSITIVE,
+        "pool": POSITIVE,
+        "pool_margin_m": NON_NEGATIVE,
+        "max_speed_m_s": POSITIVE,
+        "speed_margin": Range(1.0),
+        "speed_window_s": NON_NEGATIVE,
+        "stop_repeat_s": POSITIVE,
+        "link_rate_hz": POSITIVE,
+        "link_burst": Range(1.0),
+        "f_range_hz": NON_NEGATIVE,
+        "b_max_rad": NON_NEGATIVE,
+        "max_df_hz": POSITIVE,
+        "max_db_rad": POSITIVE,
+        "max_steps": Range(1),
+        "speedup": Range(0.01, 1000.0),
+    }
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        ids = [int(k) for k in self.robots]
+        slots = [int(v) for v in self.robots.values()]
+        if not ids:
+            raise ValueError("robots: give every robot id and its agent slot, e.g. {1: 0, 2: 1}")
+        bad = [i for i in ids if not 0 <= i <= 255]
+        if bad:
+            raise ValueError(f"robots: id {bad[0]} is outside 0..255 (one byte on the wire)")
+        if sorted(slots) != list(range(len(slots))):
+            raise ValueError(
+                f"robots: the slots {sorted(slots)} must be 0..{len(slots) - 1}, each once "
+                "(pursuers first, then the evader)"
+            )
+        if not self.serial:
+            raise ValueError("serial: the radio's serial port is required (a path or URL)")
+        lo, hi = self.f_range_hz
+        if not lo < hi:
+            raise ValueError(f"f_range_hz: expected (low, high) with low < high, got {lo, hi}")
+
+    def scaled(self, seconds: float) -> float:
+        """A duration in session seconds on the wall clock (divided by ``speedup``)."""
+        return seconds / self.speedup
+
+    def slot_ids(self) -> list[int]:
+        """Robot ids in agent-slot order."""
+        return [rid for rid, _ in sorted(self.robots.items(), key=lambda kv: kv[1])]
+
+
+def load_deploy_config(
+    path: str | Path | None, overrides: dict[str, Any] | None = None
+) -> DeployConfig:
+    """The DeployConfig of a YAML file (or of the overrides alone when path is None)."""
+    data: dict[str, Any] = load_yaml(path) if path is not None else {}
+    source = str(path) if path is not None else "<deploy overrides>"
+    if overrides:
+        data = deep_merge(data, nest(overrides))
+        source = f"{source} (with overrides)"
+    robots = data.get("robots")
+    if isinstance(robots, dict):
+        try:
+            data["robots"] = {int(k): int(v) for k, v in robots.items()}
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"{source}: robots: expected a mapping of integer ids to integer slots, got "
+                f"{robots!r}"
+            ) from None
+    return from_dict(DeployConfig, data, source)
+
+
+__all__ = ["DeployConfig", "load_deploy_config"]
