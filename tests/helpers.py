@@ -3,6 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from shoal.config import load_experiment
+from shoal.evaluate import env_factory, run_episodes
+from shoal.policies import make_pursuers
+from shoal.train.runner import Runner
 
 
 @dataclass(frozen=True)
@@ -26,3 +34,47 @@ class TeamStub:
     @property
     def agents(self) -> slice:
         return slice(0, self.n_agents)
+
+
+# The curriculum's first task (wide capture radius, slow evader), where a few hundred episodes
+# are enough to learn to chase (tests/train/test_train.py's beats-a-random-team test).
+WIDE_NET = {
+    "actions": "discrete",
+    "boundary_weight": 0.1,
+    "capture_radius": 0.6,
+    "evader_speed_factor": 0.6,
+    "evader_yaw_factor": 1.0,
+}
+
+
+def wide_net_success(
+    config: str, episodes: int, run_dir: Path, params: dict | None = None
+) -> tuple[float, float]:
+    """Train experiment ``config`` for ``episodes`` on the wide-net task (no curriculum);
+    returns (its success vs flee, the random team's), 100 full-task episodes each, seed 1."""
+    cfg = load_experiment(
+        config,
+        {
+            "scenario_overrides": WIDE_NET,
+            "algo": {"params": params or {}},
+            "train": {
+                "total_episodes": episodes,
+                "eval_every": episodes,
+                "eval_episodes": 50,
+                "curriculum": False,
+                "time_limit_s": None,
+            },
+        },
+    )
+    runner = Runner(cfg, run_dir, progress=False)
+    runner.run()
+    learned = runner.evaluate("flee", 100, seed=1)
+    rand = run_episodes(
+        env_factory(runner.scenario, evader="flee"),
+        lambda env: make_pursuers("random", env.team("pursuer"), torch.Generator().manual_seed(0)),
+        100,
+        seed=1,
+        record=False,
+        progress=False,
+    )
+    return learned.success_rate, rand.success_rate

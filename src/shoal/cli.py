@@ -1,6 +1,7 @@
 """The ``shoal`` command line: parses, checks, calls the library, prints. Nothing else.
 
-Commands: train, eval, render, export-evader, simulate, calibrate, fit-dynamics.
+Commands: train, eval, render, export-evader, simulate, calibrate, fit-dynamics, and the
+deployment ones: export, deploy, virtual-robot, dry-run, replay.
 Every command validates its input first; bad input (an unknown option value, a scenario
 override naming an unknown key, a malformed ``key=value``, an output path that cannot be
 written) prints one line ``shoal: error: ...`` on stderr and exits with status 2 before any
@@ -29,6 +30,17 @@ from shoal.config import (
     load_scenario,
     parse_overrides,
 )
+from shoal.deploy.commands import (
+    FAULTS,
+    missing_extra,
+    parse_udp,
+    run_deploy,
+    run_dry_run,
+    run_virtual_robots,
+)
+from shoal.deploy.export import ExportError, export_run, manifest_scenario, read_manifest
+from shoal.deploy.session_log import read_session_log, trajectory_from_log, trials_from_logs
+from shoal.deploy.settings import load_deploy_config
 from shoal.evaluate import EvalResult, env_factory, run_episodes, team_policy
 from shoal.make import evader_names, pursuer_names
 from shoal.policies.learned import TrainedTeam, export_actor, load_policy
@@ -93,6 +105,17 @@ def _writable_target(path: Path, what: str, is_dir: bool) -> None:
         raise BadInput(f"{what} {path}: {parent} is a file, not a folder")
     if not os.access(parent, os.W_OK):
         raise BadInput(f"{what} {path}: {parent} is not writable")
+
+
+def _seed(text: str) -> int:
+    """argparse type of ``--seed``: an integer >= 0 (numpy's SeedSequence takes no other)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
 
 
 def _overrides(items: list[str] | None) -> dict[str, Any]:
@@ -404,7 +427,15 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
                 _writable_target(Path(path), opt, is_dir=False)
         _check_positive("--hidden", args.hidden)
         _check_positive("--iters", args.iters)
-        trials = load_trials(data)
+        if args.from_log:  # logged (f, b) and pose-differenced velocities (docs/deploy.md)
+            trials, log_report = trials_from_logs(args.from_log)
+            data = Path(f"{len(args.from_log)} session log(s)")
+            print(
+                f"from logs: {log_report['samples_used']} clean intervals of "
+                f"{log_report['intervals']}, dropped {log_report['dropped']}"
+            )
+        else:
+            trials = load_trials(data)
     except (BadInput, DataError) as exc:
         return _fail(_one_line(exc))
     print(f"fitting F_s to {len(trials)} trials from {data} (seed {args.seed})")
@@ -516,13 +547,180 @@ def cmd_exploit(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- deployment: export, deploy, virtual-robot, dry-run, replay (the work is in shoal.deploy) --
+
+
+def _deploy_extra() -> None:
+    msg = missing_extra()
+    if msg:
+        raise BadInput(msg)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Export a run's actor to ONNX (+ policy.json) and check onnxruntime against torch."""
+    try:
+        _writable_target(Path(args.out), "--out", is_dir=True)
+        _deploy_extra()
+        _load_run(args.run)  # a clear error for a folder that is not a run
+        res = export_run(args.run, args.out, checkpoint=args.checkpoint)
+    except (BadInput, CheckpointError, ConfigError, ExportError, ValueError) as exc:
+        return _fail(_one_line(exc))
+    par = res.parity
+    print(
+        f"exported {args.run} -> {res.out_dir}/ (actor.onnx, actor.pt, policy.json); "
+        f"parity on {par['batch']} observations: action {par['max_abs_action']:.2e}, "
+        f"raw {par['max_abs_raw']:.2e} max abs (tolerance {par['tolerance']:g})"
+    )
+    return 0
+
+
+def cmd_deploy(args: argparse.Namespace) -> int:
+    """Run the deployment runtime: poses -> observations -> actor -> commands."""
+    try:
+        _deploy_extra()
+        read_manifest(args.policy)
+        cfg = load_deploy_config(args.config, _overrides(args.overrides))
+    except (BadInput, ConfigError, ExportError) as exc:
+        return _fail(_one_line(exc))
+    try:
+        summary = run_deploy(args.policy, cfg, duration_s=args.duration)
+    except (OSError, ValueError) as exc:  # a port in use, a serial device missing
+        return _fail(_one_line(exc))
+    lat = summary["latency_ms"]
+    p50 = "n/a" if lat["p50"] is None else f"{lat['p50']:.2f}"
+    p99 = "n/a" if lat["p99"] is None else f"{lat['p99']:.2f}"
+    print(
+        f"session ended ({summary['ended_by']}): {summary['steps']} decisions, "
+        f"{summary['frames_sent']} frames, latency p50 {p50} ms p99 {p99} ms"
+    )
+    return 0
+
+
+def cmd_virtual_robot(args: argparse.Namespace) -> int:
+    """Simulate N robots behind the wire formats (serial commands in, UDP poses out)."""
+    try:
+        _deploy_extra()
+        poses_to = parse_udp(args.poses)
+        estop_to = parse_udp(args.estop) if args.estop else None
+        if args.policy:
+            manifest = read_manifest(args.policy)
+            scenario = manifest_scenario(manifest)
+            team = manifest["team"]["name"]
+        else:
+            scenario = load_scenario(args.scenario, _overrides(args.overrides))
+            team = args.team
+        n = scenario.n_pursuers + 1
+        if args.robots != n:
+            raise BadInput(f"--robots {args.robots}: the scenario has {n} robots")
+        ids = [int(x) for x in args.ids.split(",")] if args.ids else list(range(1, n + 1))
+        if len(ids) != n or len(set(ids)) != n:
+            raise BadInput(f"--ids: {n} distinct robot ids expected, got {args.ids!r}")
+        for path in (args.result, args.ready):
+            if path:
+                _writable_target(Path(path), "--result/--ready", is_dir=False)
+    except (BadInput, ConfigError, ExportError, ValueError) as exc:
+        return _fail(_one_line(exc))
+    result = run_virtual_robots(
+        scenario,
+        {rid: k for k, rid in enumerate(ids)},
+        poses_to,
+        args.serial,
+        ready=args.ready,
+        duration_s=args.duration,
+        faults={
+            "drop": args.drop,
+            "delay_s": args.delay,
+            "corrupt": args.corrupt,
+            "corrupt_commands": args.corrupt_commands,
+        },
+        plan={"kind": args.fault, "at_step": args.fault_step},
+        commanded=team,
+        opponent=args.opponent,
+        seed=args.seed,
+        episode=args.episode,
+        batch=args.batch,
+        tracker_hz=args.tracker_hz,
+        speedup=args.speedup,
+        estop_to=estop_to,
+        max_steps=args.max_steps,
+        log_path=args.log,
+    )
+    if args.result:
+        atomic_write(Path(args.result), lambda p: p.write_text(json.dumps(result, indent=2)))
+    print(
+        f"episode ended ({result['ended_by']}): captured {result['captured']}, "
+        f"{result['steps']} steps, {result['frames_received']} frames received"
+    )
+    return 0
+
+
+def cmd_dry_run(args: argparse.Namespace) -> int:
+    """Virtual robots + runtime as two processes over loopback, one fault, one report."""
+    try:
+        _deploy_extra()
+        _check_positive("--episodes", args.episodes)
+        if args.json:
+            _writable_target(Path(args.json), "--json", is_dir=False)
+        if not (Path(args.policy) / "policy.json").is_file():
+            _load_run(args.policy)
+        if not 0.1 <= args.speedup <= 100:
+            raise BadInput(f"--speedup {args.speedup}: expected a number in [0.1, 100]")
+        report = run_dry_run(
+            args.policy,
+            fault=args.fault,
+            episodes=args.episodes,
+            seed=args.seed,
+            speedup=args.speedup,
+            fault_step=args.fault_step,
+            opponent=args.evader,
+            max_steps=args.max_steps,
+            workdir=args.workdir,
+        )
+    except (BadInput, CheckpointError, ConfigError, ExportError, RuntimeError, ValueError) as exc:
+        return _fail(_one_line(exc))
+    if args.json:
+        atomic_write(Path(args.json), lambda p: p.write_text(json.dumps(report, indent=2)))
+    lo, hi = report["capture_rate_ci"]
+    print(
+        f"dry run of {args.policy} (fault {args.fault}, x{args.speedup:g}): captured "
+        f"{report['capture_rate']:.1%} [{lo:.1%}, {hi:.1%}] of {args.episodes} episode(s)"
+    )
+    for r in report["robots"]:
+        if r["affected"]:
+            t = r["time_to_stop_s"]
+            by = r["stopped_by"] or "not stopped"
+            print(f"  robot {r['id']}: stop {'n/a' if t is None else f'{t:.3f} s'} ({by})")
+    lat = report["latency_ms"] or {}
+    if lat.get("n"):
+        print(f"  pose-to-command latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms")
+    print(f"  logs: {report['workdir']}")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Draw a session log with the trajectory plot and the animation."""
+    log = Path(args.log)
+    out = Path(args.out) if args.out else log.with_suffix("")
+    try:
+        _writable_target(out, "--out", is_dir=True)
+        traj = trajectory_from_log(read_session_log(log))
+    except (BadInput, DataError) as exc:
+        return _fail(_one_line(exc))
+    title = f"session {log.name}"
+    png = plot_trajectory(traj, out / "trajectory.png", title=title)
+    print(f"trajectory: {png}")
+    if not args.no_gif:
+        print(f"animation:  {animate_episode(traj, out / 'episode.gif', title=title)}")
+    return 0
+
+
 # -- parser -----------------------------------------------------------------------------------
 
 
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="p2", help="scenario name (p1, p2) or YAML path")
     p.add_argument("--episodes", type=int, default=200, help="episodes (per cell for calibrate)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument(
         "--threads",
@@ -553,7 +751,73 @@ def _add_trained_args(p: argparse.ArgumentParser) -> None:
         help="pursuers for an evader run (default: its training opponent): a scripted team "
         "or a run folder",
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
+
+
+def _add_deploy_parsers(sub: Any) -> None:
+    """The deployment commands: export, deploy, virtual-robot, dry-run, replay."""
+    p = sub.add_parser("export", help="export a run's actor to ONNX with its policy.json")
+    p.add_argument("run", help="training run folder")
+    p.add_argument("--out", required=True, help="export folder to write")
+    p.add_argument("--checkpoint", default="last.pt", help="checkpoint in the run (last.pt)")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("deploy", help="run the deployment runtime on an exported policy")
+    p.add_argument("--policy", required=True, help="export folder (shoal export)")
+    p.add_argument("--config", required=True, help="deploy.yaml (docs/deploy.md)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="deploy.yaml fields")
+    p.add_argument("--duration", type=float, help="end the session after this many seconds")
+    p.set_defaults(func=cmd_deploy)
+
+    p = sub.add_parser("virtual-robot", help="simulated robots behind the wire formats")
+    p.add_argument("--robots", type=int, required=True, help="number of robots (pursuers + 1)")
+    p.add_argument("--serial", required=True, help="'pty' (a new pair), fd:N, or a port URL")
+    p.add_argument("--poses", required=True, help="udp://HOST:PORT the runtime listens on")
+    p.add_argument("--estop", help="udp://HOST:PORT of the runtime's e-stop (fault e-stop)")
+    p.add_argument("--policy", help="export folder: its scenario and team (else --scenario)")
+    p.add_argument("--scenario", default="p2", help="scenario without --policy (default p2)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="scenario fields")
+    p.add_argument("--team", default="pursuer", help="team the runtime commands (no --policy)")
+    p.add_argument("--opponent", default="flee", help="the other team's scripted policy")
+    p.add_argument("--ids", help="robot ids in agent order, comma-separated (default 1..N)")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--episode", type=int, default=0, help="env slot of the spawn batch")
+    p.add_argument("--batch", type=int, default=1, help="spawn batch size (as shoal eval)")
+    p.add_argument("--speedup", type=float, default=1.0, help="faster than real time")
+    p.add_argument("--tracker-hz", type=float, default=20.0, help="pose rate (session Hz)")
+    p.add_argument("--drop", type=float, default=0.0, help="drop pose datagrams (prob.)")
+    p.add_argument("--delay", type=float, default=0.0, help="delay pose datagrams (s)")
+    p.add_argument("--corrupt", type=float, default=0.0, help="corrupt pose datagrams (prob.)")
+    p.add_argument(
+        "--corrupt-commands", type=float, default=0.0, help="corrupt command frames (prob.)"
+    )
+    p.add_argument("--fault", default="none", choices=FAULTS, help="scheduled fault")
+    p.add_argument("--fault-step", type=int, default=4, help="step of the fault")
+    p.add_argument("--max-steps", type=int, help="episode length (default the scenario's)")
+    p.add_argument("--duration", type=float, help="end after this many session seconds")
+    p.add_argument("--result", help="JSON file of the episode's figures")
+    p.add_argument("--ready", help="JSON file written once listening (the pty's path)")
+    p.add_argument("--log", help="session log of the robots' ground truth (JSON lines)")
+    p.set_defaults(func=cmd_virtual_robot)
+
+    p = sub.add_parser("dry-run", help="runtime + virtual robots end to end, with a fault")
+    p.add_argument("--policy", required=True, help="run folder or export folder")
+    p.add_argument("--fault", default="none", choices=FAULTS)
+    p.add_argument("--json", help="write the report to this JSON file")
+    p.add_argument("--episodes", type=int, default=1, help="episodes (spawns as shoal eval)")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--speedup", type=float, default=10.0, help="x real time (default 10)")
+    p.add_argument("--fault-step", type=int, default=4, help="decision step of the fault")
+    p.add_argument("--evader", default="flee", help="scripted opponent (default flee)")
+    p.add_argument("--max-steps", type=int, help="episode length (default the scenario's)")
+    p.add_argument("--workdir", help="folder of the logs (default a new temporary folder)")
+    p.set_defaults(func=cmd_dry_run)
+
+    p = sub.add_parser("replay", help="draw a session log: trajectory.png and episode.gif")
+    p.add_argument("log", help="session log (JSON lines)")
+    p.add_argument("--out", help="output folder (default: the log's name without .jsonl)")
+    p.add_argument("--no-gif", action="store_true", help="skip the animation")
+    p.set_defaults(func=cmd_replay)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -634,13 +898,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit-dynamics", help="fit the data-driven dynamics F_s to motion trials")
     p.add_argument("--data", help="CSV with columns f_hz,b_deg,v,omega (default: P2's table)")
     p.add_argument(
+        "--from-log",
+        nargs="+",
+        metavar="LOG",
+        help="fit to session logs instead (shoal deploy / dry-run): logged (f, b) and the "
+        "velocities differenced from the logged poses, outliers rejected",
+    )
+    p.add_argument(
         "--out",
         default="fs_weights.pt",
         help="weights file to write (default: ./fs_weights.pt; the shipped one is read-only)",
     )
     p.add_argument("--report", help="JSON report to write")
     p.add_argument("--plot", help="PNG of fitted surfaces against the data")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--hidden", type=int, default=16, help="hidden width of the MLP")
     p.add_argument("--iters", type=int, default=3000, help="optimiser iterations")
     p.set_defaults(func=cmd_fit_dynamics)
@@ -657,7 +928,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--pool", default="flee,sampling", help="initial evader pool, comma-separated specs"
     )
     p.add_argument("--evader-config", default="p2_evader", help="the evaders' experiment")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--crossplay-episodes", type=int, default=200)
     p.set_defaults(func=cmd_selfplay)
 
@@ -674,10 +945,11 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"training episodes of the best response (default {EXPLOIT_BUDGET_EPISODES})",
     )
     p.add_argument("--episodes", type=int, default=500, help="evaluation episodes")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", help="folder of the evader's run (default runs/exploit-<team>)")
     p.add_argument("--json", help="write the result to this JSON file")
     p.set_defaults(func=cmd_exploit)
+    _add_deploy_parsers(sub)
     return parser
 
 

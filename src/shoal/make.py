@@ -4,7 +4,8 @@ A policy spec is one of:
 
 * a scripted name (evaders: ``stationary``, ``random``, ``flee``, ``sampling``; pursuer
   teams: ``random``, ``pure-pursuit``, ``pronav``, ``voronoi``, ``encircle``);
-* ``adversarial`` (the shipped learned evader);
+* a shipped learned evader: ``adversarial`` and the others in ``policies/data``
+  (:func:`~shoal.policies.learned.shipped_evaders`);
 * a training run folder (its ``checkpoints/last.pt``) or an exported actor file (``.pt``);
 * any callable from the team's observations [E, n, D] to its actions;
 * a pool of them, ``{spec: weight, ...}`` or ``[spec, ...]`` (equal weights): one member is
@@ -24,19 +25,23 @@ from shoal.config import ScenarioConfig
 from shoal.env.core import Policy, PursuitEnv, Team
 from shoal.env.core import make_env as make_core_env
 from shoal.policies.evaders import EVADERS, HOLDS_POSITION, make_evader
-from shoal.policies.learned import load_actor_file, load_adversarial, load_policy
+from shoal.policies.learned import (
+    load_actor_file,
+    load_adversarial,
+    load_policy,
+    shipped_evaders,
+)
 from shoal.policies.mixture import MixturePolicy
 from shoal.policies.pursuers import PURSUERS, make_pursuers
 
 PolicySpec = (
     str | Path | Callable[[torch.Tensor], torch.Tensor] | list[str] | dict[str, float] | None
 )
-LEARNED_EVADERS = ("adversarial",)
 
 
 def evader_names() -> list[str]:
     """Every evader name :func:`resolve_policy` knows (besides paths and callables)."""
-    return [*EVADERS, *LEARNED_EVADERS]
+    return [*EVADERS, *shipped_evaders()]
 
 
 def pursuer_names() -> list[str]:
@@ -63,8 +68,8 @@ def resolve_policy(
         if team.name == "evader":
             return make_evader(text, team, generator), text in HOLDS_POSITION
         return make_pursuers(text, team, generator), False
-    if team.name == "evader" and text in LEARNED_EVADERS:
-        return load_adversarial(team), False
+    if team.name == "evader" and text in shipped_evaders():
+        return load_adversarial(team, text), False
     path = Path(text)
     if path.is_dir():
         return load_policy(path).policy_for(team), False

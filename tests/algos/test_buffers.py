@@ -1,5 +1,6 @@
 """The replay data path: only written rows are sampled, the ring wraps, dtypes and shapes hold,
-time-outs are stored as not done and bootstrap from the episode's final observation."""
+time-outs are stored as not done and bootstrap from the episode's final observation; the
+rollout keeps steps in order with captures and time-outs apart."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import pytest
 import torch
 
 from shoal.algos.base import EnvStep, env_step
-from shoal.algos.buffers import Replay, ReplayBuffer, ReplaySettings
+from shoal.algos.buffers import Replay, ReplayBuffer, ReplaySettings, RolloutBuffer
 from shoal.make import make_env
 
 
@@ -153,3 +154,57 @@ def _one_step(env):
     a = env.sample_actions()
     nxt, rew, term, trunc, info = env.step(a)
     return obs, state, a, rew, nxt, env.state(), term, trunc, info
+
+
+def test_rollout_keeps_steps_in_order_with_terminated_and_truncated_apart():
+    buf = RolloutBuffer(2, 4, 2, 3, 4, (), discrete=True)
+    assert len(buf) == 0 and not buf.full
+    step = handmade_step()
+    buf.add_step(step)
+    assert not buf.full
+    buf.add_step(EnvStep(**{**step.__dict__, "rewards": torch.full((4, 2), 7.0)}))
+    assert buf.full and len(buf) == 2
+    d = buf.data
+    assert d["rewards"][:, 0, 0].tolist() == [1.0, 7.0]  # time order
+    assert d["terminated"][0].tolist() == [0.0, 1.0, 0.0, 0.0]
+    assert d["truncated"][0].tolist() == [0.0, 0.0, 1.0, 0.0]
+    # finished envs bootstrap from their episode's last observation and state
+    assert d["next_obs"][0, :, 0, 0].tolist() == [2.0, 9.0, 9.0, 2.0]
+    assert d["next_state"][0, :, 0].tolist() == [2.0, 9.0, 9.0, 2.0]
+    with pytest.raises(ValueError, match="full"):
+        buf.add_step(step)
+    buf.clear()
+    assert len(buf) == 0 and not buf.full
+    with pytest.raises(ValueError, match="4 envs"):
+        buf.add_step(handmade_step(E=3))
+
+
+def test_rollout_state_dict_round_trip_holds_a_partial_rollout():
+    buf = RolloutBuffer(3, 4, 2, 3, 4, (), discrete=True)
+    buf.add_step(handmade_step())
+    other = RolloutBuffer(3, 4, 2, 3, 4, (), discrete=True)
+    other.load_state_dict(buf.state_dict())
+    assert len(other) == 1
+    for k in RolloutBuffer.FIELDS:
+        assert torch.equal(other.data[k][:1], buf.data[k][:1])
+    with pytest.raises(ValueError, match="3 steps x 4 envs"):
+        RolloutBuffer(5, 4, 2, 3, 4, (), discrete=True).load_state_dict(buf.state_dict())
+
+
+def test_rollout_from_a_real_env_uses_the_final_observation_at_time_outs():
+    env = make_env("p2", num_envs=3, evader="flee", actions="discrete", max_steps=2)
+    team = env.team("pursuer")
+    obs, _ = env.reset(seed=0)
+    state = env.state()
+    buf = RolloutBuffer(2, 3, 3, team.obs_dim, team.state_dim, (), discrete=True)
+    for _ in range(2):
+        a = env.sample_actions()
+        nxt, rew, term, trunc, info = env.step(a)
+        buf.add_step(env_step(team, obs, state, a, rew, nxt, env.state(), term, trunc, info))
+        obs, state = nxt, env.state()
+    assert bool(trunc.all())
+    assert torch.equal(buf.data["next_obs"][1], info["final_observation"]["pursuer"])
+    assert torch.equal(buf.data["next_state"][1], info["final_state"])
+    assert torch.equal(buf.data["next_state"][0], buf.data["state"][1])  # the episode goes on
+    assert buf.data["truncated"][1].tolist() == [1.0, 1.0, 1.0]
+    assert buf.data["terminated"].sum() == 0

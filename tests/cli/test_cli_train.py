@@ -151,3 +151,13 @@ def test_evader_run_trains_evaluates_renders_and_exports(run_dir, tmp_path, caps
     argv = ["simulate", "--evader", str(actor), "--episodes", "4", "--no-gif", "--no-progress"]
     assert main([*argv, "--out", str(sim), "max_steps=15", "actions=discrete"]) == 0
     assert json.loads((sim / "summary.json").read_text())["episodes"] == 4
+
+
+def test_a_team_plays_other_team_sizes(run_dir, tmp_path):
+    """The mean-embedding actors of a 3-pursuer run play 2, 4 and 5 pursuers."""
+    for n in (2, 4, 5):
+        out = tmp_path / f"n{n}.json"
+        argv = ["eval", str(run_dir), f"n_pursuers={n}", "--episodes", "8", "--json", str(out)]
+        assert main(argv) == 0
+        summary = json.loads(out.read_text())
+        assert summary["overrides"] == {"n_pursuers": n} and summary["episodes"] == 8

@@ -170,9 +170,7 @@ def action_encoding(team: Team) -> dict[str, Any]:
     if team.discrete:
         out.update(n=model.n_discrete, dtype="int64", shape=[])
     else:
-        out.update(
-            shape=[model.action_dim], dtype="float32", box=[-1.0, 1.0], out_of_box="clamped"
-        )
+        out.update(shape=[model.action_dim], dtype="float32", box=[-1.0, 1.0], out_of_box="clamped")
     return out
 
 

@@ -188,6 +188,8 @@ class PursuitEnv:
     # -- configuration --------------------------------------------------------------------
 
     def _seed_all(self, seed: int) -> None:
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
         ss = np.random.SeedSequence(seed)
         a, b, c = (
             int(s.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)) for s in ss.spawn(3)

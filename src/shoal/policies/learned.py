@@ -21,7 +21,14 @@ from shoal.config import ConfigError, ExperimentConfig, from_dict
 from shoal.env.core import Team
 from shoal.policies.actors import RESIZABLE, Actor, build_actor
 
-ADVERSARIAL = Path(str(resources.files("shoal.policies") / "data" / "adversarial.pt"))
+DATA_DIR = Path(str(resources.files("shoal.policies") / "data"))
+ADVERSARIAL = DATA_DIR / "adversarial.pt"
+
+
+def shipped_evaders() -> dict[str, Path]:
+    """The learned evaders shipped with the package, by name (``adversarial``, ...): every
+    ``policies/data/<name>.pt`` (docs/robustness.md says how each was made)."""
+    return {p.stem: p for p in sorted(DATA_DIR.glob("*.pt"))}
 
 
 class LearnedPolicy:
@@ -228,12 +235,13 @@ def load_actor_file(path: str | Path, team: Team) -> LearnedPolicy:
     return _policy(actor, record, team, src.stem)
 
 
-def load_adversarial(team: Team) -> LearnedPolicy:
-    """The shipped learned evader (``adversarial``) for the evader team ``team``."""
-    if not ADVERSARIAL.is_file():
-        raise ValueError(f"no shipped adversarial evader at {ADVERSARIAL}")
-    policy = load_actor_file(ADVERSARIAL, team)
-    policy.__name__ = "adversarial"
+def load_adversarial(team: Team, name: str = "adversarial") -> LearnedPolicy:
+    """A shipped learned evader (default ``adversarial``) for the evader team ``team``."""
+    shipped = shipped_evaders()
+    if name not in shipped:
+        raise ValueError(f"no shipped learned evader {name!r} (shipped: {', '.join(shipped)})")
+    policy = load_actor_file(shipped[name], team)
+    policy.__name__ = name
     return policy
 
 
@@ -247,4 +255,5 @@ __all__ = [
     "load_actor_file",
     "load_adversarial",
     "load_policy",
+    "shipped_evaders",
 ]

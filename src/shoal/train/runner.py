@@ -191,7 +191,12 @@ class Runner:
         self.env.reset(seed=cfg.seed)
         self.state = self.env.state()
         self.learner = make_learner(
-            cfg.algo.name, self.team, cfg.algo.params, cfg.seed, t.num_envs, source="algo"
+            cfg.algo.name,
+            self.team,
+            cfg.algo.params,
+            cfg.seed,
+            t.num_envs,
+            source=f"experiment {cfg.name}",
         )
         self.episodes = 0
         self.env_steps = 0

@@ -9,14 +9,19 @@
 * :func:`plot_learning_curve` (``curves.py``) - success (or any metric) against training
   episodes or wall-clock time, with a shaded interval when the rows carry one; one or several
   curves.
+* :func:`render_frame` - one frame of poses [N, 3] as an RGB array [H, W, 3] (what the
+  PettingZoo adapter's ``render()`` returns); :class:`FrameRenderer` for many frames.
 * :func:`fish_shape` and the tail's CPG angles (``fish.py``); the shared record protocol
   :class:`TrajectoryLike`, checks, arena and canvas helpers (``common.py``).
 
-viz reads an episode record by its fields only; it imports shoal.robot but never the
-evaluation, environment, training or command-line code. Everything renders off-screen on
+viz reads an episode record by its fields only; it imports shoal.robot and the env's drawing
+module :mod:`shoal.robot.drawing` (where the arena, the fish outline and the frame renderer
+live, so that the env layer can draw without importing viz), but never the evaluation, the
+env core, training or command-line code. Everything renders off-screen on
 matplotlib's Agg canvas. Units are SI: m, rad, s, Hz.
 """
 
+from shoal.robot.drawing import FrameRenderer, render_frame
 from shoal.viz.animation import animate_episode, frame_times
 from shoal.viz.common import TrajectoryLike
 from shoal.viz.curves import plot_crossplay, plot_learning_curve
@@ -33,6 +38,7 @@ from shoal.viz.trajectory import plot_trajectory
 __all__ = [
     "EVADER_COLOR",
     "FishShape",
+    "FrameRenderer",
     "TrajectoryLike",
     "animate_episode",
     "fish_shape",
@@ -40,6 +46,7 @@ __all__ = [
     "plot_crossplay",
     "plot_learning_curve",
     "plot_trajectory",
+    "render_frame",
     "robot_colors",
     "tail_angles",
     "tail_commands",

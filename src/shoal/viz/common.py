@@ -1,7 +1,9 @@
 """What every picture shares: the trajectory record's shape, its checks, the arena, the canvas.
 
 viz reads an episode by its fields only (:class:`TrajectoryLike`), so it never imports the
-evaluation code or the environment that produce one. Everything renders off-screen on
+evaluation code or the env core that produce one; the arena and the canvas come from
+:mod:`shoal.robot.drawing` (re-exported here), which the env's adapters draw with too. Everything
+renders off-screen on
 matplotlib's Agg canvas (``Figure`` + ``FigureCanvasAgg``, no pyplot, no global backend switch,
 never ``show``). Units are SI: m, rad, s.
 """
@@ -13,9 +15,9 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.patches import Circle, Rectangle
+
+from shoal.robot.drawing import OPERATIONAL_RADIUS_M, draw_arena, new_figure, to_numpy
 
 __all__ = [
     "OPERATIONAL_RADIUS_M",
@@ -27,8 +29,6 @@ __all__ = [
     "save_figure",
     "to_numpy",
 ]
-
-OPERATIONAL_RADIUS_M = 2.0  # P2's operational area |p| < 2 m
 
 
 class TrajectoryLike(Protocol):
@@ -77,13 +77,6 @@ class TrajectoryLike(Protocol):
         """The motion model's name (e.g. ``"datadriven"``, ``"tailbeat"``)."""
 
 
-def to_numpy(x: Any) -> np.ndarray:
-    """A tensor (detached, on the CPU) or array-like as a numpy array of the same shape."""
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu().numpy()
-    return np.asarray(x)
-
-
 def check_trajectory(traj: TrajectoryLike | None) -> tuple[np.ndarray, np.ndarray]:
     """Validated (poses [T+1, N, 3] float64, actions [T, N, ...]) as numpy; T >= 1.
 
@@ -120,49 +113,6 @@ def outcome_text(traj: TrajectoryLike, T: int) -> str:
     if traj.captured:
         return f"captured in {T} steps ({t:.1f} s)"
     return f"not captured, {T} steps ({t:.1f} s)"
-
-
-def draw_arena(ax: Any, pool: tuple[float, float], margin: float = 0.15) -> None:
-    """Draw the pool (width, height) m centred at the origin and the dashed |p| = 2 m circle.
-
-    Also sets equal aspect, the limits (pool plus ``margin`` m each side) and the axis labels.
-    """
-    w, h = float(pool[0]), float(pool[1])
-    ax.add_patch(
-        Rectangle(
-            (-w / 2, -h / 2),
-            w,
-            h,
-            fill=True,
-            facecolor="#f2f8fc",
-            edgecolor="black",
-            linewidth=2.0,
-            zorder=0,
-        )
-    )
-    ax.add_patch(
-        Circle(
-            (0.0, 0.0),
-            OPERATIONAL_RADIUS_M,
-            fill=False,
-            linestyle="--",
-            edgecolor="0.45",
-            linewidth=1.2,
-            zorder=1,
-        )
-    )
-    ax.set_xlim(-w / 2 - margin, w / 2 + margin)
-    ax.set_ylim(-h / 2 - margin, h / 2 + margin)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-
-
-def new_figure(figsize: tuple[float, float], dpi: float = 100.0) -> Figure:
-    """An off-screen figure of ``figsize`` inches on its own Agg canvas (no pyplot state)."""
-    fig = Figure(figsize=figsize, dpi=dpi)
-    FigureCanvasAgg(fig)
-    return fig
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int, **kw: Any) -> Path:

@@ -1,0 +1,359 @@
+"""Session logs (SPEC 6): every deploy, virtual-robot and dry-run session writes one.
+
+A log is JSON lines, one record per line, each with ``kind`` and ``t`` (session seconds:
+scaled time when the session ran with a speedup):
+
+* ``header``: format, version, role (deploy / virtual-robot), scenario, robots {id: slot},
+  commanded ids, n_pursuers, pool, capture_radius, dt, speedup, factors per slot;
+* ``pose``: seq, t_s (tracker clock), robots [[id, x, y, psi, quality], ...]: every pose
+  packet accepted (deploy) or published (virtual robot, before any injected fault);
+* ``frame``: id, seq, f (Hz), b (rad), flags: every command frame written (deploy) or
+  accepted (virtual robot); ``dropped``: a frame the link refused, with the reason;
+* ``decision``: step, poses [[x, y, psi] per slot], commands [[id, f, b, flags], ...],
+  latency_ms, pose_age_ms;
+* ``event``: what (state, implausible, estop, clear, captured, stop_all, halt, ...), robot,
+  detail;
+* ``footer``: the session's counters (frames sent / dropped, packets rejected by reason,
+  latencies).
+
+The file is written line by line (line-buffered), so a crash loses at most the line being
+written, and a log cut short still reads (a broken last line is skipped).
+
+:func:`trajectory_from_log` turns a log into a :class:`SessionTrajectory` that the project's
+pictures draw (``shoal replay``); :func:`trials_from_logs` turns logged commands and the
+velocities differenced from the logged poses into :class:`shoal.robot.fit.Trials`, the
+input of the F_s fit (``shoal fit-dynamics --from-log``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import torch
+
+from shoal.robot.dynamics import B_RANGE_DEG, F_RANGE_HZ
+from shoal.robot.fit import MIN_ROWS, SANE, DataError, Trials
+from shoal.robot.motion import DataDrivenModel
+
+FORMAT = "shoal-session"
+VERSION = 1
+
+
+class SessionLog:
+    """A JSON-lines session log being written; ``write(kind, t, **fields)`` adds a record."""
+
+    def __init__(self, path: str | Path, header: dict[str, Any]) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh: IO[str] | None = self.path.open("w", buffering=1)  # one line, one flush
+        self.records = 0
+        self.write("header", 0.0, format=FORMAT, version=VERSION, created=time.time(), **header)
+
+    def write(self, kind: str, t: float, **fields: Any) -> None:
+        """Append one record (``kind``, ``t`` session seconds, the fields); no-op once closed."""
+        if self._fh is None:
+            return
+        self._fh.write(json.dumps({"kind": kind, "t": round(t, 6), **fields}) + "\n")
+        self.records += 1
+
+    def close(self) -> None:
+        """Close the file (further writes are ignored)."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+    def __enter__(self) -> SessionLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class Session:
+    """A session log read back: its header, footer (None if the session was cut short) and
+    records by kind (in file order)."""
+
+    path: Path
+    header: dict[str, Any]
+    footer: dict[str, Any] | None
+    records: dict[str, list[dict[str, Any]]]
+
+    def of(self, kind: str) -> list[dict[str, Any]]:
+        """The records of ``kind`` (empty list if none)."""
+        return self.records.get(kind, [])
+
+
+def read_session_log(path: str | Path) -> Session:
+    """Read a session log; DataError naming the file if it is missing or not a session log.
+
+    Lines that do not parse (a log cut short mid-line) are skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file not found")
+    records: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: cannot read ({exc})") from None
+    for line in lines:
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("kind"), str):
+            records[rec["kind"]].append(rec)
+    headers = records.get("header", [])
+    if not headers or headers[0].get("format") != FORMAT:
+        raise DataError(f"{path}: not a shoal session log (no {FORMAT} header)")
+    if headers[0].get("version") != VERSION:
+        raise DataError(f"{path}: session log version {headers[0].get('version')}, reads {VERSION}")
+    footers = records.get("footer", [])
+    return Session(path, headers[0], footers[-1] if footers else None, dict(records))
+
+
+# -- replay ----------------------------------------------------------------------------------
+
+
+@dataclass
+class SessionTrajectory:
+    """A session as a trajectory the pictures draw (:class:`shoal.viz.common.TrajectoryLike`).
+
+    poses [T+1, N, 3] at the decisions (agent-slot order) and the last logged pose; actions
+    [T, N, 2] the commands as data-driven actions (f, b through ``command_to_action``; a
+    stopped or untracked robot's is f = 0.5 Hz, b = 0: the slowest CPG), so the fish drawing
+    plays the logged (f, b); ``model`` is therefore ``datadriven`` whatever the scenario.
+    """
+
+    poses: torch.Tensor
+    actions: torch.Tensor
+    captured: bool
+    dt: float
+    n_pursuers: int
+    pool: tuple[float, float]
+    capture_radius: float
+    model: str = "datadriven"
+
+
+def _slot_poses(rec: dict[str, Any], slots: dict[int, int], last: np.ndarray) -> np.ndarray:
+    out = last.copy()
+    for rid, x, y, psi, *_ in rec["robots"]:
+        if int(rid) in slots:
+            out[slots[int(rid)]] = (x, y, psi)
+    return out
+
+
+def trajectory_from_log(session: Session) -> SessionTrajectory:
+    """The decisions of a session as a :class:`SessionTrajectory`; DataError if it has none."""
+    h = session.header
+    slots = {int(k): int(v) for k, v in h["robots"].items()}
+    N = len(slots)
+    decisions = session.of("decision")
+    if not decisions:
+        raise DataError(f"{session.path}: no decisions logged: nothing to replay")
+    poses = [np.asarray(d["poses"], dtype=np.float64) for d in decisions]
+    last = poses[-1]
+    for rec in session.of("pose"):
+        if rec["t"] >= decisions[-1]["t"]:
+            last = _slot_poses(rec, slots, last)
+    poses.append(last)
+    actions = torch.zeros(len(decisions), N, 2)
+    actions[..., 0] = -1.0  # f = 0.5 Hz: the slowest the CPG plays (stopped robots)
+    for k, d in enumerate(decisions):
+        for rid, f, b, flags in d["commands"]:
+            if flags == 0 and int(rid) in slots:
+                a = DataDrivenModel.command_to_action(
+                    torch.tensor(float(f)), torch.tensor(math.degrees(b))
+                )
+                actions[k, slots[int(rid)]] = a
+    captured = any(e["what"] == "captured" for e in session.of("event"))
+    return SessionTrajectory(
+        torch.as_tensor(np.stack(poses), dtype=torch.float32),
+        actions,
+        captured,
+        float(h["dt"]),
+        int(h["n_pursuers"]),
+        tuple(h["pool"]),
+        float(h["capture_radius"]),
+    )
+
+
+# -- the dynamics fit from logs ------------------------------------------------------------------
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _interp(ts: np.ndarray, ps: np.ndarray, t: float, max_gap: float) -> np.ndarray | None:
+    """Pose at time t from samples ts [S], ps [S, 3] (heading unwrapped), or None if the
+    nearest samples on either side are farther than max_gap."""
+    k = int(np.searchsorted(ts, t))
+    if k == 0 or k == len(ts):
+        return None
+    t0, t1 = ts[k - 1], ts[k]
+    if t - t0 > max_gap or t1 - t > max_gap:
+        return None
+    w = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
+    return ps[k - 1] + w * (ps[k] - ps[k - 1])
+
+
+@dataclass
+class LogSamples:
+    """Per-interval measurements from logs: f [S] Hz, b [S] deg, v [S] m/s, omega [S] rad/s,
+    and how many intervals each rejection rule dropped."""
+
+    f_hz: list[float]
+    b_deg: list[float]
+    v: list[float]
+    omega: list[float]
+    dropped: dict[str, int]
+
+
+def samples_from_log(
+    session: Session, *, dt_tolerance: float = 0.2, wall_margin_m: float = 0.05
+) -> LogSamples:
+    """One (f, b, v, omega) per command interval of every commanded robot.
+
+    An interval runs from a frame to the robot's next frame; it is kept when both frames are
+    normal commands (no STOP/ESTOP), it lasts dt within ``dt_tolerance`` (fraction), the
+    logged poses cover both ends (a sample within 3 pose periods), and neither end is within
+    ``wall_margin_m`` of the pool wall (where the pool clamps the motion). v is the
+    displacement along the mid-interval heading over the interval, omega the heading change
+    over it; both are divided by the robot's speed / yaw factor so the fit is of the nominal
+    fish (factor 1, what F_s models).
+    """
+    h = session.header
+    slots = {int(k): int(v) for k, v in h["robots"].items()}
+    factors = h.get("factors", {})
+    dt = float(h["dt"])
+    hw, hh = (0.5 * float(p) for p in h["pool"])
+    frames: dict[int, list[dict]] = defaultdict(list)
+    for rec in session.of("frame"):
+        frames[int(rec["id"])].append(rec)
+    tracks: dict[int, list[tuple[float, float, float, float]]] = defaultdict(list)
+    for rec in session.of("pose"):
+        for rid, x, y, psi, q in rec["robots"]:
+            if q > 0:
+                tracks[int(rid)].append((rec["t"], x, y, psi))
+    out = LogSamples([], [], [], [], defaultdict(int))
+    for rid, fr in frames.items():
+        if len(tracks[rid]) < 2:
+            continue
+        arr = np.asarray(sorted(tracks[rid]), dtype=np.float64)
+        ts, ps = arr[:, 0], arr[:, 1:].copy()
+        ps[:, 2] = np.unwrap(ps[:, 2])
+        gap = 3 * float(np.median(np.diff(ts))) if len(ts) > 2 else dt
+        sv, sw = factors.get(str(slots.get(rid, 0)), (1.0, 1.0))
+        for a, b in zip(fr, fr[1:], strict=False):
+            span = b["t"] - a["t"]
+            if a["flags"] or b["flags"] or a["f"] <= 0:
+                out.dropped["stopped"] += 1
+                continue
+            if abs(span - dt) > dt_tolerance * dt:
+                out.dropped["interval"] += 1
+                continue
+            p0, p1 = _interp(ts, ps, a["t"], gap), _interp(ts, ps, b["t"], gap)
+            if p0 is None or p1 is None:
+                out.dropped["no_pose"] += 1
+                continue
+            if any(
+                abs(p[0]) > hw - wall_margin_m or abs(p[1]) > hh - wall_margin_m for p in (p0, p1)
+            ):
+                out.dropped["wall"] += 1
+                continue
+            mid = 0.5 * (p0[2] + p1[2])
+            dx, dy = p1[0] - p0[0], p1[1] - p0[1]
+            out.f_hz.append(float(a["f"]))
+            out.b_deg.append(math.degrees(a["b"]))
+            out.v.append((dx * math.cos(mid) + dy * math.sin(mid)) / span / sv)
+            out.omega.append((p1[2] - p0[2]) / span / sw)
+    out.dropped = dict(out.dropped)
+    return out
+
+
+def _robust_mean(values: list[float], keep: list[bool], z: float) -> None:
+    """Mark in ``keep`` the values within z robust sigmas (1.4826 MAD) of the median."""
+    med = statistics.median(values)
+    mad = statistics.median(abs(v - med) for v in values)
+    sigma = max(1.4826 * mad, 1e-6)
+    for k, v in enumerate(values):
+        keep[k] = keep[k] and abs(v - med) <= z * sigma
+
+
+def trials_from_logs(
+    paths: list[str | Path], *, min_samples: int = 3, z: float = 3.5
+) -> tuple[Trials, dict[str, Any]]:
+    """Trials for the F_s fit from session logs, and a report of what was kept.
+
+    The command intervals of :func:`samples_from_log` are grouped by command (f to 1 mHz, b to
+    0.01 deg: a grid policy repeats its commands exactly); in each group of at least
+    ``min_samples`` the outliers (v or omega more than ``z`` robust sigmas from the group's
+    median: a collision, a tracker glitch) are dropped and the rest averaged into one trial.
+    Raises DataError when fewer than :data:`shoal.robot.fit.MIN_ROWS` commands remain (a
+    continuous policy rarely repeats a command: log a grid policy, or a sweep).
+    """
+    groups: dict[tuple[float, float], list[tuple[float, float]]] = defaultdict(list)
+    dropped: dict[str, int] = defaultdict(int)
+    intervals = 0
+    for path in paths:
+        s = samples_from_log(read_session_log(path))
+        intervals += len(s.v) + sum(s.dropped.values())
+        for k, n in s.dropped.items():
+            dropped[k] += n
+        for f, b, v, w in zip(s.f_hz, s.b_deg, s.v, s.omega, strict=True):
+            groups[(round(f, 3), round(b, 2))].append((v, w))
+    rows = []
+    for (f, b), vw in sorted(groups.items()):
+        if len(vw) < min_samples:
+            dropped["few_samples"] += len(vw)
+            continue
+        keep = [True] * len(vw)
+        _robust_mean([v for v, _ in vw], keep, z)
+        _robust_mean([w for _, w in vw], keep, z)
+        dropped["outlier"] += keep.count(False)
+        kept = [p for p, k in zip(vw, keep, strict=True) if k]
+        v = statistics.fmean(p[0] for p in kept)
+        w = statistics.fmean(p[1] for p in kept)
+        in_box = F_RANGE_HZ[0] <= f <= F_RANGE_HZ[1] and B_RANGE_DEG[0] <= b <= B_RANGE_DEG[1]
+        sane = SANE["v"][0] <= v <= SANE["v"][1] and SANE["omega"][0] <= w <= SANE["omega"][1]
+        if not (in_box and sane):
+            dropped["out_of_range"] += len(kept)
+            continue
+        rows.append((f, b, v, w, len(kept)))
+    report = {
+        "logs": [str(p) for p in paths],
+        "intervals": intervals,
+        "dropped": dict(dropped),
+        "commands": len(rows),
+        "samples_used": sum(r[4] for r in rows),
+    }
+    if len(rows) < MIN_ROWS:
+        raise DataError(
+            f"{', '.join(map(str, paths))}: {len(rows)} commands with at least {min_samples} "
+            f"clean intervals, at least {MIN_ROWS} are needed ({report['dropped']})"
+        )
+    cols = list(zip(*rows, strict=True))
+    t = [torch.tensor(c, dtype=torch.float32) for c in cols[:4]]
+    return Trials(*t), report
+
+
+__all__ = [
+    "FORMAT",
+    "LogSamples",
+    "Session",
+    "SessionLog",
+    "SessionTrajectory",
+    "read_session_log",
+    "samples_from_log",
+    "trajectory_from_log",
+    "trials_from_logs",
+]
