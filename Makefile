@@ -40,7 +40,9 @@ format: setup
 mutate: setup
 	OMP_NUM_THREADS=1 $(PY) tests/mutate.py
 
+# the comparison envs (MPE2, VMAS) are the bench extra; pip keeps torch as it is
 bench: setup
+	$(VENV)/bin/pip install --quiet -e ".[bench]"
 	$(PY) benchmarks/env_throughput.py
 
 clean:

@@ -10,28 +10,39 @@ Cases
 * ``shoal-pz``     the PettingZoo adapter ``shoal.env.pettingzoo.parallel_env(scenario="p2",
                    evader="flee")`` at 1 env, ``action_space(agent).sample()``, reset when
                    ``env.agents`` is empty.
-* ``mpe2``         PettingZoo MPE2 ``simple_tag_v3.parallel_env`` with 3 adversaries, 1 good
+* ``mpe2``         PettingZoo MPE2 ``simple_tag_v4.parallel_env`` (``simple_tag_v3`` before
+                   mpe2 1.2, same arguments) with 3 adversaries, 1 good
                    agent, 0 obstacles, continuous actions, a very large ``max_cycles``; 1 env
                    only (MPE2 is not batched; larger sizes are reported as N/A).
 * ``vmas``         VMAS ``simple_tag`` with the same teams (num_good_agents=1, num_adversaries=3,
                    num_landmarks=0) on CPU at E = 1, 256, 4096, ``env.get_random_actions()``;
                    horizon ``max_steps`` = p2's (120), done envs are reset as shoal's are.
 
-Ratios: shoal / vmas at equal num_envs, and shoal-pz / mpe2 at 1 env.
+* ``shoal-torchrl`` the native TorchRL env ``shoal.env.torchrl.make_torchrl_env("p2", E)``
+                   (``flee`` evader), ``env.rand_action`` + ``step_and_maybe_reset``, at every
+                   E (extra ``torchrl``).
+* ``vmas-torchrl`` TorchRL's ``VmasEnv`` over the same ``simple_tag``, stepped the same way.
+
+Every shoal case validates the actions it is given (shape, finite values, grid indices), as
+``PursuitEnv.step`` always does.
+
+Ratios: shoal / vmas and shoal-torchrl / vmas-torchrl at equal num_envs, and shoal-pz / mpe2
+at 1 env.
 
 Usage::
 
-    python benchmarks/env_throughput.py                # ~3 s per case
+    python benchmarks/env_throughput.py                # ~3 s per case, ~1.5 min
     python benchmarks/env_throughput.py --quick        # ~0.5 s per case, a smoke run
     python benchmarks/env_throughput.py --seconds 5 --threads 1 --json out.json
 
-Optional dependencies: ``pip install mpe2 vmas`` (see benchmarks/README.md); a case whose
-package is missing is skipped with a note.
+Optional dependencies: ``pip install 'shoal[bench,torchrl]'`` (see benchmarks/README.md); a
+case whose package is missing is skipped with a note.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import platform
@@ -143,14 +154,31 @@ def shoal_pz_case() -> Callable[[], Callable[[], None]]:
     return build
 
 
+def mpe2_simple_tag():
+    """MPE2's simple_tag module: ``simple_tag_v4`` (mpe2 >= 1.2) or ``simple_tag_v3`` (1.1).
+
+    The two take the same arguments for what this benchmark sets. Raises ImportError naming
+    the install command when mpe2 (or both versions of the module) is missing.
+    """
+    try:
+        import mpe2  # noqa: F401, PLC0415 - optional extra (bench), may be absent
+    except ImportError as exc:
+        raise ImportError(f"mpe2 not installed ({exc}); pip install 'shoal[bench]'") from exc
+    for name in ("simple_tag_v4", "simple_tag_v3"):
+        try:
+            return importlib.import_module(f"mpe2.{name}")
+        except ImportError:
+            continue
+    raise ImportError(
+        f"mpe2 {_version('mpe2')} has neither simple_tag_v4 nor simple_tag_v3; "
+        "pip install 'shoal[bench]' installs a tested version"
+    )
+
+
 def mpe2_case() -> Callable[[], Callable[[], None]]:
     def build():
-        try:
-            from mpe2 import simple_tag_v3  # noqa: PLC0415 - optional extra (bench), may be absent
-        except ImportError as exc:
-            raise ImportError(f"mpe2 not installed ({exc}); pip install mpe2") from exc
-
-        env = simple_tag_v3.parallel_env(
+        simple_tag = mpe2_simple_tag()
+        env = simple_tag.parallel_env(
             num_good=1,
             num_adversaries=3,
             num_obstacles=0,
@@ -196,6 +224,54 @@ def vmas_case(num_envs: int) -> Callable[[], Callable[[], None]]:
     return build
 
 
+def torchrl_stepper(env) -> Callable[[], None]:
+    """One random-action ``step_and_maybe_reset`` of a TorchRL env per call."""
+    env.set_seed(0)
+    holder = {"td": env.reset()}
+
+    def step():
+        _, holder["td"] = env.step_and_maybe_reset(env.rand_action(holder["td"]))
+
+    return step
+
+
+def shoal_torchrl_case(num_envs: int) -> Callable[[], Callable[[], None]]:
+    def build():
+        try:
+            from shoal.env import torchrl as shoal_torchrl  # noqa: PLC0415 - optional extra
+        except ImportError as exc:
+            raise ImportError(
+                f"torchrl not installed ({exc}); pip install 'shoal[torchrl]'"
+            ) from exc
+
+        return torchrl_stepper(shoal_torchrl.make_torchrl_env("p2", num_envs=num_envs))
+
+    return build
+
+
+def vmas_torchrl_case(num_envs: int) -> Callable[[], Callable[[], None]]:
+    def build():
+        try:
+            import vmas  # noqa: F401, PLC0415 - optional extra (bench), may be absent
+            from torchrl.envs.libs.vmas import VmasEnv  # noqa: PLC0415 - optional extra
+        except ImportError as exc:
+            raise ImportError(f"vmas or torchrl not installed ({exc})") from exc
+
+        env = VmasEnv(
+            "simple_tag",
+            num_envs=num_envs,
+            device="cpu",
+            continuous_actions=True,
+            max_steps=P2_MAX_STEPS,
+            num_good_agents=1,
+            num_adversaries=3,
+            num_landmarks=0,
+        )
+        return torchrl_stepper(env)
+
+    return build
+
+
 # -- reporting ------------------------------------------------------------------------------
 
 
@@ -218,6 +294,9 @@ def ratios(results: list[Result], sizes) -> dict[str, float | None]:
     for n in sizes:
         s, v = _rate(results, "shoal", n), _rate(results, "vmas", n)
         out[f"shoal/vmas@{n}"] = s / v if s and v else None
+        s, v = _rate(results, "shoal-torchrl", n), _rate(results, "vmas-torchrl", n)
+        if s or v:
+            out[f"shoal-torchrl/vmas-torchrl@{n}"] = s / v if s and v else None
     a, m = _rate(results, "shoal-pz", 1), _rate(results, "mpe2", 1)
     out["shoal-pz/mpe2@1"] = a / m if a and m else None
     return out
@@ -239,8 +318,14 @@ def table_rows(results: list[Result], rat: dict) -> list[list[str]]:
             key = f"shoal/vmas@{r.num_envs}"
         elif r.case == "shoal-pz":
             key = "shoal-pz/mpe2@1"
+        elif r.case == "shoal-torchrl":
+            key = f"shoal-torchrl/vmas-torchrl@{r.num_envs}"
         ratio = _fmt_ratio(rat.get(key)) if key else ""
-        label = {"shoal/vmas": "vs VMAS ", "shoal-pz/mpe2": "vs MPE2 "}
+        label = {
+            "shoal/vmas": "vs VMAS ",
+            "shoal-pz/mpe2": "vs MPE2 ",
+            "shoal-torchrl/vmas-torchrl": "vs VmasEnv ",
+        }
         if ratio and key:
             ratio = label[key.split("@")[0]] + ratio
         rows.append([r.case, str(r.num_envs), _fmt_rate(r.env_steps_per_s), ratio, r.note])
@@ -283,8 +368,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--cases",
         type=str,
-        default="shoal,shoal-pz,mpe2,vmas",
-        help="comma-separated subset of shoal,shoal-pz,mpe2,vmas,shoal-random",
+        default="shoal,shoal-pz,mpe2,vmas,shoal-torchrl,vmas-torchrl",
+        help="comma-separated subset of shoal,shoal-pz,mpe2,vmas,shoal-torchrl,vmas-torchrl,"
+        "shoal-random",
     )
     p.add_argument("--json", type=str, default=None, metavar="PATH", help="write results here")
     args = p.parse_args(argv)
@@ -311,6 +397,10 @@ def main(argv: list[str] | None = None) -> int:
             plan.append(("shoal-random", n, shoal_case(n, evader="random")))
         if "vmas" in cases:
             plan.append(("vmas", n, vmas_case(n)))
+        if "shoal-torchrl" in cases:
+            plan.append(("shoal-torchrl", n, shoal_torchrl_case(n)))
+        if "vmas-torchrl" in cases:
+            plan.append(("vmas-torchrl", n, vmas_torchrl_case(n)))
     if "shoal-pz" in cases:
         plan.append(("shoal-pz", 1, shoal_pz_case()))
     if "mpe2" in cases:
@@ -324,7 +414,15 @@ def main(argv: list[str] | None = None) -> int:
         for n in sizes:
             if n != 1:
                 results.append(Result("mpe2", n, note="not batched"))
-    order = {"shoal": 0, "shoal-random": 1, "vmas": 2, "shoal-pz": 3, "mpe2": 4}
+    order = {
+        "shoal": 0,
+        "shoal-random": 1,
+        "vmas": 2,
+        "shoal-torchrl": 3,
+        "vmas-torchrl": 4,
+        "shoal-pz": 5,
+        "mpe2": 6,
+    }
     results.sort(key=lambda r: (order.get(r.case, 9), r.num_envs))
     rat = ratios(results, sizes)
     print()
@@ -345,7 +443,8 @@ def main(argv: list[str] | None = None) -> int:
                 "repeats": args.repeats,
                 "rate": "best window (env-steps/s); window_rates has all",
                 "versions": {
-                    k: _version(k) for k in ("shoal", "pettingzoo", "mpe2", "vmas", "numpy")
+                    k: _version(k)
+                    for k in ("shoal", "pettingzoo", "mpe2", "vmas", "torchrl", "numpy")
                 },
             },
             "results": [asdict(r) for r in results],

@@ -626,6 +626,8 @@ def cmd_virtual_robot(args: argparse.Namespace) -> int:
         poses_to,
         args.serial,
         ready=args.ready,
+        result=args.result,
+        hold_s=args.hold,
         duration_s=args.duration,
         faults={
             "drop": args.drop,
@@ -645,8 +647,6 @@ def cmd_virtual_robot(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         log_path=args.log,
     )
-    if args.result:
-        atomic_write(Path(args.result), lambda p: p.write_text(json.dumps(result, indent=2)))
     print(
         f"episode ended ({result['ended_by']}): captured {result['captured']}, "
         f"{result['steps']} steps, {result['frames_received']} frames received"
@@ -795,6 +795,7 @@ def _add_deploy_parsers(sub: Any) -> None:
     p.add_argument("--fault-step", type=int, default=4, help="step of the fault")
     p.add_argument("--max-steps", type=int, help="episode length (default the scenario's)")
     p.add_argument("--duration", type=float, help="end after this many session seconds")
+    p.add_argument("--hold", type=float, default=0.0, help="keep the radio open (wall s)")
     p.add_argument("--result", help="JSON file of the episode's figures")
     p.add_argument("--ready", help="JSON file written once listening (the pty's path)")
     p.add_argument("--log", help="session log of the robots' ground truth (JSON lines)")

@@ -36,7 +36,9 @@ def test_counterfactual_advantage_on_an_analytic_case():
     adv = counterfactual_advantage(q_all, probs, torch.tensor([2]))
     torch.testing.assert_close(adv, torch.tensor([0.7]))
     # the policy's average advantage is zero (the baseline adds no bias)
-    avg = sum(probs[0, a] * counterfactual_advantage(q_all, probs, torch.tensor([a])) for a in range(3))
+    avg = sum(
+        probs[0, a] * counterfactual_advantage(q_all, probs, torch.tensor([a])) for a in range(3)
+    )
     torch.testing.assert_close(avg, torch.zeros(1))
 
 
@@ -95,7 +97,7 @@ def test_td_lambda_equals_gaes_lambda_return_when_the_values_agree():
     T, E, n = 7, 5, 3
     v = torch.randn(T, E, n, generator=g)
     ends = torch.rand(T, E, generator=g)
-    term, trunc = (ends < 0.15).float(), ((ends > 0.85)).float()
+    term, trunc = (ends < 0.15).float(), (ends > 0.85).float()
     # the value of what follows step t: V(s_{t+1}) where the episode goes on, else anything
     v_next = torch.where(
         (term + trunc)[..., None] > 0,

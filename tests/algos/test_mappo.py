@@ -119,7 +119,9 @@ def test_value_norm_tracks_mean_and_std_and_inverts():
     for _ in range(200):
         norm.update(3.0 + 2.0 * torch.randn(4096, generator=g))
     mean, std = norm.stats()
-    assert mean.item() == pytest.approx(3.0, abs=0.05) and std.item() == pytest.approx(2.0, abs=0.05)
+    assert mean.item() == pytest.approx(3.0, abs=0.05) and std.item() == pytest.approx(
+        2.0, abs=0.05
+    )
     x = torch.randn(10, generator=g)
     torch.testing.assert_close(norm.denormalize(norm.normalize(x)), x)
     assert set(norm.state_dict()) == {"mean", "mean_sq", "debias"}  # checkpointed
@@ -169,9 +171,7 @@ def test_state_dict_round_trip_continues_bitwise_rollout_included():
     for _ in range(10):
         a = env.sample_actions()
         nxt, rew, term, trunc, info = env.step(a)
-        steps.append(
-            env_step(team, obs, state, a, rew, nxt, env.state(), term, trunc, info)
-        )
+        steps.append(env_step(team, obs, state, a, rew, nxt, env.state(), term, trunc, info))
         obs, state = nxt, env.state()
     a = make_learner("mappo", team, params, 0, 4)
     for s in steps[:6]:  # one update, then half a rollout

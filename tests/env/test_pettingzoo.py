@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import warnings
 
 import numpy as np
@@ -14,7 +15,9 @@ with warnings.catch_warnings():  # pettingzoo.test imports its deprecated classi
     warnings.simplefilter("ignore", DeprecationWarning)
     from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, state_test
 
+from shoal import viz
 from shoal.env.pettingzoo import parallel_env
+from shoal.robot import drawing
 
 SCENARIOS = ["p1", "p2"]
 MODES = ["flee", "agent"]
@@ -122,11 +125,12 @@ def test_agents_spaces_and_infos(scenario, evader):
         assert isinstance(asp, spaces.Box) and asp.shape == (2,) and asp.dtype == np.float32
         assert np.all(asp.low == -1) and np.all(asp.high == 1)
         assert obs[a].dtype == np.float32 and obs[a] in osp
-        assert infos[a]["pose"].shape == (3,) and infos[a]["captured"] is False
+        # reset infos share no key with step infos (see test_outcome_survives_reset_merge)
+        assert set(infos[a]) == {"spawn_pose"} and infos[a]["spawn_pose"].shape == (3,)
     state = env.state()
     assert state.dtype == np.float32 and state.shape == (4 * (N_PURSUERS[scenario] + 1),)
     assert state in env.state_space
-    assert env.render() is None
+    assert env.render() is None  # no render_mode
 
     obs, rew, term, trunc, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
     for d in (obs, rew, term, trunc, infos):
@@ -134,7 +138,8 @@ def test_agents_spaces_and_infos(scenario, evader):
     for a in expected:
         assert isinstance(rew[a], float) and np.isfinite(rew[a])
         assert isinstance(term[a], bool) and isinstance(trunc[a], bool)
-        assert {"pose", "captured"} <= set(infos[a])
+        assert {"pose", "captured", "left_pool", "steps"} <= set(infos[a])
+        assert ("episode_captured" in infos[a]) == (term[a] or trunc[a])
         assert infos[a]["pose"].shape == (3,) and infos[a]["pose"].dtype == np.float32
         assert isinstance(infos[a]["captured"], bool)
         assert obs[a] in env.observation_space(a)
@@ -152,7 +157,8 @@ def test_pose_info_matches_global_observation(evader):
     for obs, *_, infos in steps:
         assert obs.keys() == infos.keys()
         for a in obs:
-            np.testing.assert_allclose(obs[a][:3], infos[a]["pose"], atol=1e-6)
+            pose = infos[a].get("pose", infos[a].get("spawn_pose"))  # a reset: spawn_pose
+            np.testing.assert_allclose(obs[a][:3], pose, atol=1e-6)
     # state() after the end is the last state, not the auto-reset one
     rows = env.state().reshape(-1, 4)
     for i, a in enumerate(last):
@@ -186,6 +192,8 @@ def test_full_episode_defaults_ends(scenario, evader):
     if tr:
         assert n == MAX_STEPS[scenario]
     assert infos["pursuer_0"]["steps"] == n
+    for a in infos:  # the outcome, under keys no reset info uses
+        assert infos[a]["episode_captured"] == t and infos[a]["episode_steps"] == n
     with pytest.raises(RuntimeError, match="reset"):
         env.step({})
 
@@ -277,3 +285,162 @@ def test_bad_actions_raise():
     scripted.reset(seed=0)
     with pytest.raises(ValueError, match="evader_0"):
         scripted.step({**{a: np.zeros(2) for a in scripted.agents}, "evader_0": np.zeros(2)})
+
+
+# -- seeding: seed=None is fresh entropy, explicit seeds replay -------------------------------
+
+
+def first_obs(env, **kw):
+    obs, _ = env.reset(**kw)
+    return obs["pursuer_0"]
+
+
+def test_unseeded_copies_start_apart():
+    # Gymnasium / PettingZoo: seed=None draws fresh entropy, so copies of an env (a
+    # vectoriser's, or two runs of one script) play different episodes
+    a, b = parallel_env("p2", max_steps=5), parallel_env("p2", max_steps=5)
+    assert not np.array_equal(first_obs(a), first_obs(b))
+    assert a.last_seed is not None and a.last_seed != b.last_seed
+    for env in (a, b):  # play to the end with equal actions: the next resets differ too
+        while env.agents:
+            env.step({ag: np.zeros(2, np.float32) for ag in env.agents})
+    assert not np.array_equal(first_obs(a), first_obs(b))
+    # the drawn seed replays the episode's start
+    np.testing.assert_array_equal(
+        first_obs(parallel_env("p2"), seed=a.last_seed),
+        run_episode(a, a.last_seed)[0][0]["pursuer_0"],
+    )
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_same_seed_twice_same_episode_on_one_env(scenario):
+    env = parallel_env(scenario, evader="flee", max_steps=30)
+    first = run_episode(env, seed=4)
+    run_episode(env, seed=9)  # something else in between
+    again = run_episode(env, seed=4)
+    assert len(first) == len(again) > 2
+    for (o1, *_), (o2, *_) in zip(first, again, strict=True):
+        for a in o1:
+            np.testing.assert_array_equal(o1[a], o2[a])
+
+
+def test_constructor_seed_applies_to_the_first_reset_only():
+    a, b = parallel_env("p2", seed=5), parallel_env("p2", seed=5)
+    first = first_obs(a)
+    np.testing.assert_array_equal(first, first_obs(parallel_env("p2"), seed=5))
+    second = first_obs(a)  # unseeded again: the streams go on, no replay of seed 5
+    assert not np.array_equal(first, second)
+    first_obs(b)
+    np.testing.assert_array_equal(second, first_obs(b))  # ... deterministically
+    assert a.last_seed == 5
+
+
+# -- the outcome survives the usual wrappers --------------------------------------------------
+
+
+def captured_on_first_step(env_infos_after_merge):
+    for info in env_infos_after_merge:
+        assert info["captured"] is True and info["steps"] == 1
+        assert info["episode_captured"] is True and info["episode_steps"] == 1
+
+
+def test_outcome_survives_reset_merge():
+    # The merge SuperSuit's MarkovVectorEnv does on an auto-reset: reset infos over the final
+    # step's, {**step_info, **reset_info}. Done here by hand so it runs without SuperSuit.
+    env = parallel_env("p2", capture_radius=10.0, seed=0)  # captures on the first step
+    env.reset()
+    *_, term, _, step_infos = env.step({a: np.zeros(2, np.float32) for a in env.agents})
+    assert all(term.values())
+    _, reset_infos = env.reset()
+    assert not set().union(*map(set, reset_infos.values())) & set(step_infos["pursuer_0"])
+    captured_on_first_step([{**step_infos[a], **reset_infos[a]} for a in step_infos])
+
+
+def test_supersuit_vector_env_reports_the_capture():
+    ss = pytest.importorskip("supersuit")
+    env = parallel_env("p2", capture_radius=10.0)
+    venv = ss.concat_vec_envs_v1(
+        ss.pettingzoo_env_to_vec_env_v1(env), 2, num_cpus=0, base_class="gymnasium"
+    )
+    venv.reset(seed=0)
+    _, _, term, trunc, infos = venv.step(np.zeros((venv.num_envs, 2), np.float32))
+    assert venv.num_envs == 2 * 3 and term.all() and not trunc.any()
+    captured_on_first_step(infos)
+    assert all("terminal_observation" in i and "spawn_pose" in i for i in infos)
+
+
+# -- rendering ----------------------------------------------------------------------------------
+
+
+def red_pixels(frame: np.ndarray) -> int:
+    """Pixels of the evader's colour (#d62728)."""
+    return int((np.abs(frame.astype(int) - [214, 39, 40]).sum(-1) < 30).sum())
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_rgb_array_frames(scenario):
+    env = parallel_env(scenario, render_mode="rgb_array", max_steps=4, capture_radius=0.01)
+    assert "rgb_array" in env.metadata["render_modes"]
+    assert env.metadata["render_fps"] == pytest.approx(1 / env.core.cfg.dt)
+    assert env.render() is None  # nothing to draw before the first reset
+    env.reset(seed=0)
+    frames = [env.render()]
+    while env.agents:
+        env.step({a: env.action_space(a).sample() for a in env.agents})
+        frames.append(env.render())
+    assert len(frames) == 5
+    for f in frames:
+        assert f.dtype == np.uint8 and f.shape == (400, 500, 3)
+        assert red_pixels(f) > 20  # the evader is drawn
+    assert not np.array_equal(frames[0], frames[1])  # the robots moved
+    np.testing.assert_array_equal(env.render(), frames[-1])  # after the end: the final poses
+    parallel_api_test(env, num_cycles=20)  # rendering does not change the API
+
+
+def test_render_frame_is_the_viz_function():
+    assert viz.render_frame is drawing.render_frame
+    pose = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 2.0]])
+    frame = viz.render_frame(pose, n_pursuers=1)
+    assert frame.shape == (400, 500, 3) and red_pixels(frame) > 20
+    with pytest.raises(ValueError, match="pose"):
+        drawing.FrameRenderer(1, 2, (5.0, 4.0), 0.3)(np.zeros((3, 3)))
+
+
+def test_render_modes_refused_clearly(monkeypatch):
+    with pytest.raises(ValueError, match="render_mode 'ansi'"):
+        parallel_env("p2", render_mode="ansi")
+    if "human" not in parallel_env("p2").metadata["render_modes"]:
+        with pytest.raises(ValueError, match="no display"):
+            parallel_env("p2", render_mode="human")
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.setenv("MPLBACKEND", "")
+    assert drawing.display_available() or not sys.platform.startswith("linux")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    assert not drawing.display_available()
+    monkeypatch.delenv("MPLBACKEND")
+    monkeypatch.delenv("DISPLAY")
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert drawing.display_available() == (sys.platform in ("darwin", "win32"))
+
+
+# -- per-component observation bounds ---------------------------------------------------------
+
+
+def test_observation_bounds_per_component():
+    env = parallel_env("p2", evader="agent")  # 3 pursuers, local observations
+    sp = env.observation_space("pursuer_0")
+    lo, hi = sp.low, sp.high
+    diag = np.hypot(5.0, 4.0)
+    np.testing.assert_array_equal(hi[:4], [2.5, 2.0, 1.0, 1.0])  # x, y, cos, sin
+    np.testing.assert_array_equal(lo[:4], [-2.5, -2.0, -1.0, -1.0])
+    np.testing.assert_allclose(hi[4:7], diag, rtol=1e-5)  # evader dx, dy, distance
+    assert lo[6] == 0 and lo[4] == -hi[4]
+    assert (hi[7], hi[8], hi[9], lo[9]) == (1, 1, 1, 0)  # cos, sin, visible flag
+    assert (hi[-2:] == 1).all() and (lo[-2:] == 0).all()  # the two slots' mask
+    ev = env.observation_space("evader_0")
+    assert ev.shape == (28,) and ev.high[-3:].tolist() == [1, 1, 1]
+    g = parallel_env("p1").observation_space("pursuer_0")  # x, y, psi, 2 distances, 2 bearings
+    np.testing.assert_allclose(g.high, [2.5, 2.0, np.pi, diag, diag, np.pi, np.pi], rtol=1e-5)
+    np.testing.assert_allclose(g.low, [-2.5, -2.0, -np.pi, 0, 0, -np.pi, -np.pi], rtol=1e-5)
+    st = env.state_space
+    assert st.shape == (16,) and st.high.tolist() == [2.5, 2.0, 1.0, 1.0] * 4

@@ -40,12 +40,16 @@ Where this differs from the paper: the paper's agents are GRUs on observation, l
 and agent ID, trained on batches of whole episodes (critic updated step by step, actor lr
 5e-4, critic lr 5e-4, TD(lambda) 0.8, gamma 0.99, the target critic copied every 150
 updates, RMSprop, no entropy term). Here the actor is the project's mean-embedding MLP (no
-recurrence: P2's observations carry what an agent needs), the critic also reads o_i, the data
-are rollouts of T steps over E envs rather than whole episodes (time-outs bootstrap),
-optimisers are Adam, the target critic is copied every 100 critic steps (4 x 4 = 16 per
-rollout), advantages are normalised over the rollout (``normalize_advantages``; off gives
-the paper's), and an entropy bonus (0.01) keeps the policy from collapsing early;
-TD(lambda) 0.8, lrs 5e-4 and gamma 0.99 are the paper's.
+recurrence: P2's observations carry what an agent needs), the critic also reads o_i, and the
+data are short rollouts, 4 steps x E envs (128 transitions at 32 envs; time-outs and rollout
+ends bootstrap), so the actor takes one step per 128 transitions: with 16-step rollouts it had
+not left the uniform policy after 300 wide-net episodes (0 % capture), with 4 it caught
+100 %. Optimisers are Adam; the target critic is copied every 100 critic steps (about 6
+rollouts of 4 x 4 critic steps); advantages are normalised over the rollout
+(``normalize_advantages``; off gives the paper's form); an entropy bonus of 0.01 slows the
+policy's collapse (with lr_actor 1e-3 its entropy fell from 3.3 to 0.3 within 500 p2 episodes
+and capture swung between 5 % and 86 %). TD(lambda) 0.8, the lrs 5e-4 and gamma 0.99 are the
+paper's.
 """
 
 from __future__ import annotations
@@ -144,7 +148,7 @@ class COMA:
         """Hyper-parameters (the rollout is ``rollout_steps`` x num_envs transitions)."""
 
         hidden: int = 64
-        rollout_steps: int = 16  # batched env steps per rollout
+        rollout_steps: int = 4  # batched env steps per rollout
         lr_actor: float = 5e-4
         lr_critic: float = 5e-4
         gamma: float = 0.99

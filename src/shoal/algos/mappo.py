@@ -41,13 +41,15 @@ squash (the squashed one has no closed form).
 
 Where this differs from the paper's defaults (lr 5e-4, clip 0.2, 15 epochs with 1 minibatch,
 GAE lambda 0.95, gamma 0.99, Huber value loss with delta 10, ValueNorm beta 0.99999 updated
-per minibatch, RNN or MLP actors on agent IDs, orthogonal init, Adam eps 1e-5): the defaults
-here keep lr 5e-4, clip 0.2, lambda 0.95 and gamma 0.99, but take 10 epochs of 4 minibatches
-(p2's rollouts are 64 steps x 32 envs x 3 agents: 4 minibatches of 512 env steps learned
-faster per sample than one large one), a squared value loss (values are normalised, so a Huber
-delta of 10 is a squared loss in practice), the statistics updated once per rollout, and the
-project's mean-embedding actor (no agent ID: it is shared and permutation invariant). The
-policy head starts near uniform (orthogonal, gain 0.01) as in the paper.
+per minibatch, RNN or MLP actors with agent IDs, orthogonal init, Adam eps 1e-5): lr, clip,
+lambda, gamma, beta, Adam eps and the near-uniform policy head (orthogonal, gain 0.01) are
+the paper's; the epochs are 10 of 4 minibatches (p2's rollouts are 64 steps x 32 envs:
+minibatches of 512 env steps); on p2 (seed 0, 5000 episodes) they gave 92.5 % [88.0, 95.4]
+capture vs flee and 78.5 % vs sampling, the paper's 15 x 1 gave 89.0 % [83.9, 92.6] and
+76.0 %: the same within the intervals. The value loss is squared (values are normalised, so
+a Huber delta of 10 is a squared loss in practice); the statistics are updated once per
+rollout; the actor is the project's mean-embedding MLP, shared and permutation invariant (no
+agent ID).
 """
 
 from __future__ import annotations

@@ -36,11 +36,13 @@ only in how samples are weighted: uniform over transitions instead of over episo
 Where this differs from the paper's defaults (GRU agents on observation, last action and
 agent ID; epsilon 1 -> 0.05 over 50k steps; target networks copied every 200 episodes; a
 replay of 5000 episodes sampled 32 episodes at a time; RMSprop lr 5e-4, alpha 0.99; gamma
-0.99; mixer embedding 32, hypernetwork hidden 64): the utilities are MLPs (above), the target
-copy is every 200 *updates* (one per batched env step, about 80 episodes of p2 at 32 envs),
-the replay holds 100k transitions (about 1300 p2 episodes) sampled 256 at a time, and the
-optimiser is Adam at lr 5e-4 (it learned faster here than RMSprop; pymarl2 reports the same);
-the epsilon schedule, gamma, mixer and hypernetwork sizes are the paper's.
+0.99; mixer embedding 32, hypernetwork hidden 64): the utilities are MLPs (above); the target
+networks are copied every 20 *updates* (one update per batched env step of 32 envs, so about
+every 8 p2 episodes), since each copy is one more Bellman backup and p2's budget is about
+12k updates: on the wide-net task, 300 episodes reached 13 % capture with copies every 200
+updates, 49 % every 50 and 99 % every 20 (seed 0); the replay holds 100k transitions (about
+1300 p2 episodes) sampled 256 at a time; the optimiser is Adam at lr 5e-4 (pymarl2's choice
+too). The epsilon schedule, gamma, lr, mixer and hypernetwork sizes are the paper's.
 """
 
 from __future__ import annotations
@@ -107,7 +109,7 @@ class QMIX:
         hyper_hidden: int = 64
         lr: float = 5e-4
         gamma: float = 0.99
-        target_update_interval: int = 200  # updates between hard target copies
+        target_update_interval: int = 20  # updates between hard target copies
         eps_start: float = 1.0
         eps_final: float = 0.05
         eps_anneal_steps: int = 50_000  # env steps (transitions of one env)

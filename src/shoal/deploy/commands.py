@@ -44,6 +44,8 @@ def run_virtual_robots(
     serial: str,
     *,
     ready: str | Path | None = None,
+    result: str | Path | None = None,
+    hold_s: float = 0.0,
     duration_s: float | None = None,
     faults: dict[str, float] | None = None,
     plan: dict[str, Any] | None = None,
@@ -52,7 +54,9 @@ def run_virtual_robots(
     """``shoal virtual-robot``: simulate the pool until the episode ends; its result.
 
     ``ready``: a JSON file written once the robots listen ({"serial": the pty slave path
-    for ``serial="pty"``}); ``faults``/``plan``: the fields of
+    for ``serial="pty"``}); ``result``: the episode's figures, written as soon as it ends;
+    ``hold_s``: then keep the radio open this long (wall s) or until a signal;
+    ``faults``/``plan``: the fields of
     :class:`~shoal.deploy.virtual_robot.Faults` / :class:`~shoal.deploy.virtual_robot.FaultPlan`.
     """
     from shoal.deploy import virtual_robot as vr  # noqa: PLC0415  optional extra [deploy]
@@ -68,7 +72,8 @@ def run_virtual_robots(
     )
     if ready is not None:
         vr.write_json(ready, {"serial": world.serial_path, "robots": world.ids})
-    return world.run(duration_s)
+    finish = None if result is None else (lambda res: vr.write_json(result, res))
+    return world.run(duration_s, on_finish=finish, hold_s=hold_s)
 
 
 def run_dry_run(policy: str | Path, **kwargs: Any) -> dict[str, Any]:

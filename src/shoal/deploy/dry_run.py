@@ -97,11 +97,8 @@ def _processes(
     deadline = time.monotonic() + timeout_s
     while world.poll() is None and not world_json.is_file() and time.monotonic() < deadline:
         time.sleep(0.02)
-    rc = _stop(runtime, 10.0)
-    try:
-        world.wait(10.0)
-    except subprocess.TimeoutExpired:
-        _stop(world, 5.0)
+    rc = _stop(runtime, 10.0)  # its last STOP frames reach the robots, still listening
+    _stop(world, 10.0)
     return rc, {"robots": world.stderr.read().strip(), "runtime": runtime.stderr.read().strip()}
 
 
@@ -119,22 +116,30 @@ def _threads(
     runtime = Runtime(export_dir, load_deploy_config(None, cfg))
     errors: dict[str, str] = {}
 
+    done = threading.Event()
+
+    def finished(result: dict[str, Any]) -> None:
+        vr.write_json(world_json, result)
+        done.set()
+
     def guard(name: str, fn: Any) -> None:
         try:
-            out = fn()
-            if name == "robots":
-                vr.write_json(world_json, out)
+            fn()
         except Exception as exc:  # reported, never hangs the harness
             errors[name] = f"{type(exc).__name__}: {exc}"
+            done.set()
+        if name == "robots":
+            done.set()  # (a runtime ending first, e.g. on capture, leaves the robots to end)
 
-    tw = threading.Thread(target=guard, args=("robots", world.run), daemon=True)
+    robots = lambda: world.run(on_finish=finished, hold_s=30.0)  # noqa: E731
+    tw = threading.Thread(target=guard, args=("robots", robots), daemon=True)
     tr = threading.Thread(target=guard, args=("runtime", lambda: runtime.run(duration)))
     tr.start()
     tw.start()
-    tw.join(timeout_s)
-    world.stop_flag = True
-    runtime.stop_requested = "SIGTERM"
+    done.wait(timeout_s)
+    runtime.stop_requested = "SIGTERM"  # as the process harness's signal
     tr.join(30.0)
+    world.stop_flag = True
     tw.join(5.0)
     return 0, errors
 
@@ -211,6 +216,7 @@ def run_episode(
                 "--fault-step", str(fault_step),
                 "--max-steps", str(steps),
                 "--result", str(world_json),
+                "--hold", "30",
                 "--log", str(world_log),
             )  # fmt: skip
             runtime_cmd = _cli(
@@ -221,8 +227,11 @@ def run_episode(
             )  # fmt: skip
             rc_runtime, errors = _processes(world_cmd, runtime_cmd, master, world_json, timeout_s)
     finally:
-        os.close(master)
-        os.close(slave)
+        for fd in (master, slave):
+            try:
+                os.close(fd)
+            except OSError:  # the in-process robots closed their end already
+                pass
     wall = time.monotonic() - t0
     if not world_json.is_file():
         raise RuntimeError(f"virtual robots wrote no result: {str(errors)[-2000:]}")

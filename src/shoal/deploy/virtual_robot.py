@@ -86,7 +86,7 @@ class FaultPlan:
     * ``stale-pose``: one commanded robot (``robot``, default the first) drops out of the
       tracker's packets (the runtime must stop it; the others play on);
     * ``corrupt-frames``: every pose datagram has a flipped bit (the runtime rejects them:
-      a feed loss) and half the command frames reaching the robots are corrupted;
+      a feed loss) and a fifth of the command frames reaching the robots are corrupted;
     * ``e-stop``: the operator's e-stop datagram (engage), cleared ``estop_hold_s`` later;
     * ``link-loss``: the radio link dies: no frame reaches the robots, whose own watchdog
       (``robot_timeout_s``) must stop them: the one fault the runtime cannot see.
@@ -348,7 +348,7 @@ class VirtualRobots:
             return []
         p = self.faults.corrupt_commands
         if self.plan.kind == "corrupt-frames" and self.fault_t is not None and now >= self.fault_t:
-            p = max(p, 0.5)
+            p = max(p, 0.2)
         if p <= 0:
             return self.reader.poll()
         try:
@@ -543,8 +543,17 @@ class VirtualRobots:
         """The episode ended and the lingering poses went out."""
         return self.done_t is not None and self.now() >= self.done_t + self.linger_s
 
-    def run(self, duration_s: float | None = None) -> dict[str, Any]:
-        """Loop until the episode ends (or SIGTERM / SIGINT, or ``duration_s`` session s)."""
+    def run(
+        self,
+        duration_s: float | None = None,
+        on_finish: Callable[[dict[str, Any]], None] | None = None,
+        hold_s: float = 0.0,
+    ) -> dict[str, Any]:
+        """Loop until the episode ends (or SIGTERM / SIGINT, or ``duration_s`` session s).
+
+        ``on_finish(result)`` is called as soon as the episode is over; the robots then keep
+        hearing the radio (the runtime's last STOP frames) for ``hold_s`` wall seconds or
+        until a signal, before the port closes."""
         handlers = {}
         if threading.current_thread() is threading.main_thread():
             handlers = {
@@ -561,6 +570,22 @@ class VirtualRobots:
                     break
                 wait = min(self.next_publish - self.now(), 0.01 * self.speedup) / self.speedup
                 select.select(fds, [], [], max(0.0, min(wait, 0.002)))
+            if on_finish is not None:
+                on_finish(self.result())
+            until = time.monotonic() + hold_s
+            while not self.stop_flag and time.monotonic() < until:
+                for frame in self._read_commands(self.now()):
+                    if self.log is not None:
+                        self.log.write(
+                            "frame",
+                            self.now(),
+                            id=frame.robot_id,
+                            seq=frame.seq,
+                            f=frame.f_hz,
+                            b=frame.b_rad,
+                            flags=int(frame.flags),
+                        )
+                select.select(fds, [], [], 0.01)
         finally:
             for s, h in handlers.items():
                 signal.signal(s, h)

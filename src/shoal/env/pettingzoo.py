@@ -13,9 +13,10 @@ evader actions ([E, 1, 2] continuous, [E, 1] discrete).
 
 Spaces
 ------
-* observation: ``Box(float32, (D,))`` with D = ``core.obs_dim(team)``; the bounds are
-  +-max(pool diagonal, pi) (plus a hair for float rounding), which holds every component
-  (positions m, distances m, angles rad, cos/sin) since positions are clamped to the pool.
+* observation: ``Box(float32, (D,))`` with D = ``core.obs_dim(team)`` and per-component bounds
+  (:mod:`shoal.env.bounds`): positions within the pool's half-extents, robot-frame offsets
+  and distances within the pool diagonal, cos/sin in [-1, 1], visible flags and slot masks in
+  [0, 1], headings and bearings in [-pi, pi].
 * action: continuous ``Box(-1, 1, (2,), float32)`` (mapped onto the model's command box by the
   core); discrete (scenario override ``actions="discrete"``) ``Discrete(model.n_discrete)``.
 * state: ``Box(float32, (4N,))``: (x m, y m, cos psi, sin psi) of every robot.
@@ -25,7 +26,11 @@ Episodes
 ``step`` returns (obs, rewards, terminations, truncations, infos), one entry per live agent.
 Every agent's info holds ``pose`` = [x m, y m, psi rad] (np.float32, shape (3,)) after the
 step, ``captured`` (bool: some pursuer is within the capture radius), ``left_pool`` (bool: this
-robot's move would have left the pool) and ``steps`` (decisions so far in the episode).
+robot's move would have left the pool) and ``steps`` (decisions so far in the episode); the
+final step's infos also hold the episode's outcome, ``episode_captured`` (bool) and
+``episode_steps`` (int). Reset infos hold only ``spawn_pose`` (the pose the episode starts
+from), never a step key: wrappers that merge the reset infos of an auto-reset over the final
+step's infos (SuperSuit's vector envs do) keep the outcome.
 All agents end together (capture terminates, ``max_steps`` truncates); after that step
 ``agents`` is ``[]`` and the returned observations are the episode's last ones (not the core's
 auto-reset ones). ``state()`` then still reports the last state until the next ``reset``.
@@ -33,14 +38,24 @@ auto-reset ones). ``state()`` then still reports the last state until the next `
 Seeding
 -------
 ``reset(seed=s)`` reseeds the core (spawns, motion noise, the scripted evader), so equal seeds
-give equal trajectories under equal actions. ``reset()`` without a seed uses the ``seed``
-given to :func:`parallel_env` on the first reset (the core's default seed 0 if that is None
-too) and continues the random streams afterwards.
+give equal trajectories under equal actions. The first ``reset()`` without a seed uses the
+``seed`` given to :func:`parallel_env` or, if that is None, fresh entropy (as Gymnasium and
+PettingZoo do for ``seed=None``: two copies of the env, or two runs of a script, play
+different episodes); later unseeded resets continue the random streams. ``last_seed`` is the
+seed of the latest seeded reset, drawn or given, to replay it.
+
+Rendering
+---------
+``render_mode="rgb_array"``: ``render()`` returns the current frame, RGB [H, W, 3] uint8 (the
+pool, the fish at their poses, the episode's trails so far; after the last step, the final
+poses), drawn by :class:`shoal.robot.drawing.FrameRenderer` (the project's own drawing, also
+``shoal.viz.render_frame``). ``render_mode="human"`` shows the frames in a window, one per
+``reset`` and ``step``; it is listed in ``metadata["render_modes"]`` only where a display
+exists. ``render_mode=None`` (the default): ``render()`` returns None.
 """
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -48,10 +63,15 @@ import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from shoal.env.bounds import observation_bounds, state_bounds
 from shoal.env.core import Policy, PursuitEnv
 from shoal.make import make_env
+from shoal.robot.drawing import FrameRenderer, Window, display_available
 
-__all__ = ["ShoalParallelEnv", "parallel_env"]
+__all__ = ["RENDER_MODES", "ShoalParallelEnv", "parallel_env"]
+
+# what render() can do here: frames always, a window only where there is a display
+RENDER_MODES = ["rgb_array", *(["human"] if display_available() else [])]
 
 
 def _np32(x: torch.Tensor) -> np.ndarray:
@@ -61,15 +81,34 @@ def _np32(x: torch.Tensor) -> np.ndarray:
 class ShoalParallelEnv(ParallelEnv):
     """PettingZoo parallel API over a single :class:`PursuitEnv`; see the module docstring."""
 
-    metadata = {"name": "shoal_pursuit_v1", "render_modes": [], "is_parallelizable": True}
+    metadata = {
+        "name": "shoal_pursuit_v1",
+        "render_modes": RENDER_MODES,
+        "is_parallelizable": True,
+        "render_fps": 2,  # the default scenario's decisions per second; per env: 1 / dt
+    }
 
-    def __init__(self, core: PursuitEnv, seed: int | None = None) -> None:
+    def __init__(
+        self, core: PursuitEnv, seed: int | None = None, render_mode: str | None = None
+    ) -> None:
         if core.num_envs != 1:
             raise ValueError(f"the PettingZoo adapter wraps one env, got num_envs={core.num_envs}")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            why = " (no display found)" if render_mode == "human" else ""
+            raise ValueError(
+                f"render_mode {render_mode!r} is not available here{why}; choose one of "
+                f"{RENDER_MODES} or None"
+            )
         self.core = core
-        self.render_mode = None
+        self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_fps": 1.0 / core.cfg.dt}
         self._seed = seed
         self._first_reset = True
+        self.last_seed: int | None = None
+        self._renderer: FrameRenderer | None = None
+        self._window: Window | None = None
+        self._trail: list[np.ndarray] = []  # positions [N, 2] of the episode so far
+        self._outcome = ""
         P = core.n_pursuers
         self._pursuers = [f"pursuer_{i}" for i in range(P)]
         self.controls_evader = core.controls_evader
@@ -77,13 +116,12 @@ class ShoalParallelEnv(ParallelEnv):
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}  # core agent index
 
-        half = core.half.detach().cpu().numpy().astype(np.float64)
-        diag = float(2 * np.linalg.norm(half))
-        bound = np.float32(max(diag, math.pi) + 1e-3)
-        sbound = np.float32(max(float(half.max()), 1.0) + 1e-3)
+        pool = tuple(core.cfg.pool)
 
         def obs_box(team: str) -> spaces.Box:
-            return spaces.Box(-bound, bound, (core.obs_dim(team),), np.float32)
+            t = core.team(team)
+            low, high = observation_bounds(t.obs_kind, t.n_slots, pool)
+            return spaces.Box(low, high, dtype=np.float32)
 
         def act_space() -> spaces.Space:
             if core.discrete:
@@ -94,7 +132,8 @@ class ShoalParallelEnv(ParallelEnv):
             a: obs_box("evader" if a == "evader_0" else "pursuer") for a in self.possible_agents
         }
         self.action_spaces = {a: act_space() for a in self.possible_agents}
-        self.state_space = spaces.Box(-sbound, sbound, (core.state_dim,), np.float32)
+        low, high = state_bounds(core.n_agents, pool)
+        self.state_space = spaces.Box(low, high, dtype=np.float32)
         self._state: np.ndarray | None = None
 
     # -- spaces -----------------------------------------------------------------------------
@@ -117,23 +156,23 @@ class ShoalParallelEnv(ParallelEnv):
         return out
 
     def _infos(
-        self,
-        pose: torch.Tensor,
-        captured: bool,
-        left: torch.Tensor | None = None,
-        steps: int = 0,
+        self, pose_np: np.ndarray, captured: bool, left: torch.Tensor, steps: int, done: bool
     ) -> dict:
-        pose_np = _np32(pose[0])  # [N, 3]
-        left_np = np.zeros(len(pose_np), bool) if left is None else left[0].cpu().numpy()
-        return {
-            a: {
+        """Step infos per agent; the final step's also carry the episode's outcome."""
+        left_np = left[0].cpu().numpy()
+        out = {}
+        for a, i in self._index.items():
+            info = {
                 "pose": pose_np[i].copy(),
                 "captured": captured,
                 "left_pool": bool(left_np[i]),
                 "steps": steps,
             }
-            for a, i in self._index.items()
-        }
+            if done:
+                info["episode_captured"] = captured
+                info["episode_steps"] = steps
+            out[a] = info
+        return out
 
     def _action(self, agent: str, a: Any) -> np.ndarray | int:
         """One agent's action -> np array (2,) float32 (continuous) or int (discrete)."""
@@ -162,14 +201,31 @@ class ShoalParallelEnv(ParallelEnv):
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
-        """Start an episode. Returns (observations {agent: [D] float32}, infos {agent: dict})."""
+        """Start an episode. Returns (observations {agent: [D] float32}, infos {agent: dict}).
+
+        The infos hold ``spawn_pose`` [x m, y m, psi rad] per agent. ``seed``: see the module
+        docstring (None on the first reset: the constructor's seed, else fresh entropy).
+        """
         if seed is None and self._first_reset:
             seed = self._seed
+            if seed is None:
+                seed = int(np.random.SeedSequence().entropy)  # fresh entropy, as gymnasium
         self._first_reset = False
+        if seed is not None:
+            self.last_seed = seed
         obs, info = self.core.reset(seed=seed)
         self.agents = list(self.possible_agents)
         self._state = None
-        return self._obs_dict(obs), self._infos(info["pose"], False)
+        pose_np = _np32(info["pose"][0])  # [N, 3]
+        if self.render_mode is not None:
+            self._trail = [pose_np[:, :2]]
+            self._outcome = ""
+            self._frame_pose = pose_np
+            self._frame_steps = 0
+        infos = {a: {"spawn_pose": pose_np[i].copy()} for a, i in self._index.items()}
+        if self.render_mode == "human":
+            self.render()
+        return self._obs_dict(obs), infos
 
     def step(
         self, actions: dict[str, Any]
@@ -219,12 +275,20 @@ class ShoalParallelEnv(ParallelEnv):
         rewards = {a: float(rew_np[self._index[a]]) for a in agents}
         terminations = dict.fromkeys(agents, terminated)
         truncations = dict.fromkeys(agents, truncated)
-        all_infos = self._infos(
-            info["pose"], bool(info["captured"][0]), info["left_pool"], int(info["steps"][0])
-        )
+        done = terminated or truncated
+        pose_np = _np32(info["pose"][0])  # [N, 3], after the move (before any auto-reset)
+        captured, steps = bool(info["captured"][0]), int(info["steps"][0])
+        all_infos = self._infos(pose_np, captured, info["left_pool"], steps, done)
         infos = {a: all_infos[a] for a in agents}
-        if terminated or truncated:
+        if done:
             self.agents = []
+        if self.render_mode is not None:
+            self._trail.append(pose_np[:, :2])
+            self._frame_pose, self._frame_steps = pose_np, steps
+            if done:
+                self._outcome = "captured" if captured else "not captured"
+            if self.render_mode == "human":
+                self.render()
         return out_obs, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
@@ -233,27 +297,55 @@ class ShoalParallelEnv(ParallelEnv):
             return self._state
         return _np32(self.core.state()[0])
 
-    def render(self) -> None:
-        """No rendering (``render_modes`` is empty): returns None."""
+    def render(self) -> np.ndarray | None:
+        """The current frame: RGB [H, W, 3] uint8 (``rgb_array``), shown in a window and None
+        (``human``), or None (no ``render_mode``). Before the first reset: None."""
+        if self.render_mode is None or self._first_reset:
+            return None
+        if self._renderer is None:
+            c = self.core.cfg
+            self._renderer = FrameRenderer(
+                self.core.n_pursuers, self.core.n_agents, tuple(c.pool), c.capture_radius
+            )
+        k = self._frame_steps
+        text = f"step {k:3d}/{self.core.cfg.max_steps}   t = {k * self.core.cfg.dt:5.1f} s"
+        if self._outcome:
+            text += f"   {self._outcome}"
+        frame = self._renderer(
+            self._frame_pose,
+            trail=np.stack(self._trail),
+            text=text,
+            captured=self._outcome == "captured",
+        )
+        if self.render_mode == "rgb_array":
+            return frame
+        if self._window is None:
+            self._window = Window(self.metadata["name"])
+        self._window.show(frame)
         return None
 
     def close(self) -> None:
-        """Nothing to release."""
-        pass
+        """Close the render window, if one is open."""
+        if self._window is not None:
+            self._window.close()
+            self._window = None
 
 
 def parallel_env(
     scenario: str = "p2",
     evader: str | Policy = "flee",
     seed: int | None = None,
+    render_mode: str | None = None,
     **overrides: Any,
 ) -> ShoalParallelEnv:
     """A PettingZoo ``ParallelEnv`` for ``scenario`` (``p1``, ``p2``, a YAML path or a config).
 
     ``evader``: a scripted evader's name, a callable (evader observations [E, 1, De] ->
     actions), or ``"agent"`` to make ``evader_0`` a PettingZoo agent. ``seed`` seeds the first
-    ``reset()`` that is given none. ``overrides`` are scenario fields (e.g. ``max_steps=50``,
-    ``actions="discrete"``), validated by :func:`shoal.make.make_env`.
+    ``reset()`` if that is given none (None: fresh entropy). ``render_mode``: None,
+    ``"rgb_array"`` or, where a display exists, ``"human"`` (``metadata["render_modes"]``).
+    ``overrides`` are scenario fields (e.g. ``max_steps=50``, ``actions="discrete"``),
+    validated by :func:`shoal.make.make_env`.
     """
     if "num_envs" in overrides:  # not a scenario field: say what to use instead
         raise ValueError(
@@ -261,4 +353,4 @@ def parallel_env(
             "env; for a batch of envs use shoal.make_env(scenario, num_envs=...)"
         )
     core = make_env(scenario, num_envs=1, evader=evader, **overrides)
-    return ShoalParallelEnv(core, seed=seed)
+    return ShoalParallelEnv(core, seed=seed, render_mode=render_mode)

@@ -14,10 +14,10 @@
 * :func:`fish_shape` and the tail's CPG angles (``fish.py``); the shared record protocol
   :class:`TrajectoryLike`, checks, arena and canvas helpers (``common.py``).
 
-viz reads an episode record by its fields only; it imports shoal.robot and the env's drawing
-module :mod:`shoal.robot.drawing` (where the arena, the fish outline and the frame renderer
-live, so that the env layer can draw without importing viz), but never the evaluation, the
-env core, training or command-line code. Everything renders off-screen on
+viz reads an episode record by its fields only; it imports shoal.robot (whose
+:mod:`shoal.robot.drawing` holds the arena, the fish outline and the frame renderer, so that
+the env's adapters can draw without importing viz) but never the evaluation, environment,
+training or command-line code. Everything renders off-screen on
 matplotlib's Agg canvas. Units are SI: m, rad, s, Hz.
 """
 

@@ -1,7 +1,7 @@
 """What every picture shares: the trajectory record's shape, its checks, the arena, the canvas.
 
 viz reads an episode by its fields only (:class:`TrajectoryLike`), so it never imports the
-evaluation code or the env core that produce one; the arena and the canvas come from
+evaluation code or the environment that produce one; the arena and the canvas come from
 :mod:`shoal.robot.drawing` (re-exported here), which the env's adapters draw with too. Everything
 renders off-screen on
 matplotlib's Agg canvas (``Figure`` + ``FigureCanvasAgg``, no pyplot, no global backend switch,

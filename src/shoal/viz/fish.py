@@ -1,8 +1,8 @@
 """The drawn fish: body outline, tail angles from the CPG, robot colours and labels.
 
 The outline itself (:func:`fish_shape`, its geometry documented there), the colours and labels
-live in :mod:`shoal.robot.drawing` (so the env's adapters can draw without importing viz) and
-are re-exported here.
+live in :mod:`shoal.robot.drawing` (so the env's adapters can draw without importing viz)
+and are re-exported here.
 
 The tail's joint angles come from one :class:`shoal.robot.cpg.CPG` batched over the robots
 (:func:`tail_angles`), driven by each robot's per-step command (:func:`tail_commands`).
@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from shoal.robot.cpg import CPG, CPGParams
 from shoal.robot.drawing import (
     EVADER_COLOR,
     FishShape,
@@ -20,7 +21,6 @@ from shoal.robot.drawing import (
     robot_colors,
     robot_labels,
 )
-from shoal.robot.cpg import CPG, CPGParams
 from shoal.robot.motion import ModelChoice, build_model
 from shoal.viz.common import TrajectoryLike, check_trajectory
 

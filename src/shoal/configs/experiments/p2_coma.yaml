@@ -7,7 +7,7 @@ scenario_overrides: {actions: discrete, boundary_weight: 0.1}
 evader: flee
 algo:
   name: coma
-  params: {hidden: 64, rollout_steps: 16, lr_actor: 0.0005, lr_critic: 0.0005, gamma: 0.99,
+  params: {hidden: 64, rollout_steps: 4, lr_actor: 0.0005, lr_critic: 0.0005, gamma: 0.99,
            td_lambda: 0.8, critic_epochs: 4, minibatches: 4, target_update_interval: 100,
            entropy_coef: 0.01}
 train:

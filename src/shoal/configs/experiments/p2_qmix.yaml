@@ -8,7 +8,7 @@ evader: flee
 algo:
   name: qmix
   params: {hidden: 64, mixer_embed: 32, hyper_hidden: 64, lr: 0.0005, gamma: 0.99,
-           target_update_interval: 200, eps_start: 1.0, eps_final: 0.05, eps_anneal_steps: 50000,
+           target_update_interval: 20, eps_start: 1.0, eps_final: 0.05, eps_anneal_steps: 50000,
            batch_size: 256, buffer_size: 100000, warmup_steps: 2000}
 train:
   total_episodes: 5000

@@ -1,0 +1,103 @@
+"""ONNX export: onnxruntime matches the torch actor on real observations; policy.json says
+what the runtime needs; bad folders are clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from shoal.cli import main
+from shoal.config import load_scenario
+from shoal.deploy.export import (
+    PARITY_TOLERANCE,
+    DeterministicActor,
+    ExportError,
+    load_exported_actor,
+    manifest_scenario,
+    onnx_session,
+    read_manifest,
+    sample_observations,
+)
+from shoal.deploy.runtime import OnnxBackend, TorchBackend
+from shoal.env.core import PursuitEnv
+from shoal.policies.learned import load_policy
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous", "maddpg"])
+def test_onnxruntime_matches_torch_on_real_observations(runs, kind):
+    run, exported = runs[kind]
+    manifest = exported.manifest
+    team = load_policy(run)
+    scenario = manifest_scenario(manifest)
+    # a batch the export never saw: another seed, random play of both teams
+    obs = sample_observations(scenario, team.team_name, batch=32, steps=6, seed=123)
+    module = DeterministicActor(team.actor)
+    with torch.no_grad():
+        ref_action, ref_raw = module(obs)
+        mode = team.actor.mode(obs)  # what evaluation plays
+    sess = onnx_session(exported.out_dir / "actor.onnx")
+    action, raw = sess.run(["action", "raw"], {"obs": obs.numpy()})
+    assert np.abs(raw - ref_raw.numpy()).max() <= PARITY_TOLERANCE
+    if manifest["team"]["discrete"]:
+        assert action.dtype == np.int64 and (action == mode.numpy()).all()
+    else:
+        assert np.abs(action - mode.numpy()).max() <= PARITY_TOLERANCE
+    assert np.abs(action - ref_action.numpy()).max() <= PARITY_TOLERANCE
+    # the parity measured at export, recorded in the manifest
+    par = manifest["parity"]
+    assert par["max_abs_action"] <= PARITY_TOLERANCE and par["max_abs_raw"] <= PARITY_TOLERANCE
+    # the runtime's two backends play the same actions
+    one = obs[:1].numpy()
+    on, tb = (
+        OnnxBackend(exported.out_dir, manifest)(one),
+        TorchBackend(exported.out_dir, manifest)(one),
+    )
+    assert np.abs(on.astype(np.float64) - tb.astype(np.float64)).max() <= PARITY_TOLERANCE
+
+
+@pytest.mark.parametrize("kind", ["discrete", "maddpg"])
+def test_manifest_describes_layout_actions_model_and_limits(runs, kind):
+    run, exported = runs[kind]
+    m = read_manifest(exported.out_dir)
+    assert m == json.loads((exported.out_dir / "policy.json").read_text())
+    scenario = manifest_scenario(m)
+    cfg = load_policy(run).cfg
+    assert scenario == load_scenario(cfg.scenario, cfg.scenario_overrides)
+    team = PursuitEnv(scenario).team("pursuer")
+    obs = m["observation"]
+    assert obs["obs_dim"] == team.obs_dim == m["onnx"]["inputs"][0]["shape"][2]
+    assert sum(b["size"] for b in obs["blocks"]) == obs["obs_dim"]
+    assert m["normalisation"]["kind"] == "none" and m["normalisation"]["inside_graph"]
+    grid = m["action"]["grid"]
+    assert len(grid) == team.model.n_discrete
+    f, b = team.model.cpg_command(torch.arange(len(grid)), team.limits, discrete=True)
+    assert [g["f_hz"] for g in grid] == pytest.approx(f.tolist())
+    assert [g["b_rad"] for g in grid] == pytest.approx(b.tolist())
+    assert m["dt_s"] == scenario.dt and m["model"]["name"] == scenario.model
+    assert m["limits"]["f_range_hz"] == [0.5, 1.2]
+    assert len(m["limits"]["agents"]) == team.n_agents
+    actor = load_exported_actor(exported.out_dir)
+    ref = load_policy(run).actor
+    for (k, v), (k2, v2) in zip(actor.state_dict().items(), ref.state_dict().items(), strict=True):
+        assert k == k2 and torch.equal(v, v2)
+
+
+def test_export_command_and_its_errors(runs, tmp_path, capsys):
+    run, _ = runs["discrete"]
+    assert main(["export", str(run), "--out", str(tmp_path / "exp")]) == 0
+    assert "parity" in capsys.readouterr().out
+    assert {p.name for p in (tmp_path / "exp").iterdir()} == {
+        "actor.onnx",
+        "actor.pt",
+        "policy.json",
+    }
+    assert main(["export", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
+    assert "not a training run folder" in capsys.readouterr().err
+    with pytest.raises(ExportError, match="not a `shoal export` folder"):
+        read_manifest(tmp_path)
+    (tmp_path / "policy.json").write_text('{"format": "other"}')
+    with pytest.raises(ExportError, match="not a shoal-policy manifest"):
+        read_manifest(tmp_path)

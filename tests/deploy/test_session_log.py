@@ -1,0 +1,96 @@
+"""Session logs close the loop: a dry-run's log replays as pictures, and the F_s fit from a
+log of logged commands and pose-differenced velocities recovers the model."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+import torch
+
+from shoal.cli import main
+from shoal.config import load_scenario
+from shoal.deploy.dry_run import dry_run
+from shoal.deploy.link import SerialCommandLink, UdpPoseListener
+from shoal.deploy.session_log import read_session_log, trajectory_from_log, trials_from_logs
+from shoal.deploy.virtual_robot import VirtualRobots
+from shoal.robot.dynamics import ForwardModel, default_forward_model
+from shoal.robot.fit import DataError, fit_dynamics
+from shoal.robot.motion import B_GRID_DEG, F_GRID_HZ
+
+# the CSV path's leave-one-out RMSE on P2's table (docs/robot.md): the bar a log fit meets x2
+CSV_LOO_V, CSV_LOO_OMEGA = 0.0348, 0.0557
+
+
+def test_a_dry_run_log_replays(runs, tmp_path, capsys):
+    rep = dry_run(runs["discrete"][1].out_dir, max_steps=6, in_process=True, workdir=tmp_path)
+    log = rep["runs"][0]["session_log"]
+    traj = trajectory_from_log(read_session_log(log))
+    T = traj.actions.shape[0]
+    assert traj.poses.shape == (T + 1, 4, 3) and T >= 5
+    assert main(["replay", log, "--out", str(tmp_path / "pics")]) == 0
+    assert (tmp_path / "pics" / "trajectory.png").stat().st_size > 0
+    assert (tmp_path / "pics" / "episode.gif").stat().st_size > 0
+    # the robots' ground-truth log replays too
+    truth = trajectory_from_log(read_session_log(rep["runs"][0]["robots_log"]))
+    assert truth.poses.shape[1] == 4
+    (tmp_path / "bad.jsonl").write_text("not json\n")
+    assert main(["replay", str(tmp_path / "bad.jsonl")]) == 2
+    assert "not a shoal session log" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def sweep_log(tmp_path_factory):
+    """Three virtual robots with the model's noise, each sweeping the 28-command grid four
+    times (one command per decision step), in a pool large enough that no wall interferes;
+    a fake clock, so it takes no real time."""
+    tmp = tmp_path_factory.mktemp("sweep")
+    scenario = load_scenario("p2", {"pool": (40.0, 40.0), "max_steps": 1000})
+    clock = type("Clock", (), {"t": 10.0, "__call__": lambda self: self.t})()
+    listener = UdpPoseListener(known_ids={1, 2, 3, 4})
+    ids = {1: 0, 2: 1, 3: 2, 4: 3}
+    world = VirtualRobots(
+        scenario, ids, listener.address, "pty", clock=clock, opponent="stationary",
+        log_path=tmp / "sweep.jsonl", seed=3,
+    )  # fmt: skip
+    # start near the centre (the spawn rule spreads robots over the whole 40 m pool)
+    world.start = torch.tensor([[-3.0, 0.0, 0.0], [0.0, 3.0, 1.0], [3.0, 0.0, 2.0], [0, -3, 0]])
+    link = SerialCommandLink(world.serial_path, rate_hz=1e4, burst=10, clock=clock)
+    grid = [(f, b) for f in F_GRID_HZ for b in B_GRID_DEG]
+    for step in range(4 * len(grid)):
+        for k, rid in enumerate((1, 2, 3)):
+            f, b = grid[(step * 5 + 11 * k) % len(grid)]
+            link.send(rid, f, math.radians(b))
+        time.sleep(0.001)
+        for _ in range(50):  # 0.5 s in 10 ms ticks
+            clock.t += 0.01
+            world.tick()
+            listener.poll()
+    world.close()
+    link.close()
+    listener.close()
+    return tmp / "sweep.jsonl"
+
+
+def test_fit_from_a_log_recovers_the_model(sweep_log, tmp_path, capsys):
+    trials, report = trials_from_logs([sweep_log])
+    assert len(trials) == 28 and report["samples_used"] > 250
+    fit = fit_dynamics(trials, iters=1000, leave_one_out=False)
+    truth = default_forward_model()(trials.f_hz, trials.b_deg)
+    with torch.no_grad():
+        pred = ForwardModel(fit.net)(trials.f_hz, trials.b_deg)
+    err = ((pred - truth) ** 2).mean(0).sqrt()
+    assert float(err[0]) <= 2 * CSV_LOO_V and float(err[1]) <= 2 * CSV_LOO_OMEGA
+    # the command line reports the figures of the CSV path
+    out = tmp_path / "w.pt"
+    args = ["fit-dynamics", "--from-log", str(sweep_log), "--out", str(out), "--iters", "300"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "leave-one-out RMSE" in text and "clean intervals" in text and out.is_file()
+
+
+def test_a_log_without_repeated_commands_is_a_clear_error(runs, tmp_path):
+    rep = dry_run(runs["continuous"][1].out_dir, max_steps=4, in_process=True, workdir=tmp_path)
+    with pytest.raises(DataError, match="at least 6 are needed"):
+        trials_from_logs([rep["runs"][0]["session_log"]])

@@ -1,0 +1,128 @@
+"""Virtual robots: commands over a pty move them by the data-driven model, STOP and their own
+watchdog halt them, poses go out as the tracker's, traffic faults are injected and counted."""
+
+from __future__ import annotations
+
+import math
+import select
+import time
+
+import pytest
+import torch
+
+from shoal.config import load_scenario
+from shoal.deploy.link import SerialCommandLink, UdpPoseListener
+from shoal.deploy.virtual_robot import Faults, VirtualRobots
+from shoal.deploy.wire import Flags
+from shoal.robot.motion import DataDrivenModel, unicycle
+
+IDS = {1: 0, 2: 1, 3: 2, 4: 3}
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 50.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def make(tmp_path, faults=None, **over):
+    scenario = load_scenario("p2", {"sigma_v": 0.0, "sigma_omega": 0.0, **over})
+    clock = FakeClock()
+    listener = UdpPoseListener(known_ids=set(IDS))
+    world = VirtualRobots(
+        scenario, IDS, listener.address, "pty", clock=clock, faults=faults or Faults(),
+        opponent="stationary", log_path=tmp_path / "robots.jsonl",
+    )  # fmt: skip
+    link = SerialCommandLink(world.serial_path, rate_hz=1000, burst=10, clock=clock)
+    return scenario, clock, world, link, listener
+
+
+def drain(listener, timeout=0.3):
+    got, deadline = [], time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if select.select([listener], [], [], 0.02)[0]:
+            got += listener.poll()
+        elif got:
+            break
+    return got
+
+
+def run_for(world, clock, seconds, step=0.01):
+    end = clock.t + seconds
+    while clock.t < end - 1e-9:
+        clock.t += step
+        world.tick()
+
+
+def test_a_command_moves_the_robot_by_the_model(tmp_path):
+    scenario, clock, world, link, listener = make(tmp_path)
+    start = world.spawn.clone()
+    link.send(1, 1.0, math.radians(20.0))
+    time.sleep(0.02)
+    run_for(world, clock, 0.5)
+    model = DataDrivenModel(dt=0.5, sigma_v=0.0, sigma_omega=0.0)
+    action = model.command_to_action(torch.tensor([1.0]), torch.tensor([20.0]))
+    v, w = model.noisy_velocities(action, world.limits, noise=False)  # pursuer factors 1
+    # poses go out as the tracker's (t_s: session time): robot 1 where the model puts it
+    packets = drain(listener)
+    tau = packets[-1].t_s - float(world.t_start[0])  # since the frame arrived
+    assert 0.4 < tau <= 0.5
+    expected = unicycle(start[:1], v[:1], w[:1], tau)
+    last = {r.id: r for r in packets[-1].robots}
+    assert (last[1].x, last[1].y) == pytest.approx(expected[0, :2].tolist(), abs=1e-4)
+    assert (last[2].x, last[2].y) == pytest.approx(start[1, :2].tolist(), abs=1e-5)  # no command
+    assert {r.id for r in packets[-1].robots} == {1, 2, 3, 4}
+    # STOP halts it where it is
+    link.send(1, 0.0, 0.0, flags=Flags.STOP)
+    time.sleep(0.02)
+    run_for(world, clock, 0.02)
+    here = world.poses_at(world.now())[0].clone()
+    run_for(world, clock, 0.5)
+    assert torch.allclose(world.poses_at(world.now())[0], here)
+    res = world.close()
+    assert res["frames_received"] == 2 and res["frames_rejected"] == {}
+    link.close()
+    listener.close()
+
+
+def test_the_robots_own_watchdog_halts_a_robot_that_stops_hearing(tmp_path):
+    scenario, clock, world, link, listener = make(tmp_path)
+    link.send(2, 1.2, 0.0)
+    time.sleep(0.02)
+    run_for(world, clock, 0.5)
+    assert not bool(world.stopped[1])
+    run_for(world, clock, 0.3)  # 0.8 s > 1.5 dt without a frame
+    assert bool(world.stopped[1])
+    world.close()
+    link.close()
+    listener.close()
+
+
+def test_traffic_faults_drop_and_corrupt_datagrams(tmp_path):
+    faults = Faults(drop=0.3, corrupt=0.3, corrupt_commands=0.5)
+    scenario, clock, world, link, listener = make(tmp_path, faults)
+    for k in range(40):
+        link.send(1 + k % 3, 1.0, 0.0)
+        time.sleep(0.002)
+        run_for(world, clock, 0.05)
+    drain(listener)
+    res = world.close()
+    assert res["poses_dropped"] > 0 and res["poses_corrupted"] > 0
+    assert sum(listener.rejected.values()) > 0
+    assert set(listener.rejected) <= {
+        "bad_crc",
+        "bad_type",
+        "bad_version",
+        "short",
+        "long",
+        "bad_field",
+        "non_finite",
+        "duplicate_robot",
+        "unknown_robot",
+    }
+    assert res["commands_corrupted"] > 0 and sum(res["frames_rejected"].values()) > 0
+    assert res["frames_received"] < 40
+    link.close()
+    listener.close()
