@@ -194,6 +194,6 @@ def test_state_dict_round_trip_continues_bitwise_rollout_included():
 
 @pytest.mark.slow
 def test_short_training_run_beats_a_random_team(tmp_path):
-    # 300 wide-net episodes (about 10 s): measured 100 % against the random team's 2 %
+    # 300 wide-net episodes (10-14 s): measured 100 % on seeds 0-2, the random team 2 %
     learned, rand = wide_net_success("p2_mappo", 300, tmp_path / "run")
     assert learned >= rand + 0.3

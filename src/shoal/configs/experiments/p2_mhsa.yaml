@@ -1,11 +1,15 @@
-# The flagship: MARL-MHSA on P2 (3 pursuers, data-driven model with noise), discrete actions.
+# The flagship: MARL-MHSA on P2 (3 pursuers, data-driven model with noise), discrete actions,
+# trained with P2's protocol: against adversarially trained evaders (drawn per episode per env
+# slot from a pool with scripted ones). The learned pool members are shipped
+# (policies/data/adversarial*.pt, made by `shoal selfplay`, docs/robustness.md);
+# adversarial_2 is left out of training so that the evaluation meets an evader it never saw.
 name: p2_mhsa
 seed: 0
 scenario: p2
 # boundary_weight 0.1: 83 % of scripted captures of `flee` happen beyond P2's 2 m area, where
 # the full boundary term (up to 10 per step) teaches pursuers not to chase (docs/learning.md).
 scenario_overrides: {actions: discrete, boundary_weight: 0.1}
-evader: flee
+evader: {adversarial: 0.3, adversarial_1: 0.3, sampling: 0.2, flee: 0.2}
 algo:
   name: mhsa
   params: {hidden: 64, heads: 4, attn_reg: 0.001, gamma: 0.95, tau: 0.01, lr_actor: 0.001,
@@ -20,4 +24,4 @@ train:
   curriculum: true
 eval:
   episodes: 200
-  evaders: [flee, sampling]
+  evaders: [flee, sampling, adversarial, adversarial_1, adversarial_2]
