@@ -54,8 +54,8 @@ from importlib import metadata
 
 import torch
 
-from shoal.env.core import make_env
 from shoal.env.pettingzoo import parallel_env
+from shoal.make import make_env  # names -> policies: the scripted "flee" evader
 
 SIZES = (1, 256, 4096)
 P2_MAX_STEPS = 120

@@ -13,6 +13,13 @@ Reports the capture success of the pursuers against the scripted ``flee`` evader
 training (finished episodes in each batch) and at the end, for the deterministic policy and
 for random actions, over one episode per env (``--eval-envs``, a 95 % Wilson interval).
 
+One run on a 2-core CPU shared with other work (1 torch thread, torch 2.13, torchrl 0.15.0,
+the defaults: 256 envs, p2 with ``boundary_weight=0.1``, seed 0): after 4.0 min of training
+(2.34 M env-steps, 143 iterations) the deterministic policy captured ``flee`` in 94.7 %
+[92.4 %, 96.4 %] of 512 episodes, mean capture 22.5 steps (11.2 s); random actions capture
+0.2 %. With the paper's ``boundary_weight=1.0`` the same run's training capture rate fell to
+0-3 % by 1 M env-steps (the pursuers learn to stay inside the penalty-free disk).
+
 Needs the torchrl extra (``pip install 'shoal[torchrl]'``)::
 
     OMP_NUM_THREADS=1 python examples/torchrl_mappo.py                 # ~5 min on 2 CPU cores

@@ -11,13 +11,14 @@ import torch
 
 from shoal.algos.base import ALGORITHMS, EnvStep, algorithm_class, env_step, make_learner
 from shoal.algos.buffers import Batch
-from shoal.config import ConfigError
+from shoal.config import ConfigError, load_experiment
 from shoal.make import make_env
+from shoal.train.runner import Runner, resume_runner
 
 LEARNERS = sorted(ALGORITHMS)
 REPLAY = [n for n in LEARNERS if not algorithm_class(n).capabilities.on_policy]
 ON_POLICY = [n for n in LEARNERS if algorithm_class(n).capabilities.on_policy]
-# soft (Polyak) target updates; QMIX and COMA copy their targets (tests/algos/test_qmix.py, ..)
+# learners with soft (Polyak) target updates; QMIX and COMA copy theirs (test_qmix.py, test_coma.py)
 POLYAK = [
     n for n in LEARNERS if "tau" in {f.name for f in dataclasses.fields(algorithm_class(n).Config)}
 ]
@@ -233,3 +234,26 @@ def test_on_policy_targets_drop_captures_and_bootstrap_time_outs_from_the_final_
     # it reads the episode's final state, not the auto-reset one that follows it
     assert torch.equal(targets(False, next_state=b.next_state + 3.0), y)
     assert not torch.allclose(targets(False, final_state=final_state + 3.0), y)
+
+
+@pytest.mark.parametrize("name", ["mappo", "coma", "qmix"])
+def test_runner_resume_mid_rollout_or_replay_ends_bitwise_equal(tmp_path, name):
+    # a checkpoint taken mid-rollout (5-step rollouts, stopped after 23 steps) holds the
+    # partial rollout; the resumed run ends with the uninterrupted run's parameters
+    data = {"rollout_steps": 5} if name in ON_POLICY else {"warmup_steps": 40, "batch_size": 16}
+    cfg = load_experiment(
+        f"p2_{name}",
+        {
+            "scenario_overrides": {"max_steps": 15},
+            "train": {"num_envs": 4, "eval_every": 8, "eval_episodes": 4, "time_limit_s": None},
+            "algo": {"params": {"hidden": 16, **data}},
+        },
+    )
+    full = Runner(cfg, tmp_path / "full", progress=False)
+    full.run(max_iterations=33)
+    Runner(cfg, tmp_path / "part", progress=False).run(max_iterations=23)
+    resumed = resume_runner(tmp_path / "part", progress=False)
+    resumed.run(max_iterations=10)
+    a, b = full.learner.state_dict(), resumed.learner.state_dict()
+    assert resumed.env_steps == full.env_steps and resumed.learner.updates == full.learner.updates
+    assert all(torch.equal(a["actor"][k], b["actor"][k]) for k in a["actor"])

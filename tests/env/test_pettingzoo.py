@@ -17,7 +17,7 @@ with warnings.catch_warnings():  # pettingzoo.test imports its deprecated classi
 
 from shoal import viz
 from shoal.env.pettingzoo import parallel_env
-from shoal.robot import drawing
+from shoal.viz import drawing
 
 SCENARIOS = ["p1", "p2"]
 MODES = ["flee", "agent"]

@@ -36,13 +36,16 @@ only in how samples are weighted: uniform over transitions instead of over episo
 Where this differs from the paper's defaults (GRU agents on observation, last action and
 agent ID; epsilon 1 -> 0.05 over 50k steps; target networks copied every 200 episodes; a
 replay of 5000 episodes sampled 32 episodes at a time; RMSprop lr 5e-4, alpha 0.99; gamma
-0.99; mixer embedding 32, hypernetwork hidden 64): the utilities are MLPs (above); the target
-networks are copied every 20 *updates* (one update per batched env step of 32 envs, so about
-every 8 p2 episodes), since each copy is one more Bellman backup and p2's budget is about
-12k updates: on the wide-net task, 300 episodes reached 13 % capture with copies every 200
-updates, 49 % every 50 and 99 % every 20 (seed 0); the replay holds 100k transitions (about
-1300 p2 episodes) sampled 256 at a time; the optimiser is Adam at lr 5e-4 (pymarl2's choice
-too). The epsilon schedule, gamma, lr, mixer and hypernetwork sizes are the paper's.
+0.99; mixer embedding 32, hypernetwork hidden 64): the utilities are MLPs (above); the
+target networks are copied every 20 *updates* (one update per batched env step of 32 envs:
+every 5-15 p2 episodes, where the paper's 200 episodes are about 300 updates), since each
+copy is one more Bellman backup and p2's budget is only about 7k updates: on the wide-net
+task 300 episodes reached 23 % capture with copies every 200 updates, 100 % every 50 and
+87 % every 20 (seed 0); on p2 (5000 episodes, seed 0) copies every 20 reached 100 % at 1500
+episodes, every 200 at 4500, both 99.5-100 % at the end. The replay holds 100k transitions
+(about 2000 p2 episodes) sampled 256 at a time; the optimiser is Adam at lr 5e-4
+(pymarl2's choice too). The epsilon schedule, gamma, lr, mixer and hypernetwork sizes are
+the paper's.
 """
 
 from __future__ import annotations
@@ -103,7 +106,7 @@ class QMIX:
         """Hyper-parameters (and the replay settings of :class:`ReplaySettings`)."""
 
         batch_size: int = 256
-        buffer_size: int = 100_000
+        buffer_size: int = 100_000  # transitions (about 2000 p2 episodes)
         hidden: int = 64
         mixer_embed: int = 32
         hyper_hidden: int = 64

@@ -48,7 +48,7 @@ Rendering
 ---------
 ``render_mode="rgb_array"``: ``render()`` returns the current frame, RGB [H, W, 3] uint8 (the
 pool, the fish at their poses, the episode's trails so far; after the last step, the final
-poses), drawn by :class:`shoal.robot.drawing.FrameRenderer` (the project's own drawing, also
+poses), drawn by :class:`shoal.viz.drawing.FrameRenderer` (the project's own drawing, also
 ``shoal.viz.render_frame``). ``render_mode="human"`` shows the frames in a window, one per
 ``reset`` and ``step``; it is listed in ``metadata["render_modes"]`` only where a display
 exists. ``render_mode=None`` (the default): ``render()`` returns None.
@@ -66,7 +66,7 @@ from pettingzoo import ParallelEnv
 from shoal.env.bounds import observation_bounds, state_bounds
 from shoal.env.core import Policy, PursuitEnv
 from shoal.make import make_env
-from shoal.robot.drawing import FrameRenderer, Window, display_available
+from shoal.viz.drawing import FrameRenderer, Window, display_available
 
 __all__ = ["RENDER_MODES", "ShoalParallelEnv", "parallel_env"]
 
@@ -108,6 +108,8 @@ class ShoalParallelEnv(ParallelEnv):
         self._renderer: FrameRenderer | None = None
         self._window: Window | None = None
         self._trail: list[np.ndarray] = []  # positions [N, 2] of the episode so far
+        self._frame_pose = np.zeros((core.n_agents, 3), np.float32)  # what render() draws
+        self._frame_steps = 0
         self._outcome = ""
         P = core.n_pursuers
         self._pursuers = [f"pursuer_{i}" for i in range(P)]

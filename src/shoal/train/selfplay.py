@@ -50,9 +50,7 @@ def run_phase(
     evaluation; returns its eval.json. A finished phase (eval.json present) is read back."""
     saved = run_dir / "config.yaml"
     if saved.is_file() and to_dict(load_experiment(saved)) != to_dict(cfg):
-        raise ValueError(
-            f"{run_dir} holds a run with other settings ({saved}); use another --out"
-        )
+        raise ValueError(f"{run_dir} holds a run with other settings ({saved}); use another --out")
     done = run_dir / "eval.json"
     if done.is_file():
         return json.loads(done.read_text())

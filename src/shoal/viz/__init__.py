@@ -15,13 +15,13 @@
   :class:`TrajectoryLike`, checks, arena and canvas helpers (``common.py``).
 
 viz reads an episode record by its fields only; it imports shoal.robot (whose
-:mod:`shoal.robot.drawing` holds the arena, the fish outline and the frame renderer, so that
+:mod:`shoal.viz.drawing` holds the arena, the fish outline and the frame renderer, so that
 the env's adapters can draw without importing viz) but never the evaluation, environment,
 training or command-line code. Everything renders off-screen on
 matplotlib's Agg canvas. Units are SI: m, rad, s, Hz.
 """
 
-from shoal.robot.drawing import FrameRenderer, render_frame
+from shoal.viz.drawing import FrameRenderer, render_frame
 from shoal.viz.animation import animate_episode, frame_times
 from shoal.viz.common import TrajectoryLike
 from shoal.viz.curves import plot_crossplay, plot_learning_curve

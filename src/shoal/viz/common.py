@@ -2,7 +2,7 @@
 
 viz reads an episode by its fields only (:class:`TrajectoryLike`), so it never imports the
 evaluation code or the environment that produce one; the arena and the canvas come from
-:mod:`shoal.robot.drawing` (re-exported here), which the env's adapters draw with too. Everything
+:mod:`shoal.viz.drawing` (re-exported here), which the env's adapters draw with too. Everything
 renders off-screen on
 matplotlib's Agg canvas (``Figure`` + ``FigureCanvasAgg``, no pyplot, no global backend switch,
 never ``show``). Units are SI: m, rad, s.
@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from matplotlib.figure import Figure
 
-from shoal.robot.drawing import OPERATIONAL_RADIUS_M, draw_arena, new_figure, to_numpy
+from shoal.viz.drawing import OPERATIONAL_RADIUS_M, draw_arena, new_figure, to_numpy
 
 __all__ = [
     "OPERATIONAL_RADIUS_M",

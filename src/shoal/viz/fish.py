@@ -1,7 +1,7 @@
 """The drawn fish: body outline, tail angles from the CPG, robot colours and labels.
 
 The outline itself (:func:`fish_shape`, its geometry documented there), the colours and labels
-live in :mod:`shoal.robot.drawing` (so the env's adapters can draw without importing viz)
+live in :mod:`shoal.viz.drawing` (so the env's adapters can draw without importing viz)
 and are re-exported here.
 
 The tail's joint angles come from one :class:`shoal.robot.cpg.CPG` batched over the robots
@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from shoal.robot.cpg import CPG, CPGParams
-from shoal.robot.drawing import (
+from shoal.viz.drawing import (
     EVADER_COLOR,
     FishShape,
     fish_shape,

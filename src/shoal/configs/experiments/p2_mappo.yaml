@@ -19,4 +19,4 @@ train:
   curriculum: true
 eval:
   episodes: 200
-  evaders: [flee, sampling]
+  evaders: [flee, sampling, adversarial]

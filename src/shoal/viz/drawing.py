@@ -1,10 +1,10 @@
 """How the robots and their pool are drawn: the pieces every picture shares, one frame as RGB.
 
-They live with the robot models, below both the env and :mod:`shoal.viz`, so that the env's
-adapters can render (PettingZoo ``render_mode="rgb_array"``) without importing viz (which sits
-above the env) and viz without importing the env; :mod:`shoal.viz` re-exports them
-(``shoal.viz.fish_shape``, ``shoal.viz.render_frame``, ...), so each exists once. Nothing
-here knows the env: a frame is drawn from poses.
+:mod:`shoal.viz` sits below the env in the import layers (it reads records and draws; it
+never imports the env), so the env's adapters render with this module (PettingZoo
+``render_mode="rgb_array"``); :mod:`shoal.viz` re-exports its pieces (``shoal.viz.fish_shape``,
+``shoal.viz.render_frame``, ...), so each exists once. Nothing here knows the env: a frame
+is drawn from poses.
 
 * :func:`draw_arena`: the pool (width x height m, centred at the origin) and P2's operational
   area |p| = 2 m (dashed) on a matplotlib axes.
