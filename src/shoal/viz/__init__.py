@@ -21,10 +21,10 @@ training or command-line code. Everything renders off-screen on
 matplotlib's Agg canvas. Units are SI: m, rad, s, Hz.
 """
 
-from shoal.viz.drawing import FrameRenderer, render_frame
 from shoal.viz.animation import animate_episode, frame_times
 from shoal.viz.common import TrajectoryLike
 from shoal.viz.curves import plot_crossplay, plot_learning_curve
+from shoal.viz.drawing import FrameRenderer, render_frame
 from shoal.viz.fish import (
     EVADER_COLOR,
     FishShape,

@@ -14,6 +14,8 @@ import numpy as np
 import torch
 
 from shoal.robot.cpg import CPG, CPGParams
+from shoal.robot.motion import ModelChoice, build_model
+from shoal.viz.common import TrajectoryLike, check_trajectory
 from shoal.viz.drawing import (
     EVADER_COLOR,
     FishShape,
@@ -21,8 +23,6 @@ from shoal.viz.drawing import (
     robot_colors,
     robot_labels,
 )
-from shoal.robot.motion import ModelChoice, build_model
-from shoal.viz.common import TrajectoryLike, check_trajectory
 
 __all__ = [
     "EVADER_COLOR",
