@@ -6,7 +6,8 @@ evader, with equal weights: the uniform meta-strategy of fictitious play), then 
 best-response evader against those frozen pursuers and adds it to the pool. Every phase is a
 normal run folder (``DIR/round<k>/pursuers``, ``DIR/round<k>/evader``); a phase that has its
 ``eval.json`` is done, one with only a checkpoint is resumed, so the whole command can be
-stopped and restarted at any point. At the end (and after every round) it writes the
+stopped and restarted at any point. Phases run without a time limit (their results do not
+depend on the machine's load), to their configs' episode budgets. At the end (and after every round) it writes the
 cross-play matrix (every pursuer generation against every evader generation and the initial
 pool's members, capture rate) as ``crossplay.json`` and ``crossplay.png``, each round's
 learning curves, and ``evader_latest.pt`` (the last evader's actor, usable as
@@ -81,12 +82,19 @@ class SelfPlayPlan:
 
 
 def _pursuer_cfg(plan: SelfPlayPlan, k: int, pool: list[str]) -> ExperimentConfig:
-    over = {**plan.pursuer_overrides, "seed": plan.seed + 100 * k, "evader": list(pool)}
+    # no time limit: a phase's result must not depend on how busy the machine was
+    over = {
+        "train.time_limit_s": None,
+        **plan.pursuer_overrides,
+        "seed": plan.seed + 100 * k,
+        "evader": list(pool),
+    }
     return load_experiment(plan.pursuer_config, over)
 
 
 def _evader_cfg(plan: SelfPlayPlan, k: int, pursuers: Path, scenario: dict) -> ExperimentConfig:
     over = {
+        "train.time_limit_s": None,
         **plan.evader_overrides,
         "seed": plan.seed + 100 * k + 1,
         "scenario_overrides": scenario,
