@@ -147,7 +147,11 @@ class StrictLoader(yaml.SafeLoader):
 def yaml_text(text: str, source: str) -> Any:
     """Parse YAML ``text`` safely (duplicate keys refused); ConfigError naming ``source``."""
     try:
-        return yaml.load(text, Loader=StrictLoader)  # a SafeLoader subclass: safe
+        loader = StrictLoader(text)  # a SafeLoader subclass: builds plain data only
+        try:
+            return loader.get_single_data()
+        finally:
+            loader.dispose()
     except _DuplicateKey as exc:
         raise ConfigError(
             f"{source}: duplicate key {exc.key!r} (line {exc.line}); each key may appear once"

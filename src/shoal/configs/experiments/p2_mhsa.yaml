@@ -9,7 +9,7 @@ scenario: p2
 # boundary_weight 0.1: 83 % of scripted captures of `flee` happen beyond P2's 2 m area, where
 # the full boundary term (up to 10 per step) teaches pursuers not to chase (docs/learning.md).
 scenario_overrides: {actions: discrete, boundary_weight: 0.1}
-evader: {adversarial: 0.3, adversarial_1: 0.3, sampling: 0.2, flee: 0.2}
+evader: {adversarial: 0.25, adversarial_1: 0.25, sampling: 0.25, flee: 0.25}
 algo:
   name: mhsa
   params: {hidden: 64, heads: 4, attn_reg: 0.001, gamma: 0.95, tau: 0.01, lr_actor: 0.001,
