@@ -10,8 +10,8 @@ stopped and restarted at any point. Phases run without a time limit (their resul
 depend on the machine's load), to their configs' episode budgets. At the end (and after
 every round) it writes the cross-play matrix (every pursuer generation against every evader
 generation and the initial pool's members, capture rate) as ``crossplay.json`` and
-``crossplay.png``, each round's learning curves, and ``evader_latest.pt`` (the last evader's actor, usable as
-``evader=DIR/evader_latest.pt``).
+``crossplay.png``, each round's learning curves, and ``evader_latest.pt`` (the last
+evader's actor, usable as ``evader=DIR/evader_latest.pt``).
 
 ``exploit`` trains a fresh best-response evader from scratch against a frozen team (a run
 folder or a scripted team) with a fixed budget and reports the team's capture rate against it:
