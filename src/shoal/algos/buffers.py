@@ -289,6 +289,15 @@ class RolloutBuffer:
             self.data[k][self.pos] = items[k].detach().to(self.data[k].dtype).cpu()
         self.pos += 1
 
+    def update(self, learn: Callable[[Any], dict[str, float]]) -> dict[str, float]:
+        """{} until the rollout is full; then ``learn(self.data)`` once, and the rollout is
+        cleared. Returns the losses."""
+        if not self.full:
+            return {}
+        losses = learn(self.data)
+        self.clear()
+        return losses
+
     def clear(self) -> None:
         """Forget the held steps (the tensors are reused)."""
         self.pos = 0

@@ -215,11 +215,7 @@ class COMA:
 
     def update(self) -> dict[str, float]:
         """{} until the rollout is full; then the critic and actor steps, rollout cleared."""
-        if not self.rollout.full:
-            return {}
-        losses = self.learn(self.rollout.data)
-        self.rollout.clear()
-        return losses
+        return self.rollout.update(self.learn)
 
     # -- learning -----------------------------------------------------------------------------
 

@@ -254,11 +254,7 @@ class MAPPO:
 
     def update(self) -> dict[str, float]:
         """{} until the rollout is full; then the PPO epochs on it, and the rollout cleared."""
-        if not self.rollout.full:
-            return {}
-        losses = self.learn(self.rollout.data)
-        self.rollout.clear()
-        return losses
+        return self.rollout.update(self.learn)
 
     # -- learning -----------------------------------------------------------------------------
 
