@@ -1,4 +1,4 @@
-"""``shoal bench``: the papers' comparisons as method x seed matrices, locally or on Ray (SPEC 5, 7).
+"""``shoal bench``: the papers' comparisons as method x seed matrices, local or on Ray (SPEC 5, 7).
 
 Suites
 ------
@@ -105,8 +105,9 @@ class BenchError(RuntimeError):
 
 @dataclass(frozen=True)
 class Budget:
-    """How long each learned cell trains: experiment overrides per scenario (p1, p2), and the
-    label every output carries (``quick`` or ``full``)."""
+    """How long each learned cell trains: experiment overrides per scenario (``p1``, ``p2``)
+    and, on top of them, per experiment config (``p2_mappo``, ...), and the label every
+    output carries (``quick`` or ``full``)."""
 
     name: str
     overrides: dict[str, dict[str, Any]]
@@ -216,7 +217,8 @@ def _learned_cell(
         "seed": seed,
         "eval.evaders": list(evaders),
         **extra,
-        **budget.overrides[base.scenario],
+        **budget.overrides.get(base.scenario, {}),
+        **budget.overrides.get(config, {}),
     }
     if n is not None:
         over["scenario_overrides.n_pursuers"] = n
@@ -236,9 +238,7 @@ def _learned_cell(
     return Cell(suite, label, seed, key, scen.n_pursuers, evaders, config=config, overrides=over)
 
 
-def _scripted_cell(
-    suite: str, team: str, seed: int, ref: Any, evaders: tuple[str, ...]
-) -> Cell:
+def _scripted_cell(suite: str, team: str, seed: int, ref: Any, evaders: tuple[str, ...]) -> Cell:
     scen = load_scenario(ref.scenario, ref.scenario_overrides)
     return Cell(
         suite,
@@ -265,7 +265,7 @@ def plan(
     if suite in ("p2-table", "scaling"):
         pool = load_experiment(PROTOCOL_CONFIG).evader
         extra = {"evader": pool}
-        ref = load_experiment(PROTOCOL_CONFIG, budget.overrides["p2"])
+        ref = load_experiment(PROTOCOL_CONFIG, budget.overrides.get("p2", {}))
         sizes: tuple[int | None, ...] = SCALING_SIZES if suite == "scaling" else (None,)
         for label in picked:
             for n in sizes:
@@ -281,7 +281,7 @@ def plan(
                         cells.append(_scripted_cell(suite, label, seed, ref, P2_EVADERS))
     else:
         evaders = tuple(EVADERS)
-        ref = load_experiment(P1_REFERENCE_CONFIG, budget.overrides["p1"])
+        ref = load_experiment(P1_REFERENCE_CONFIG, budget.overrides.get("p1", {}))
         for label in picked:
             for seed in range(seeds):
                 if label in P1_METHODS:
@@ -397,8 +397,8 @@ def _run_local(
             for fut in as_completed(futures):
                 exc = fut.exception()
                 done(futures[fut], None if exc else fut.result(), exc)
-        except KeyboardInterrupt:
-            # the cells got the SIGINT too: each running one saves its checkpoint and stops
+        except (KeyboardInterrupt, Interrupted):
+            # a Ctrl-C reaches the cells too: each running one saves its checkpoint and stops
             for fut in futures:
                 fut.cancel()
             raise Interrupted(f"{root} (the running cells saved their checkpoints)") from None
@@ -439,7 +439,7 @@ def _run_ray(
                     done(cell, ray.get(ref), None)
                 except ray.exceptions.RayTaskError as exc:
                     done(cell, None, exc.as_instanceof_cause())
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Interrupted):
         for ref in pending:
             ray.cancel(ref)  # a KeyboardInterrupt in the task: the cell checkpoints and stops
         raise Interrupted(f"{root} (the running cells saved their checkpoints)") from None
@@ -539,7 +539,9 @@ def run_bench(
 # -- statistics --------------------------------------------------------------------------------
 
 
-def t_interval(values: list[float], level: float = 0.95) -> tuple[float, float | None, float | None]:
+def t_interval(
+    values: list[float], level: float = 0.95
+) -> tuple[float, float | None, float | None]:
     """(mean, lo, hi): the mean and its Student-t interval over ``values`` (n-1 degrees of
     freedom); lo and hi are None with fewer than two values."""
     n = len(values)
@@ -651,17 +653,20 @@ def _success(rs: list[dict[str, Any]], evader: str) -> str:
 def _convergence(rs: list[dict[str, Any]]) -> str:
     if rs[0]["cell"]["config"] is None:
         return "-"
-    return _fmt([float(r["episodes_to_convergence"]) for r in rs if r["episodes_to_convergence"]], 1.0, 0)
+    return _fmt(
+        [float(r["episodes_to_convergence"]) for r in rs if r["episodes_to_convergence"]], 1.0, 0
+    )
 
 
 def _header(suite: str, budget: Budget, records: list[dict[str, Any]]) -> list[str]:
     seeds = sorted({r["cell"]["seed"] for r in records})
     label = budget.name.upper()
     lines = [f"# shoal bench: {suite} ({label} budget)", ""]
+    note = budget.note or "a small budget to check the plumbing, not results"
     if budget.name != "full":
-        lines += [f"**{label} budget** - {budget.note}.", ""]
+        lines += [f"**{label} budget**: {note}.", ""]
     else:
-        lines += [f"Budget: {budget.note}.", ""]
+        lines += [f"Budget: {note}.", ""]
     lines += [
         f"Seeds: {', '.join(map(str, seeds))} ({len(seeds)}). Each figure is the mean over "
         "seeds with, from two seeds on, its 95 % Student-t interval over seeds "
@@ -682,15 +687,17 @@ def _wall(rs: list[dict[str, Any]]) -> str:
 def report_p2(budget: Budget, records: list[dict[str, Any]], curves: list[str]) -> str:
     """report.md of the p2-table suite."""
     groups = _groups(records)
-    first = records[0]["cell"]
-    pool = next((r["cell"]["overrides"].get("evader") for r in records if r["cell"]["config"]), None)
+    pool = next(
+        (r["cell"]["overrides"].get("evader") for r in records if r["cell"]["config"]), None
+    )
     lines = _header("p2-table", budget, records)
+    episodes = sorted({r["evaders"][e]["episodes"] for r in records for e in P2_EVADERS})
     lines += [
-        f"P2's protocol: every learned team trains against the evader pool of "
+        "P2's protocol: every learned team trains against the evader pool of "
         f"configs/experiments/{PROTOCOL_CONFIG}.yaml (`{json.dumps(pool)}`) and is evaluated "
-        f"against {', '.join(f'`{e}`' for e in P2_EVADERS)} ({first['episodes'] if first['config'] is None else ''}"
-        f"{'' if first['config'] is None else first['overrides'].get('eval.episodes', 'the config')} "
-        "episodes each). voronoi and pronav are scripted reference rows (not trained).",
+        f"against {', '.join(f'`{e}`' for e in P2_EVADERS)} "
+        f"({'/'.join(map(str, episodes))} episodes each). voronoi and pronav are scripted "
+        "reference rows (evaluated, not trained).",
         "",
         "## P2's table: against the adversarial evader",
         "",
@@ -721,7 +728,11 @@ def report_p2(budget: Budget, records: list[dict[str, Any]], curves: list[str]) 
     ]
     for (method, _), rs in groups.items():
         lines.append(f"| {method} | " + " | ".join(_success(rs, e) for e in P2_EVADERS) + " |")
-    lines += ["", "## P2's claim: MARL-MHSA above every baseline against the adversarial evader", ""]
+    lines += [
+        "",
+        "## P2's claim: MARL-MHSA above every baseline against the adversarial evader",
+        "",
+    ]
     lines += [_claim(groups), ""]
     lines += _curve_lines(curves)
     return "\n".join(lines) + "\n"
@@ -746,7 +757,8 @@ def _claim(groups: dict[tuple[str, int], list[dict[str, Any]]]) -> str:
         )
     return (
         "Does not hold here: MARL-MHSA's interval does not lie above those of "
-        f"{', '.join(not_beaten)}" + (f" (it does above {', '.join(beaten)})" if beaten else "")
+        f"{', '.join(not_beaten)}"
+        + (f" (it does above {', '.join(beaten)})" if beaten else "")
         + ". See the learning curves."
     )
 
@@ -895,7 +907,7 @@ def marl_eval_data(suite: str, budget: str, records: list[dict[str, Any]]) -> di
     ``{env: {task: {algo: {"run_<seed>": {"step_<k>": {"step_count": int, metric: [..]},
     ..., "absolute_metrics": {metric: [..]}}}}}}``.
 
-    env ``shoal-<scenario>-<suite>[-<budget>]`` (lower case: marl-eval lower-cases the names it
+    env ``shoal-<suite>[-<budget>]`` (lower case: marl-eval lower-cases the names it
     looks up); one task per (team size, final evader), ``<N>v1-vs-<evader>``; algos: the
     learned methods (scripted teams have no learning curve). The steps are the periodic
     evaluations (env steps; success against the training opponents, one value per
@@ -906,8 +918,7 @@ def marl_eval_data(suite: str, budget: str, records: list[dict[str, Any]]) -> di
     if not learned:
         return {}
     k = min(len(r["curve"]) for r in learned)
-    scenario = "p1" if suite == "p1-scripted" else "p2"
-    env = f"shoal-{scenario}-{suite}" + ("" if budget == "full" else f"-{budget}")
+    env = f"shoal-{suite}" + ("" if budget == "full" else f"-{budget}")
     data: dict[str, Any] = {env: {}}
     for r in learned:
         c = r["cell"]

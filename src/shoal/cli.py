@@ -1,7 +1,7 @@
 """The ``shoal`` command line: parses, checks, calls the library, prints. Nothing else.
 
-Commands: train, eval, render, export-evader, simulate, calibrate, fit-dynamics, and the
-deployment ones: export, deploy, virtual-robot, dry-run, replay.
+Commands: train, eval, render, export-evader, simulate, calibrate, fit-dynamics, selfplay,
+exploit, bench, and the deployment ones: export, deploy, virtual-robot, dry-run, replay.
 Every command validates its input first; bad input (an unknown option value, a scenario
 override naming an unknown key, a malformed ``key=value``, an output path that cannot be
 written) prints one line ``shoal: error: ...`` on stderr and exits with status 2 before any
@@ -22,6 +22,7 @@ from typing import Any
 
 import torch
 
+from shoal.bench import BACKENDS, BUDGETS, SUITES, BenchError, run_bench
 from shoal.calibrate import replace_section, run_calibration
 from shoal.checkpoint import CheckpointError, atomic_write, inside_package
 from shoal.config import (
@@ -58,10 +59,11 @@ from shoal.train.selfplay import (
     EXPLOIT_BUDGET_EPISODES,
     Interrupted,
     SelfPlayPlan,
+    crossplay,
     exploit,
     selfplay,
 )
-from shoal.viz import animate_episode, plot_trajectory
+from shoal.viz import animate_episode, plot_crossplay, plot_trajectory
 
 EXIT_BAD_INPUT = 2
 
@@ -547,6 +549,40 @@ def cmd_exploit(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- bench: the papers' comparisons (the work is in shoal.bench) --------------------------------
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Run (or continue) a benchmark suite; print where its tables and pictures are."""
+    out = Path(args.out)
+    try:
+        _writable_target(out, "--out", is_dir=True)
+        _check_positive("--seeds", args.seeds)
+        _check_positive("--jobs", args.jobs)
+        if args.address and args.backend != "ray":
+            raise BadInput("--address joins a Ray cluster: use it with --backend ray")
+        methods = [m for m in args.methods.split(",") if m.strip()] if args.methods else None
+        res = run_bench(
+            args.suite,
+            out,
+            seeds=args.seeds,
+            budget=args.budget,
+            backend=args.backend,
+            address=args.address,
+            methods=methods,
+            jobs=args.jobs,
+        )
+    except Interrupted as exc:
+        print(f"interrupted in {exc}; continue with the same command (it resumes)")
+        return 0
+    except (BadInput, BenchError, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
+        return _fail(_one_line(exc))
+    print(f"{len(res['ran'])} cell(s) run, {len(res['skipped'])} already done")
+    for name, path in res["outputs"].items():
+        print(f"  {name:<22} {path}")
+    return 0
+
+
 # -- deployment: export, deploy, virtual-robot, dry-run, replay (the work is in shoal.deploy) --
 
 
@@ -711,6 +747,36 @@ def cmd_replay(args: argparse.Namespace) -> int:
     print(f"trajectory: {png}")
     if not args.no_gif:
         print(f"animation:  {animate_episode(traj, out / 'episode.gif', title=title)}")
+    return 0
+
+
+def cmd_crossplay(args: argparse.Namespace) -> int:
+    """Capture rate of every named pursuer team against every named evader: JSON + heat-map."""
+    out = Path(args.out)
+    try:
+        _writable_target(out, "--out", is_dir=True)
+        _check_positive("--episodes", args.episodes)
+        pursuers = [p.strip() for p in args.pursuers.split(",") if p.strip()]
+        evaders = [e.strip() for e in args.evaders.split(",") if e.strip()]
+        if not pursuers or not evaders:
+            raise BadInput("--pursuers and --evaders each need at least one name")
+        cfg = load_experiment(args.config, _overrides(args.overrides))
+        for e in evaders:  # every name resolves before any episode is played
+            env_factory(cfg.scenario, cfg.scenario_overrides, evader=e)
+        res = crossplay(
+            [(p, p) for p in pursuers], [(e, e) for e in evaders], cfg, args.episodes, args.seed
+        )
+    except (BadInput, ConfigError, CheckpointError, ValueError) as exc:
+        return _fail(_one_line(exc))
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / "crossplay.json", lambda p: p.write_text(json.dumps(res, indent=2)))
+    plot_crossplay(
+        res["capture_rate"], pursuers, evaders, out / "crossplay.png", title="capture rate"
+    )
+    for name, row in zip(pursuers, res["capture_rate"], strict=True):
+        cells = "  ".join(f"{e[-18:]}: {v:.1%}" for e, v in zip(evaders, row, strict=True))
+        print(f"{name}: {cells}")
+    print(f"-> {out}/crossplay.json, {out}/crossplay.png")
     return 0
 
 
@@ -934,6 +1000,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_selfplay)
 
     p = sub.add_parser(
+        "crossplay", help="capture rate of pursuer teams x evaders: crossplay.json + heat-map"
+    )
+    p.add_argument("--pursuers", required=True, help="comma-separated run folders / team names")
+    p.add_argument("--evaders", required=True, help="comma-separated evader specs")
+    p.add_argument("--config", default="p2_mhsa", help="experiment whose scenario is played")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="experiment fields")
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--seed", type=int, default=30_000)
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=cmd_crossplay)
+
+    p = sub.add_parser(
         "exploit",
         help="exploitability: capture rate against a best-response evader trained from scratch",
     )
@@ -950,6 +1028,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="folder of the evader's run (default runs/exploit-<team>)")
     p.add_argument("--json", help="write the result to this JSON file")
     p.set_defaults(func=cmd_exploit)
+
+    p = sub.add_parser(
+        "bench",
+        help="benchmark suites: P2's table, the scaling study, P1's scripted comparison",
+    )
+    p.add_argument("--suite", required=True, choices=SUITES)
+    p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per method (default 3)")
+    p.add_argument(
+        "--budget",
+        choices=list(BUDGETS),
+        default="full",
+        help="full: each config's episode budget; quick: small budgets, minutes (labelled)",
+    )
+    p.add_argument("--backend", choices=BACKENDS, default="local")
+    p.add_argument("--address", help="Ray cluster to join (e.g. HEAD:6379 or auto)")
+    p.add_argument("--methods", help="only these rows, comma-separated (e.g. MARL-MHSA,MAPPO)")
+    p.add_argument("--jobs", type=int, default=1, help="local: cells at a time (default 1)")
+    p.add_argument("--out", required=True, help="bench folder (rerun to resume)")
+    p.set_defaults(func=cmd_bench)
     _add_deploy_parsers(sub)
     return parser
 

@@ -88,3 +88,17 @@ def test_exploit_command_line_errors(tmp_path, capsys):
     assert "not a run folder nor a scripted team" in capsys.readouterr().err
     assert main(["exploit", "voronoi", "--budget-episodes", "0", "--out", str(tmp_path)]) == 2
     assert not (tmp_path / "evader").exists()
+
+
+def test_crossplay_command_writes_the_matrix(tmp_path):
+    out = tmp_path / "cp"
+    argv = ["crossplay", "--pursuers", "voronoi,random", "--evaders", "stationary,random"]
+    assert (
+        main([*argv, "--episodes", "6", "--out", str(out), "scenario_overrides.max_steps=20"]) == 0
+    )
+    res = json.loads((out / "crossplay.json").read_text())
+    assert res["pursuers"] == ["voronoi", "random"] and res["evaders"] == ["stationary", "random"]
+    rates = res["capture_rate"]
+    assert rates[0][0] == 1.0  # every scripted team catches a stationary evader
+    assert rates[0][0] >= rates[1][0]
+    assert (out / "crossplay.png").stat().st_size > 0

@@ -1,15 +1,18 @@
 # The flagship: MARL-MHSA on P2 (3 pursuers, data-driven model with noise), discrete actions,
 # trained with P2's protocol: against adversarially trained evaders (drawn per episode per env
 # slot from a pool with scripted ones). The learned pool members are shipped
-# (policies/data/adversarial*.pt, made by `shoal selfplay`, docs/robustness.md);
-# adversarial_2 is left out of training so that the evaluation meets an evader it never saw.
+# (policies/data/adversarial*.pt, three best responses made by `shoal selfplay` with seeds
+# 0-2, docs/robustness.md). With adversarial_2 held out of the pool, seed 0 caught it in only
+# 4.4 % of 500 episodes (and the other two in 100 %): learned teams overfit the evaders they
+# met, so every shipped one is in the pool, and unseen evaders are measured by
+# `shoal exploit` and against the best responses to voronoi and pronav (docs/robustness.md).
 name: p2_mhsa
 seed: 0
 scenario: p2
 # boundary_weight 0.1: 83 % of scripted captures of `flee` happen beyond P2's 2 m area, where
 # the full boundary term (up to 10 per step) teaches pursuers not to chase (docs/learning.md).
 scenario_overrides: {actions: discrete, boundary_weight: 0.1}
-evader: {adversarial: 0.25, adversarial_1: 0.25, sampling: 0.25, flee: 0.25}
+evader: {adversarial: 0.2, adversarial_1: 0.2, adversarial_2: 0.2, sampling: 0.2, flee: 0.2}
 algo:
   name: mhsa
   params: {hidden: 64, heads: 4, attn_reg: 0.001, gamma: 0.95, tau: 0.01, lr_actor: 0.001,
