@@ -93,9 +93,7 @@ def test_exploit_command_line_errors(tmp_path, capsys):
 def test_crossplay_command_writes_the_matrix(tmp_path):
     out = tmp_path / "cp"
     argv = ["crossplay", "--pursuers", "voronoi,random", "--evaders", "stationary,random"]
-    assert (
-        main([*argv, "--episodes", "6", "--out", str(out), "scenario_overrides.max_steps=20"]) == 0
-    )
+    assert main([*argv, "--episodes", "6", "--out", str(out)]) == 0
     res = json.loads((out / "crossplay.json").read_text())
     assert res["pursuers"] == ["voronoi", "random"] and res["evaders"] == ["stationary", "random"]
     rates = res["capture_rate"]

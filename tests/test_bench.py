@@ -1,0 +1,335 @@
+"""`shoal bench`: the plan, the tables (synthetic records with known figures), resumption and
+the Ray backend on tiny real cells."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+import sys
+
+import pytest
+
+from shoal.bench import (
+    P2_EVADERS,
+    P2_REPORTED,
+    QUICK,
+    RESULT_FIELDS,
+    BenchError,
+    Budget,
+    cell_dir,
+    marl_eval_data,
+    plan,
+    run_bench,
+    t_interval,
+    write_outputs,
+)
+from shoal.cli import main
+from shoal.config import load_experiment
+from shoal.logs import read_metrics
+from shoal.train.runner import Runner
+
+# real cells in seconds: 24 episodes of 30 steps, a wide capture radius so that some
+# episodes end in a capture, learners small enough to update within the budget
+TINY = Budget(
+    "tiny",
+    {
+        "p2": {
+            "train.total_episodes": 24,
+            "train.num_envs": 4,
+            "train.eval_every": 8,
+            "train.eval_episodes": 8,
+            "train.curriculum": False,
+            "eval.episodes": 8,
+            "train.time_limit_s": None,
+            "scenario_overrides.max_steps": 30,
+            "scenario_overrides.capture_radius": 0.8,
+        },
+        "p2_mhsa": {
+            "algo.params.warmup_steps": 32,
+            "algo.params.batch_size": 16,
+            "algo.params.buffer_size": 2000,
+            "algo.params.hidden": 16,
+        },
+        "p2_mappo": {"algo.params.rollout_steps": 8, "algo.params.hidden": 16},
+    },
+)
+TWO = ["MARL-MHSA", "MAPPO"]
+
+
+# -- the plan --------------------------------------------------------------------------------
+
+
+def test_p2_table_plan_follows_p2s_protocol():
+    cells = plan("p2-table", seeds=2, budget=QUICK)
+    learned = [c for c in cells if c.kind == "learned"]
+    assert [c.key for c in cells[:2]] == ["mhsa-s0", "mhsa-s1"]
+    assert {c.method for c in learned} == {"MARL-MHSA", "AC", "MAPPO", "QMIX", "COMA", "MADDPG"}
+    assert {c.team for c in cells if c.kind == "scripted"} == {"voronoi", "pronav"}
+    pool = load_experiment("p2_mhsa").evader  # the flagship config's pool, read, not copied
+    for c in learned:
+        cfg = load_experiment(c.config, c.overrides)
+        assert cfg.evader == pool, c.key
+        assert cfg.eval.evaders == list(P2_EVADERS)
+        assert cfg.scenario_overrides["actions"] == "discrete"
+        assert cfg.train.total_episodes == 300 and cfg.train.time_limit_s is None
+    assert all(c.evaders == P2_EVADERS and c.n_pursuers == 3 for c in cells)
+
+
+def test_scaling_and_p1_plans():
+    cells = plan("scaling", seeds=1, budget=QUICK)
+    assert sorted({(c.method, c.n_pursuers) for c in cells}) == sorted(
+        (m, n) for m in ("MARL-MHSA", "AC", "MADDPG") for n in (3, 5, 8)
+    )
+    assert "mhsa-n8-s0" in {c.key for c in cells}
+    p1 = plan("p1-scripted", seeds=1, budget=QUICK)
+    assert {c.method for c in p1} == {
+        "MADDPG", "MAPPO", "random", "pure-pursuit", "pronav", "voronoi", "encircle",
+    }  # fmt: skip
+    assert all(c.evaders == ("stationary", "random", "flee", "sampling") for c in p1)
+    assert {c.config for c in p1 if c.config} == {"p1_maddpg", "p1_mappo"}
+
+
+def test_plan_refuses_bad_input():
+    with pytest.raises(BenchError, match="not in suite scaling"):
+        plan("scaling", methods=["QMIX"])
+    with pytest.raises(BenchError, match="--seeds"):
+        plan("p2-table", seeds=0)
+    assert [c.method for c in plan("p2-table", 1, QUICK, methods=["mappo", "voronoi"])] == [
+        "MAPPO",
+        "voronoi",
+    ]
+
+
+# -- statistics and outputs, on records with known figures -------------------------------------
+
+
+def test_t_interval_matches_students_t():
+    mean, lo, hi = t_interval([0.5, 0.6, 0.7])
+    half = 4.302652729911275 * 0.1 / math.sqrt(3)  # t(0.975, 2) * sd / sqrt(n)
+    assert mean == pytest.approx(0.6)
+    assert (lo, hi) == (pytest.approx(0.6 - half), pytest.approx(0.6 + half))
+    assert t_interval([0.4]) == (0.4, None, None)
+
+
+def _record(method, seed, config, rates, steps=20.0, conv=1000, suite="p2-table", dt=0.5, n=3):
+    evaders = list(rates)
+    curve = [
+        {"episodes": 250.0 * (k + 1) + seed, "env_steps": 8000.0 * (k + 1), "success_rate": r}
+        for k, r in enumerate([0.1, 0.3, 0.5])
+    ]
+    return {
+        "cell": {
+            "suite": suite,
+            "method": method,
+            "seed": seed,
+            "key": f"{method}-s{seed}",
+            "n_pursuers": n,
+            "evaders": evaders,
+            "config": config,
+            "overrides": {"evader": {"flee": 1.0}} if config else {},
+            "team": None if config else method,
+            "scenario": "p2",
+            "scenario_overrides": {},
+            "episodes": 200,
+        },
+        "evaders": {
+            ev: {
+                "episodes": 200,
+                "success_rate": r,
+                "success_rate_ci": [max(0.0, r - 0.05), min(1.0, r + 0.05)],
+                "mean_success_steps": steps,
+                "mean_capture_time_s": steps * dt,
+                "successes": int(200 * r),
+            }
+            for ev, r in rates.items()
+        },
+        "episodes_to_convergence": conv if config else None,
+        "train_episodes": 5000 if config else 0,
+        "train_wall_s": 100.0 + seed if config else 0.0,
+        "curve": curve if config else [],
+    }
+
+
+def _p2_records():
+    recs = []
+    for seed, (ours, base) in enumerate([(0.5, 0.1), (0.6, 0.2), (0.7, 0.3)]):
+        recs.append(_record("MARL-MHSA", seed, "p2_mhsa", dict.fromkeys(P2_EVADERS, ours)))
+        recs.append(_record("MAPPO", seed, "p2_mappo", dict.fromkeys(P2_EVADERS, base)))
+        recs.append(_record("voronoi", seed, None, dict.fromkeys(P2_EVADERS, 1.0)))
+    return recs
+
+
+def test_outputs_columns_report_and_claim(tmp_path):
+    paths = write_outputs(tmp_path, "p2-table", QUICK, _p2_records())
+    with open(paths["results.csv"]) as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == RESULT_FIELDS and len(rows) == 9 * 3
+    first = rows[0]
+    assert (first["method"], first["seed"], first["evader"], first["budget"]) == (
+        "MARL-MHSA",
+        "0",
+        "adversarial",
+        "quick",
+    )
+    assert float(first["success_lo"]) <= float(first["success"]) <= float(first["success_hi"])
+    assert "wall" not in ",".join(rows[0])  # results.csv is reproducible: no wall-clock
+    with open(paths["timings.csv"]) as fh:
+        assert [r["train_wall_s"] for r in csv.DictReader(fh)][:2] == ["100.0", "100.0"]
+    report = (tmp_path / "report.md").read_text()
+    assert "QUICK budget" in report and "from P2's simulator" in report
+    half = 100 * 4.302652729911275 * 0.1 / math.sqrt(3)
+    assert f"| MARL-MHSA | 3 | 60.0 [{60 - half:.1f}, {60 + half:.1f}] |" in report
+    ref = P2_REPORTED["MARL-MHSA"]
+    assert f"| {ref[0]} | {ref[1]} | ~{ref[2]:,} |" in report
+    # MAPPO 20 % [-5, 45] lies below MARL-MHSA's 60 % [35, 85]: the claim holds for it
+    assert "Holds here" in report and "MAPPO" in report.split("Holds here")[1]
+    assert "t-interval" in report or "Student-t" in report
+    assert (tmp_path / "learning_curves.png").stat().st_size > 0
+
+
+def test_claim_not_testable_with_one_seed(tmp_path):
+    recs = [r for r in _p2_records() if r["cell"]["seed"] == 0]
+    write_outputs(tmp_path, "p2-table", QUICK, recs)
+    assert "Not testable with one seed" in (tmp_path / "report.md").read_text()
+
+
+def test_p1_report_gives_the_capture_time_reduction(tmp_path):
+    ev = {"flee": 1.0, "sampling": 0.9}
+    recs = [
+        _record("MADDPG", 0, "p1_maddpg", ev, steps=7.0, suite="p1-scripted", dt=1.0, n=2),
+        _record("voronoi", 0, None, ev, steps=10.0, suite="p1-scripted", dt=1.0, n=2),
+    ]
+    write_outputs(tmp_path, "p1-scripted", QUICK, recs)
+    report = (tmp_path / "report.md").read_text()
+    assert "| MADDPG | flee | +30.0 | +30.0 |" in report  # 1 - 7 / 10
+    assert "+30.0 % (at least P1's 30 %" in report
+
+
+def test_marl_eval_json_structure():
+    data = marl_eval_data("p2-table", "quick", _p2_records())
+    assert list(data) == ["shoal-p2-table-quick"]  # lower case: marl-eval looks names up so
+    tasks = data["shoal-p2-table-quick"]
+    assert sorted(tasks) == sorted(f"3v1-vs-{e}" for e in P2_EVADERS)
+    algos = tasks["3v1-vs-adversarial"]
+    assert sorted(algos) == ["mappo", "marl-mhsa"]  # scripted rows have no learning curve
+    runs = algos["marl-mhsa"]
+    assert sorted(runs) == ["run_0", "run_1", "run_2"]
+    run = runs["run_1"]
+    assert list(run) == ["step_0", "step_1", "step_2", "absolute_metrics"]
+    assert run["step_2"] == {"step_count": 24000, "success_rate": [0.5]}
+    assert run["absolute_metrics"] == {"success_rate": [0.6]}
+    # marl-eval needs the same number of steps in every run
+    lens = {len(r) for a in algos.values() for r in a.values()}
+    assert lens == {4}
+    json.dumps(data)
+
+
+# -- real cells: skipped when finished, resumed after a kill, the same on Ray --------------------
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "ref"
+    res = run_bench("p2-table", out, 1, TINY, methods=TWO, progress=False, log=lambda s: None)
+    assert res["ran"] == ["mhsa-s0", "mappo-s0"] and res["skipped"] == []
+    return out
+
+
+def _csv(out):
+    return (out / "p2-table" / "results.csv").read_bytes()
+
+
+def test_quick_plumbing_writes_every_output(reference):
+    for name in ("results.csv", "timings.csv", "report.md", "learning_curves.png"):
+        assert (reference / "p2-table" / name).stat().st_size > 0, name
+    rows = list(csv.DictReader(_csv(reference).decode().splitlines()))
+    assert [(r["method"], r["evader"]) for r in rows] == [
+        (m, e) for m in TWO for e in P2_EVADERS
+    ]
+    assert all(r["budget"] == "tiny" and r["train_episodes"] >= "24" for r in rows)
+    assert "TINY budget" in (reference / "p2-table" / "report.md").read_text()
+    data = json.loads((reference / "p2-table" / "marl_eval.json").read_text())
+    assert set(data["shoal-p2-table-tiny"]["3v1-vs-flee"]) == {"marl-mhsa", "mappo"}
+    for cell in plan("p2-table", 1, TINY, methods=TWO):
+        run = cell_dir(reference, cell)
+        assert (run / "eval.json").is_file() and (run / "checkpoints" / "last.pt").is_file()
+
+
+def test_finished_cells_are_skipped(reference):
+    before = _csv(reference)
+    stamps = {p: p.stat().st_mtime_ns for p in (reference / "cells").rglob("eval.json")}
+    res = run_bench("p2-table", reference, 1, TINY, methods=TWO, progress=False, log=print)
+    assert res["ran"] == [] and res["skipped"] == ["mhsa-s0", "mappo-s0"]
+    assert _csv(reference) == before
+    assert stamps == {p: p.stat().st_mtime_ns for p in stamps}
+    # the same folder with another budget is refused, nothing is overwritten
+    other = Budget("tiny", {**TINY.overrides, "p2": {**TINY.overrides["p2"], "seed": 0}})
+    other.overrides["p2"]["train.total_episodes"] = 32
+    with pytest.raises(BenchError, match="other settings"):
+        run_bench("p2-table", reference, 1, other, methods=TWO, progress=False, log=print)
+    assert _csv(reference) == before
+
+
+def test_a_killed_cell_resumes_from_its_checkpoint(reference, tmp_path):
+    out = tmp_path / "resumed"
+    mhsa, mappo = plan("p2-table", 1, TINY, methods=TWO)
+    # one cell finished (copied), the other killed mid-training: a checkpoint, a stray
+    # metrics row logged after it, the temp file of a checkpoint write cut short
+    shutil.copytree(cell_dir(reference, mhsa), cell_dir(out, mhsa))
+    run = cell_dir(out, mappo)
+    cfg = load_experiment(mappo.config, mappo.overrides)
+    Runner(cfg, run, progress=False).run(max_iterations=40)
+    assert not (run / "eval.json").exists()
+    rows = read_metrics(run)
+    with (run / "metrics.csv").open("a") as fh:
+        fh.write("99999,1,1,1,3,0.5,0.5,0.1,0.9,3.0,,,\n")
+    (run / "checkpoints" / ".last.pt.x.tmp").write_bytes(b"half")
+    res = run_bench("p2-table", out, 1, TINY, methods=TWO, progress=False, log=print)
+    assert res["ran"] == ["mappo-s0"] and res["skipped"] == ["mhsa-s0"]
+    assert _csv(out) == _csv(reference)  # bitwise: the resumed cell equals the uninterrupted one
+    assert [r["episodes"] for r in read_metrics(run)][: len(rows)] == [r["episodes"] for r in rows]
+    assert not list((run / "checkpoints").glob("*.tmp"))
+
+
+@pytest.mark.slow
+def test_ray_backend_gives_the_local_results(reference, tmp_path):
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        out = tmp_path / "ray"
+        res = run_bench(
+            "p2-table", out, 1, TINY, backend="ray", methods=TWO, progress=False, log=print
+        )
+    finally:
+        ray.shutdown()
+    assert res["ran"] == ["mhsa-s0", "mappo-s0"]
+    assert _csv(out) == _csv(reference)
+
+
+# -- the command line --------------------------------------------------------------------------
+
+
+def test_cli_without_ray_names_the_extra(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    code = main(["bench", "--suite", "p2-table", "--backend", "ray", "--out", str(tmp_path / "b")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert err.startswith("shoal: error:") and "pip install 'shoal[ray]'" in err
+    assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--methods", "QMIX"], "not in suite scaling"),
+        (["--seeds", "0"], "--seeds must be >= 1"),
+        (["--address", "auto"], "--address"),
+    ],
+)
+def test_cli_bad_input_is_one_line(tmp_path, capsys, args, message):
+    code = main(["bench", "--suite", "scaling", "--budget", "quick", *args, "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and message in err
+    assert not (tmp_path / "cells").exists()
