@@ -5,9 +5,11 @@ multiagent_ppo.py``, written for VMAS), with ``shoal.env.torchrl.make_torchrl_en
 of ``VmasEnv``: a shared decentralised TanhNormal actor (``MultiAgentMLP``), a shared
 centralised critic over all pursuers' observations (MAPPO), a ``Collector`` (the tutorial's
 ``SyncDataCollector``, renamed in TorchRL 0.15), a replay buffer sampled without replacement,
-``ClipPPOLoss`` with GAE. Nothing in it knows shoal beyond the env's group name
-(``pursuer``); the env hands over per-group done / terminated flags, so the tutorial's
-expand-the-done step is not needed.
+``ClipPPOLoss`` with GAE. With ``--actions discrete`` the actor is a Categorical over the motion
+model's grid. ``build_policy``, ``build_critic``, ``train`` and ``first_episode_captures`` are
+reused by ``benchmarks/peer_mappo.py`` (TorchRL's MAPPO against shoal's on one frame budget).
+Nothing in it knows shoal beyond the env's group name (``pursuer``); the env hands over
+per-group done / terminated flags, so the tutorial's expand-the-done step is not needed.
 
 Reports the capture success of the pursuers against the scripted ``flee`` evader: during
 training (finished episodes in each batch) and at the end, for the deterministic policy and
@@ -36,6 +38,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from tensordict.nn.distributions import NormalParamExtractor
 from torchrl.collectors import Collector
+from torchrl.data import Categorical
 from torchrl.data.replay_buffers import ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl.data.replay_buffers.storages import LazyTensorStorage
@@ -81,6 +84,167 @@ def first_episode_captures(
     return int(caught.sum()), int((outcome >= 0).sum()), mean_steps
 
 
+def build_policy(
+    env: EnvBase, cells: int, device: torch.device, depth: int = 2
+) -> ProbabilisticActor:
+    """The tutorial's shared decentralised actor: a TanhNormal on the [-1, 1] action box, or
+    with ``actions="discrete"`` a Categorical over the motion model's grid."""
+    obs_dim = env.observation_spec[GROUP, "observation"].shape[-1]
+    n_agents = env.observation_spec[GROUP, "observation"].shape[-2]
+    act_spec = env.full_action_spec_unbatched[GROUP, "action"]
+    discrete = isinstance(act_spec, Categorical)
+    width = act_spec.space.n if discrete else 2 * act_spec.shape[-1]
+    net = MultiAgentMLP(
+        n_agent_inputs=obs_dim,
+        n_agent_outputs=width,
+        n_agents=n_agents,
+        centralized=False,
+        share_params=True,
+        device=device,
+        depth=depth,
+        num_cells=cells,
+        activation_class=torch.nn.Tanh,
+    )
+    if discrete:
+        module = TensorDictModule(
+            net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "logits")]
+        )
+        return ProbabilisticActor(
+            module=module,
+            spec=env.full_action_spec_unbatched,
+            in_keys={"logits": (GROUP, "logits")},
+            out_keys=[(GROUP, "action")],
+            distribution_class=torch.distributions.Categorical,
+            return_log_prob=True,
+            log_prob_key=(GROUP, "sample_log_prob"),
+        )
+    module = TensorDictModule(
+        torch.nn.Sequential(net, NormalParamExtractor()),
+        in_keys=[(GROUP, "observation")],
+        out_keys=[(GROUP, "loc"), (GROUP, "scale")],
+    )
+    return ProbabilisticActor(
+        module=module,
+        spec=env.full_action_spec_unbatched,
+        in_keys=[(GROUP, "loc"), (GROUP, "scale")],
+        out_keys=[(GROUP, "action")],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": act_spec.space.low, "high": act_spec.space.high},
+        return_log_prob=True,
+        log_prob_key=(GROUP, "sample_log_prob"),
+    )
+
+
+def build_critic(
+    env: EnvBase, cells: int, device: torch.device, depth: int = 2
+) -> TensorDictModule:
+    """The tutorial's shared critic, centralised over all pursuers' observations (MAPPO)."""
+    obs_dim = env.observation_spec[GROUP, "observation"].shape[-1]
+    n_agents = env.observation_spec[GROUP, "observation"].shape[-2]
+    return TensorDictModule(
+        MultiAgentMLP(
+            n_agent_inputs=obs_dim,
+            n_agent_outputs=1,
+            n_agents=n_agents,
+            centralized=True,
+            share_params=True,
+            device=device,
+            depth=depth,
+            num_cells=cells,
+            activation_class=torch.nn.Tanh,
+        ),
+        in_keys=[(GROUP, "observation")],
+        out_keys=[(GROUP, "state_value")],
+    )
+
+
+def train(
+    env: EnvBase,
+    policy: ProbabilisticActor,
+    critic: TensorDictModule,
+    frames_per_batch: int,
+    total_frames: int,
+    minutes: float = math.inf,
+    epochs: int = 4,
+    minibatch: int = 4096,
+    lr: float = 3e-4,
+    gamma: float = 0.99,
+    lmbda: float = 0.9,
+    clip: float = 0.2,
+    entropy: float = 0.01,
+    device: torch.device | None = None,
+    log_every: int = 5,
+) -> tuple[int, float]:
+    """The tutorial's loop (collector, GAE, minibatch epochs of ClipPPOLoss) until
+    ``total_frames`` env-steps (or ``minutes``); returns (frames, seconds)."""
+    device = device or torch.device("cpu")
+    collector = Collector(
+        env,
+        policy,
+        device=device,
+        storing_device=device,
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        auto_register_policy_transforms=False,  # a feed-forward policy needs none
+    )
+    replay_buffer = ReplayBuffer(
+        storage=LazyTensorStorage(frames_per_batch, device=device),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=minibatch,
+    )
+    loss_module = ClipPPOLoss(
+        actor_network=policy,
+        critic_network=critic,
+        clip_epsilon=clip,
+        entropy_coeff=entropy,
+        normalize_advantage=False,  # not across the agent dimension
+    )
+    loss_module.set_keys(
+        reward=(GROUP, "reward"),
+        action=(GROUP, "action"),
+        sample_log_prob=(GROUP, "sample_log_prob"),
+        value=(GROUP, "state_value"),
+        done=(GROUP, "done"),
+        terminated=(GROUP, "terminated"),
+    )
+    loss_module.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
+    gae = loss_module.value_estimator
+    optim = torch.optim.Adam(loss_module.parameters(), lr)
+    t0 = time.perf_counter()
+    frames = 0
+    for it, batch in enumerate(collector):
+        with torch.no_grad():
+            gae(batch, params=loss_module.critic_network_params,
+                target_params=loss_module.target_critic_network_params)  # fmt: skip
+        frames += batch.numel()
+        replay_buffer.extend(batch.reshape(-1))
+        for _ in range(epochs):
+            for _ in range(frames_per_batch // minibatch):
+                sub = replay_buffer.sample()
+                losses = loss_module(sub)
+                loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(loss_module.parameters(), 1.0)
+                optim.step()
+                optim.zero_grad()
+        collector.update_policy_weights_()
+
+        done = batch["next", "done"].squeeze(-1)
+        n_done = int(done.sum())
+        caught = int(batch["next", "terminated"].squeeze(-1)[done].sum())
+        elapsed = time.perf_counter() - t0
+        if log_every and it % log_every == 0:
+            print(
+                f"iter {it:3d}  {frames / 1e6:5.2f} M env-steps  {elapsed:5.0f} s  "
+                f"episodes {n_done:4d}  capture {caught / max(n_done, 1):6.1%}",
+                flush=True,
+            )
+        if elapsed > minutes * 60:
+            break
+    collector.shutdown()
+    return frames, time.perf_counter() - t0
+
+
 def main(argv: list[str] | None = None) -> int:  # noqa: D103
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="p2")
@@ -92,10 +256,12 @@ def main(argv: list[str] | None = None) -> int:  # noqa: D103
         "the wall penalty outweighs the capture bonus and the pursuers learn to stay central, "
         "see docs/learning.md)",
     )
+    p.add_argument("--actions", choices=("continuous", "discrete"), default="continuous")
     p.add_argument("--num-envs", type=int, default=256)
     p.add_argument("--steps-per-batch", type=int, default=64, help="env steps per env per batch")
     p.add_argument("--minutes", type=float, default=4.0, help="training wall-clock budget")
     p.add_argument("--max-iters", type=int, default=10_000)
+    p.add_argument("--frames", type=int, help="env-step budget (instead of --max-iters)")
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--minibatch", type=int, default=4096)
     p.add_argument("--lr", type=float, default=3e-4)
@@ -114,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: D103
     device = torch.device(args.device)
 
     # -- environment (the tutorial's VmasEnv) ------------------------------------------------
-    task = dict(evader="flee", boundary_weight=args.boundary_weight)
+    task = dict(evader="flee", boundary_weight=args.boundary_weight, actions=args.actions)
     base = make_torchrl_env(
         args.scenario, num_envs=args.num_envs, device=device, seed=args.seed, **task
     )
@@ -122,91 +288,10 @@ def main(argv: list[str] | None = None) -> int:  # noqa: D103
         base,
         RewardSum(in_keys=[(GROUP, "reward")], out_keys=[(GROUP, "episode_reward")]),
     )
-    n_agents = len(base.group_map[GROUP])
-    obs_dim = env.observation_spec[GROUP, "observation"].shape[-1]
-    act_spec = env.full_action_spec_unbatched[GROUP, "action"]
     frames_per_batch = args.num_envs * args.steps_per_batch
     max_steps = base.core.cfg.max_steps
-
-    # -- policy: shared decentralised actor, TanhNormal on the [-1, 1] action box -----------
-    policy_net = torch.nn.Sequential(
-        MultiAgentMLP(
-            n_agent_inputs=obs_dim,
-            n_agent_outputs=2 * act_spec.shape[-1],
-            n_agents=n_agents,
-            centralized=False,
-            share_params=True,
-            device=device,
-            depth=2,
-            num_cells=args.cells,
-            activation_class=torch.nn.Tanh,
-        ),
-        NormalParamExtractor(),
-    )
-    policy_module = TensorDictModule(
-        policy_net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "loc"), (GROUP, "scale")]
-    )
-    policy = ProbabilisticActor(
-        module=policy_module,
-        spec=env.full_action_spec_unbatched,
-        in_keys=[(GROUP, "loc"), (GROUP, "scale")],
-        out_keys=[(GROUP, "action")],
-        distribution_class=TanhNormal,
-        distribution_kwargs={"low": act_spec.space.low, "high": act_spec.space.high},
-        return_log_prob=True,
-        log_prob_key=(GROUP, "sample_log_prob"),
-    )
-
-    # -- critic: shared, centralised over all pursuers' observations (MAPPO) ----------------
-    critic = TensorDictModule(
-        MultiAgentMLP(
-            n_agent_inputs=obs_dim,
-            n_agent_outputs=1,
-            n_agents=n_agents,
-            centralized=True,
-            share_params=True,
-            device=device,
-            depth=2,
-            num_cells=args.cells,
-            activation_class=torch.nn.Tanh,
-        ),
-        in_keys=[(GROUP, "observation")],
-        out_keys=[(GROUP, "state_value")],
-    )
-
-    # -- data, loss -------------------------------------------------------------------------
-    collector = Collector(
-        env,
-        policy,
-        device=device,
-        storing_device=device,
-        frames_per_batch=frames_per_batch,
-        total_frames=frames_per_batch * args.max_iters,
-        auto_register_policy_transforms=False,  # a feed-forward policy needs none
-    )
-    replay_buffer = ReplayBuffer(
-        storage=LazyTensorStorage(frames_per_batch, device=device),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=args.minibatch,
-    )
-    loss_module = ClipPPOLoss(
-        actor_network=policy,
-        critic_network=critic,
-        clip_epsilon=args.clip,
-        entropy_coeff=args.entropy,
-        normalize_advantage=False,  # not across the agent dimension
-    )
-    loss_module.set_keys(
-        reward=(GROUP, "reward"),
-        action=(GROUP, "action"),
-        sample_log_prob=(GROUP, "sample_log_prob"),
-        value=(GROUP, "state_value"),
-        done=(GROUP, "done"),
-        terminated=(GROUP, "terminated"),
-    )
-    loss_module.make_value_estimator(ValueEstimators.GAE, gamma=args.gamma, lmbda=args.lmbda)
-    gae = loss_module.value_estimator
-    optim = torch.optim.Adam(loss_module.parameters(), args.lr)
+    policy = build_policy(env, args.cells, device)
+    critic = build_critic(env, args.cells, device)
 
     # -- reference: random actions -----------------------------------------------------------
     eval_env = make_torchrl_env(
@@ -215,46 +300,27 @@ def main(argv: list[str] | None = None) -> int:  # noqa: D103
     k, n, _ = first_episode_captures(eval_env, None, max_steps)
     print(f"random actions: capture {k / n:.1%} of {n} episodes")
 
-    # -- training loop ------------------------------------------------------------------------
+    # -- training ----------------------------------------------------------------------------
     print(
         f"training MAPPO: {args.num_envs} envs, {frames_per_batch} env-steps per batch, "
         f"budget {args.minutes:g} min"
     )
-    t0 = time.perf_counter()
-    frames = 0
-    for it, batch in enumerate(collector):
-        with torch.no_grad():
-            gae(batch, params=loss_module.critic_network_params,
-                target_params=loss_module.target_critic_network_params)  # fmt: skip
-        frames += batch.numel()
-        replay_buffer.extend(batch.reshape(-1))
-        for _ in range(args.epochs):
-            for _ in range(frames_per_batch // args.minibatch):
-                sub = replay_buffer.sample()
-                losses = loss_module(sub)
-                loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(loss_module.parameters(), 1.0)
-                optim.step()
-                optim.zero_grad()
-        collector.update_policy_weights_()
-
-        done = batch["next", "done"].squeeze(-1)
-        n_done = int(done.sum())
-        caught = int(batch["next", "terminated"].squeeze(-1)[done].sum())
-        ep_reward = batch["next", GROUP, "episode_reward"][done].mean().item() if n_done else 0.0
-        elapsed = time.perf_counter() - t0
-        if it % 5 == 0:
-            print(
-                f"iter {it:3d}  {frames / 1e6:5.2f} M env-steps  {elapsed:5.0f} s  "
-                f"episodes {n_done:4d}  capture {caught / max(n_done, 1):6.1%}  "
-                f"episode reward {ep_reward:7.1f}",
-                flush=True,
-            )
-        if elapsed > args.minutes * 60:
-            break
-    collector.shutdown()
-    train_s = time.perf_counter() - t0
+    frames, train_s = train(
+        env,
+        policy,
+        critic,
+        frames_per_batch,
+        args.frames or frames_per_batch * args.max_iters,
+        minutes=args.minutes,
+        epochs=args.epochs,
+        minibatch=args.minibatch,
+        lr=args.lr,
+        gamma=args.gamma,
+        lmbda=args.lmbda,
+        clip=args.clip,
+        entropy=args.entropy,
+        device=device,
+    )
 
     # -- evaluation: the deterministic policy, one episode per env --------------------------
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():

@@ -154,7 +154,7 @@ def _record(method, seed, config, rates, steps=20.0, conv=1000, suite="p2-table"
 
 def _p2_records():
     recs = []
-    for seed, (ours, base) in enumerate([(0.5, 0.1), (0.6, 0.2), (0.7, 0.3)]):
+    for seed, (ours, base) in enumerate([(0.5, 0.05), (0.6, 0.1), (0.7, 0.15)]):
         recs.append(_record("MARL-MHSA", seed, "p2_mhsa", dict.fromkeys(P2_EVADERS, ours)))
         recs.append(_record("MAPPO", seed, "p2_mappo", dict.fromkeys(P2_EVADERS, base)))
         recs.append(_record("voronoi", seed, None, dict.fromkeys(P2_EVADERS, 1.0)))
@@ -183,7 +183,7 @@ def test_outputs_columns_report_and_claim(tmp_path):
     assert f"| MARL-MHSA | 3 | 60.0 [{60 - half:.1f}, {60 + half:.1f}] |" in report
     ref = P2_REPORTED["MARL-MHSA"]
     assert f"| {ref[0]} | {ref[1]} | ~{ref[2]:,} |" in report
-    # MAPPO 20 % [-5, 45] lies below MARL-MHSA's 60 % [35, 85]: the claim holds for it
+    # MAPPO 10 % [-2.4, 22.4] lies below MARL-MHSA's 60 % [35.2, 84.8]: the claim holds
     assert "Holds here" in report and "MAPPO" in report.split("Holds here")[1]
     assert "t-interval" in report or "Student-t" in report
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
@@ -245,10 +245,8 @@ def test_quick_plumbing_writes_every_output(reference):
     for name in ("results.csv", "timings.csv", "report.md", "learning_curves.png"):
         assert (reference / "p2-table" / name).stat().st_size > 0, name
     rows = list(csv.DictReader(_csv(reference).decode().splitlines()))
-    assert [(r["method"], r["evader"]) for r in rows] == [
-        (m, e) for m in TWO for e in P2_EVADERS
-    ]
-    assert all(r["budget"] == "tiny" and r["train_episodes"] >= "24" for r in rows)
+    assert [(r["method"], r["evader"]) for r in rows] == [(m, e) for m in TWO for e in P2_EVADERS]
+    assert all(r["budget"] == "tiny" and int(r["train_episodes"]) >= 24 for r in rows)
     assert "TINY budget" in (reference / "p2-table" / "report.md").read_text()
     data = json.loads((reference / "p2-table" / "marl_eval.json").read_text())
     assert set(data["shoal-p2-table-tiny"]["3v1-vs-flee"]) == {"marl-mhsa", "mappo"}
@@ -265,8 +263,8 @@ def test_finished_cells_are_skipped(reference):
     assert _csv(reference) == before
     assert stamps == {p: p.stat().st_mtime_ns for p in stamps}
     # the same folder with another budget is refused, nothing is overwritten
-    other = Budget("tiny", {**TINY.overrides, "p2": {**TINY.overrides["p2"], "seed": 0}})
-    other.overrides["p2"]["train.total_episodes"] = 32
+    longer = {**TINY.overrides["p2"], "train.total_episodes": 32}
+    other = Budget("tiny", {**TINY.overrides, "p2": longer})
     with pytest.raises(BenchError, match="other settings"):
         run_bench("p2-table", reference, 1, other, methods=TWO, progress=False, log=print)
     assert _csv(reference) == before

@@ -132,13 +132,14 @@ QUICK = Budget(
             "train.time_limit_s": None,
         },
     },
-    "quick budget: a few hundred training episodes per cell, to check the plumbing; "
-    "these numbers are not the benchmark's results",
+    "a few hundred training episodes per cell, to check the plumbing in minutes; these "
+    "numbers are not the benchmark's results",
 )
 FULL = Budget(
     "full",
     {"p2": {"train.time_limit_s": None}, "p1": {"train.time_limit_s": None}},
-    "full budget: each config's own episode budget (its time limit dropped)",
+    "each config's own episode budget (its time limit dropped: cells must not depend on the "
+    "machine's load)",
 )
 BUDGETS = {"quick": QUICK, "full": FULL}
 
