@@ -1,5 +1,5 @@
-"""`shoal bench`: the plan, the tables (synthetic records with known figures), resumption and
-the Ray backend on tiny real cells."""
+"""`shoal bench` and shoal.report: the plan, the tables (synthetic records with known
+figures), resumption and the Ray backend on tiny real cells."""
 
 from __future__ import annotations
 
@@ -13,21 +13,17 @@ import pytest
 
 from shoal.bench import (
     P2_EVADERS,
-    P2_REPORTED,
     QUICK,
-    RESULT_FIELDS,
     BenchError,
     Budget,
     cell_dir,
-    marl_eval_data,
     plan,
     run_bench,
-    t_interval,
-    write_outputs,
 )
 from shoal.cli import main
 from shoal.config import load_experiment
 from shoal.logs import read_metrics
+from shoal.report import P2_REPORTED, RESULT_FIELDS, marl_eval_data, t_interval, write_outputs
 from shoal.train.runner import Runner
 
 # real cells in seconds: 24 episodes of 30 steps, a wide capture radius so that some

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from shoal.cli import main
+from shoal.config import load_experiment
 
 TINY = [
     "train.total_episodes=24",
@@ -45,7 +46,7 @@ def test_train_writes_the_run_folder(run_dir):
     blob = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
     assert blob["counters"]["episodes"] >= 24
     results = json.loads((run_dir / "eval.json").read_text())
-    assert set(results["evaders"]) == {"flee", "sampling"}
+    assert set(results["evaders"]) == set(load_experiment("p2_mhsa").eval.evaders)
     s = results["evaders"]["flee"]
     assert s["episodes"] == 6 and 0 <= s["success_rate"] <= 1
     lo, hi = s["success_rate_ci"]

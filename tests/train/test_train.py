@@ -170,6 +170,7 @@ def test_short_training_run_beats_a_random_team(tmp_path):
 def test_signal_mid_run_checkpoints_and_resume_is_bitwise(tmp_path, monkeypatch, sig):
     """Ctrl-C (SIGINT) or SIGTERM at step 20 through the runner's real handler: the run stops
     with a checkpoint, and the resumed run ends bitwise equal to an uninterrupted one."""
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     cfg = tiny(evader="random")
     full = Runner(cfg, tmp_path / "full", progress=False)
     full.run(max_iterations=50)
@@ -192,7 +193,7 @@ def test_signal_mid_run_checkpoints_and_resume_is_bitwise(tmp_path, monkeypatch,
     a, b = params(full), params(resumed)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert torch.equal(resumed.env.pose, full.env.pose)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    assert {s: signal.getsignal(s) for s in handlers} == handlers  # handlers restored
 
 
 def test_core_env_imports_nothing_above_it():
