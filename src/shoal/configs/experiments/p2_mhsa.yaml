@@ -20,7 +20,7 @@ algo:
            batch_size: 512, warmup_steps: 2000}
 train:
   total_episodes: 5000
-  time_limit_s: 480   # about 8 min of training, then the final evaluation
+  time_limit_s: 600   # at most 10 min of training, then the final evaluation
   num_envs: 32
   eval_every: 250
   eval_episodes: 100
