@@ -56,7 +56,7 @@ from shoal.train.runner import (
     resume_runner,
 )
 from shoal.train.selfplay import (
-    EXPLOIT_BUDGET_EPISODES,
+    EXPLOIT_BUDGET_STEPS,
     Interrupted,
     SelfPlayPlan,
     crossplay,
@@ -518,7 +518,9 @@ def cmd_exploit(args: argparse.Namespace) -> int:
         _writable_target(out, "--out", is_dir=True)
         if args.json:
             _writable_target(Path(args.json), "--json", is_dir=False)
-        _check_positive("--budget-episodes", args.budget_episodes)
+        if args.budget_episodes is not None:
+            _check_positive("--budget-episodes", args.budget_episodes)
+        _check_positive("--budget-steps", args.budget_steps)
         _check_positive("--episodes", args.episodes)
         if not Path(args.team).is_dir() and args.team not in pursuer_names():
             raise BadInput(
@@ -528,10 +530,11 @@ def cmd_exploit(args: argparse.Namespace) -> int:
         res = exploit(
             args.team,
             out,
-            args.budget_episodes,
+            args.budget_steps,
             args.seed,
             args.episodes,
             overrides=_overrides(args.overrides),
+            budget_episodes=args.budget_episodes,
         )
     except Interrupted as exc:
         print(f"interrupted in {exc}; continue with the same command (it resumes)")
@@ -541,7 +544,7 @@ def cmd_exploit(args: argparse.Namespace) -> int:
     lo, hi = res["success_rate_ci"]
     print(
         f"{args.team}: capture {res['success_rate']:.1%} [{lo:.1%}, {hi:.1%}] against a "
-        f"best-response evader ({args.budget_episodes} training episodes, seed {args.seed}, "
+        f"best-response evader ({res['train_episodes']} training episodes, seed {args.seed}, "
         f"{res['train_wall_s']:.0f} s) -> {out}"
     )
     if args.json:
@@ -1018,10 +1021,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("team", help="a pursuer run folder or a scripted team (voronoi, pronav, ...)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="scenario fields")
     p.add_argument(
+        "--budget-steps",
+        type=int,
+        default=EXPLOIT_BUDGET_STEPS,
+        help=f"env steps of the best response's training (default {EXPLOIT_BUDGET_STEPS})",
+    )
+    p.add_argument(
         "--budget-episodes",
         type=int,
-        default=EXPLOIT_BUDGET_EPISODES,
-        help=f"training episodes of the best response (default {EXPLOIT_BUDGET_EPISODES})",
+        help="also stop the best response's training after this many episodes",
     )
     p.add_argument("--episodes", type=int, default=500, help="evaluation episodes")
     p.add_argument("--seed", type=_seed, default=0)

@@ -516,6 +516,7 @@ class TrainSection(Record):
 
     RANGES: ClassVar[dict[str, Range]] = {
         "total_episodes": AT_LEAST_ONE,
+        "total_env_steps": AT_LEAST_ONE,
         "num_envs": AT_LEAST_ONE,
         "eval_every": AT_LEAST_ONE,
         "eval_episodes": AT_LEAST_ONE,
@@ -524,6 +525,10 @@ class TrainSection(Record):
     }
 
     total_episodes: int = 3000
+    # optional budget in env steps (transitions, E per batched step): training ends at
+    # whichever budget is reached first. A losing evader's episodes are short, so an episode
+    # budget gives it few updates; a step budget gives every learner the same data.
+    total_env_steps: int | None = None
     num_envs: int = 32
     eval_every: int = 250  # training episodes between evaluations
     eval_episodes: int = 100

@@ -507,6 +507,7 @@ def write_outputs(
             mc,
             out / name,
             title=f"{suite}, {n} pursuers ({budget.name} budget): success vs training episodes",
+            ylabel="capture rate vs the training opponents",
         )
         curves.append(name)
         paths[name] = str(out / name)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 from shoal.cli import main
 from shoal.config import load_experiment
@@ -81,6 +82,17 @@ def test_exploit_against_a_scripted_team(tmp_path):
     assert saved["success_rate"] == res["success_rate"]
     with pytest.raises(ValueError, match="other settings"):  # another budget, same folder
         exploit("pure-pursuit", tmp_path / "ex", budget_episodes=24, seed=1, episodes=10)
+    # the default unit: env steps (10 batched steps of p2_evader's 32 envs)
+    steps = exploit(
+        "pure-pursuit",
+        tmp_path / "ex2",
+        budget_steps=320,
+        seed=1,
+        episodes=10,
+        overrides={"max_steps": 12},
+    )
+    blob = torch.load(tmp_path / "ex2" / "evader" / "checkpoints" / "last.pt", weights_only=True)
+    assert blob["counters"]["env_steps"] == 320 and steps["budget_steps"] == 320
 
 
 def test_exploit_command_line_errors(tmp_path, capsys):

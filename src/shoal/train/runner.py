@@ -390,9 +390,9 @@ class Runner:
             apply_stage(self.env, self.curriculum.stage)
 
     def run(self, max_iterations: int | None = None) -> dict[str, Any]:
-        """Train until total_episodes (or the time limit, Ctrl-C or SIGTERM). Returns a
-        summary; the last checkpoint is always saved. Takes the run folder's lock unless the
-        runner holds it (and then gives back only a lock it took)."""
+        """Train until total_episodes or total_env_steps (or the time limit, Ctrl-C or
+        SIGTERM). Returns a summary; the last checkpoint is always saved. Takes the run
+        folder's lock unless the runner holds it (and then gives back only a lock it took)."""
         cfg = self.cfg
         took = self.lock()  # before anything is written
         try:
@@ -420,7 +420,9 @@ class Runner:
         iterations, status = 0, "finished"
         start = time.perf_counter() - self.wall_s
         try:
-            while self.episodes < t.total_episodes:
+            while self.episodes < t.total_episodes and (
+                t.total_env_steps is None or self.env_steps < t.total_env_steps
+            ):
                 reason = self._stop_reason(iterations, max_iterations)
                 if reason is not None:
                     status = reason

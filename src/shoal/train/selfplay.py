@@ -37,7 +37,7 @@ from shoal.viz import plot_crossplay
 
 EVADER_CONFIG = "p2_evader"
 DEFAULT_POOL = ("flee", "sampling")
-EXPLOIT_BUDGET_EPISODES = 8_000  # the documented default budget of `shoal exploit`
+EXPLOIT_BUDGET_STEPS = 400_000  # the documented default budget of `shoal exploit` (env steps)
 
 
 class Interrupted(RuntimeError):
@@ -184,16 +184,18 @@ def _write_crossplay(
 def exploit(
     team: str,
     out: Path,
-    budget_episodes: int = EXPLOIT_BUDGET_EPISODES,
+    budget_steps: int | None = EXPLOIT_BUDGET_STEPS,
     seed: int = 0,
     episodes: int = 500,
     evader_config: str = EVADER_CONFIG,
     overrides: dict[str, Any] | None = None,
     progress: bool = True,
+    budget_episodes: int | None = None,
 ) -> dict[str, Any]:
     """Train a best-response evader from scratch against the frozen ``team`` (a pursuer run
-    folder or a scripted team name) for ``budget_episodes`` training episodes (no time limit),
-    then measure the team's capture rate against it over ``episodes`` episodes.
+    folder or a scripted team name) for ``budget_steps`` env steps and/or ``budget_episodes``
+    training episodes (whichever ends first; no time limit), then measure the team's capture
+    rate against it over ``episodes`` episodes.
 
     For a run folder the task is the run's own scenario; a scripted team plays the evader
     config's scenario with ``overrides``.
@@ -209,7 +211,8 @@ def exploit(
             "seed": seed,
             "scenario_overrides": scenario,
             "train.opponent_run": team,
-            "train.total_episodes": budget_episodes,
+            "train.total_episodes": budget_episodes or 10**9,
+            "train.total_env_steps": budget_steps,
             "train.time_limit_s": None,
             "eval.episodes": episodes,
         },
@@ -223,7 +226,9 @@ def exploit(
         "success_rate_ci": res["success_rate_ci"],
         "mean_success_steps": res["mean_success_steps"],
         "episodes": res["episodes"],
+        "budget_steps": budget_steps,
         "budget_episodes": budget_episodes,
+        "train_episodes": report["train_episodes"],
         "seed": seed,
         "evader_run": str(out / "evader"),
         "train_wall_s": report["train_wall_s"],

@@ -4,9 +4,10 @@
 #   shoal train p2_evader train.opponent_run=runs/p2_mhsa --out runs/p2_evader
 # boundary_weight 0.1 as for the pursuers: with P2's full boundary term (up to 10 per step)
 # the evader is paid to stay inside the 2 m area, where it is caught, and learns nothing
-# (measured: 100 % capture after 2000 episodes). The episode budget is large because a losing
-# evader's episodes are short: against a p2_mhsa team the capture rate fell to ~5 % after
-# ~3500 episodes (85 s of training on one core).
+# (measured: 100 % capture after 2000 episodes). The budget is in env steps, because a losing
+# evader's episodes are short: an episode budget gave it few updates against a strong team
+# (6000 episodes = 125k env steps, 58 s, no learning), while against a p2_mhsa team trained on
+# flee its capture rate fell to ~5 % after ~170k env steps.
 name: p2_evader
 seed: 0
 scenario: p2
@@ -18,8 +19,8 @@ algo:
 train:
   team: evader
   opponent_run: null   # required: pursuers (a run folder, a scripted team or a pool)
-  total_episodes: 6000
-  time_limit_s: 600
+  total_episodes: 1000000    # the env-step budget below ends training
+  total_env_steps: 400000    # 12.5k batched steps of 32 envs (one update each)
   num_envs: 32
   curriculum: false
   eval_every: 500
