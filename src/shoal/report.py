@@ -149,8 +149,9 @@ def _fmt(values: list[float], scale: float = 1.0, digits: int = 1, clip: bool = 
     mean, lo, hi = t_interval([v * scale for v in values])
     if lo is None or hi is None:
         return f"{mean:.{digits}f}"
+    lo = max(lo, 0.0)  # every figure here is non-negative
     if clip:
-        lo, hi = max(lo, 0.0), min(hi, 100.0)
+        hi = min(hi, 100.0)
     return f"{mean:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
@@ -183,7 +184,7 @@ def _header(suite: str, budget: BudgetLabel, records: list[dict[str, Any]]) -> l
     lines += [
         f"Seeds: {', '.join(map(str, seeds))} ({len(seeds)}). Each figure is the mean over "
         "seeds with, from two seeds on, its 95 % Student-t interval over seeds "
-        "(t with n-1 degrees of freedom; rates clipped to [0, 100]); one seed gives no "
+        "(t with n-1 degrees of freedom; clipped at 0, and rates at 100); one seed gives no "
         "interval (results.csv has each cell's 95 % Wilson interval). Evaluations: the "
         "deterministic policy on the full task, one episode per env slot.",
         "",
@@ -316,7 +317,7 @@ def report_scaling(
         "train wall-clock (s, mean) |",
         "|---|---|---|" + "---|" * len(evaders) + "---|---|---|",
     ]
-    for (method, n), rs in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+    for (method, n), rs in sorted(groups.items(), key=lambda kv: kv[0][1]):
         lines.append(
             f"| {method} | {n} | {len(rs)} | "
             + " | ".join(_success(rs, e) for e in evaders)

@@ -53,6 +53,13 @@ def _deploy() -> None:
     importlib.import_module("cobs.cobs").encode  # noqa: B018
 
 
+def _ray() -> None:
+    ray = importlib.import_module("ray")  # what shoal.bench's Ray backend calls
+    for name in ("init", "is_initialized", "remote", "wait", "get", "cancel", "shutdown"):
+        assert callable(getattr(ray, name)), name
+    assert issubclass(ray.exceptions.RayTaskError, Exception)
+
+
 def _dev() -> None:
     importlib.import_module("pytest").main  # noqa: B018
     importlib.import_module("importlinter")
@@ -64,6 +71,7 @@ ENTRY_POINTS: dict[str, Callable[[], None]] = {
     "bench": _bench,
     "torchrl": _torchrl,
     "deploy": _deploy,
+    "ray": _ray,
     "dev": _dev,
 }
 
