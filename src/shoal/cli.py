@@ -127,6 +127,11 @@ def _overrides(items: list[str] | None) -> dict[str, Any]:
         raise BadInput(_one_line(exc)) from exc
 
 
+def _names(text: str) -> list[str]:
+    """A comma-separated option value -> its non-empty, stripped names."""
+    return [w.strip() for w in text.split(",") if w.strip()]
+
+
 def _check_positive(name: str, value: int) -> None:
     if value < 1:
         raise BadInput(f"{name} must be >= 1, got {value}")
@@ -251,9 +256,12 @@ def _run_trained(
     side, spec = _opponent(team, args.evader, args.pursuers)
     try:
         scenario = load_scenario(team.cfg.scenario, {**team.cfg.scenario_overrides, **overrides})
-        kw = {"evader": spec, "pursuers": None} if side == "evader" else {"evader": None}
-        if side == "pursuer":
-            kw["pursuers"] = spec
+        # the env plays the opponent side; the trained team is the caller's
+        kw = (
+            {"evader": spec, "pursuers": None}
+            if side == "evader"
+            else {"evader": None, "pursuers": spec}
+        )
         factory = env_factory(scenario, {}, "cpu", **kw)
         probe = factory(1)
         team.policy_for(probe.team(team.team_name))  # a size or encoding mismatch fails here
@@ -481,7 +489,7 @@ def cmd_selfplay(args: argparse.Namespace) -> int:
         _writable_target(out, "--out", is_dir=True)
         _check_positive("--rounds", args.rounds)
         _check_positive("--crossplay-episodes", args.crossplay_episodes)
-        pool = [p.strip() for p in args.pool.split(",") if p.strip()]
+        pool = _names(args.pool)
         overrides = _overrides(args.overrides)
         # validate both configs and the pool before any training
         load_experiment(args.config, {**overrides, "evader": pool})
@@ -564,7 +572,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         _check_positive("--jobs", args.jobs)
         if args.address and args.backend != "ray":
             raise BadInput("--address joins a Ray cluster: use it with --backend ray")
-        methods = [m for m in args.methods.split(",") if m.strip()] if args.methods else None
+        methods = _names(args.methods) if args.methods else None
         res = run_bench(
             args.suite,
             out,
@@ -759,8 +767,7 @@ def cmd_crossplay(args: argparse.Namespace) -> int:
     try:
         _writable_target(out, "--out", is_dir=True)
         _check_positive("--episodes", args.episodes)
-        pursuers = [p.strip() for p in args.pursuers.split(",") if p.strip()]
-        evaders = [e.strip() for e in args.evaders.split(",") if e.strip()]
+        pursuers, evaders = _names(args.pursuers), _names(args.evaders)
         if not pursuers or not evaders:
             raise BadInput("--pursuers and --evaders each need at least one name")
         cfg = load_experiment(args.config, _overrides(args.overrides))

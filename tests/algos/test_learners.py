@@ -139,10 +139,17 @@ def test_registry_checks_capabilities_and_names():
     env = make_env("p2", num_envs=2, evader="flee")
     with pytest.raises(ConfigError, match="unknown algorithm 'nope'; choose one of"):
         make_learner("nope", env.team("pursuer"), {}, 0, 2)
+    # env is continuous: every learner that lacks continuous actions is refused by the
+    # registry with the fix in the message, and every other one is built
     for name in LEARNERS:
         caps = algorithm_class(name).capabilities
         assert caps.discrete or caps.continuous
-        assert isinstance(caps.on_policy, bool)
+        if caps.continuous:
+            assert make_learner(name, env.team("pursuer"), {}, 0, 2) is not None
+        else:
+            with pytest.raises(ConfigError, match="discrete actions only"):
+                make_learner(name, env.team("pursuer"), {}, 0, 2)
+    assert not all(algorithm_class(n).capabilities.continuous for n in LEARNERS)
 
 
 def run_steps(learner, env, team, n: int, seed: int = 0) -> tuple[list, EnvStep]:
