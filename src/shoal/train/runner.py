@@ -409,10 +409,14 @@ class Runner:
         handlers = {
             s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)
         }
+        # an env-step budget (evader runs: short episodes) is what ends training: count it
+        by_steps = t.total_env_steps is not None
         bar = tqdm(
-            total=t.total_episodes,
-            initial=self.episodes,
+            total=t.total_env_steps if by_steps else t.total_episodes,
+            initial=self.env_steps if by_steps else self.episodes,
             desc=cfg.name,
+            unit="step" if by_steps else "ep",
+            unit_scale=by_steps,
             disable=not self.progress,
             dynamic_ncols=True,
         )
@@ -427,14 +431,18 @@ class Runner:
                 if reason is not None:
                     status = reason
                     break
-                before = self.episodes
+                before, steps_before = self.episodes, self.env_steps
                 self.step()
                 self.wall_s = time.perf_counter() - start
                 iterations += 1
+                if by_steps:
+                    bar.update(self.env_steps - steps_before)
                 if self.episodes > before:
-                    bar.update(self.episodes - before)
+                    if not by_steps:
+                        bar.update(self.episodes - before)
                     rate = sum(self.success_window) / len(self.success_window)
-                    bar.set_postfix(success=f"{rate:.2f}", stage=self.curriculum.name)
+                    extra = {"episodes": self.episodes} if by_steps else {}
+                    bar.set_postfix(success=f"{rate:.2f}", stage=self.curriculum.name, **extra)
                 if self.episodes >= next_eval:
                     self._periodic_eval(logger)
                     next_eval = (self.episodes // t.eval_every + 1) * t.eval_every

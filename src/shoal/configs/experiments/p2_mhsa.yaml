@@ -11,11 +11,17 @@ seed: 0
 scenario: p2
 # boundary_weight 0.1: 83 % of scripted captures of `flee` happen beyond P2's 2 m area, where
 # the full boundary term (up to 10 per step) teaches pursuers not to chase (docs/learning.md).
-scenario_overrides: {actions: discrete, boundary_weight: 0.1}
+# capture_bonus_shared: every pursuer gets the capture bonus (P2: only those within R_c),
+# so a pursuer that cuts the evader off is paid for the capture: seed 1 caught adversarial_2 in
+# 94 % instead of 42.5 %, and its own best response in 24 % instead of 5 % (docs/robustness.md).
+scenario_overrides: {actions: discrete, boundary_weight: 0.1, capture_bonus_shared: true}
 evader: {adversarial: 0.2, adversarial_1: 0.2, adversarial_2: 0.2, sampling: 0.2, flee: 0.2}
 algo:
   name: mhsa
-  params: {hidden: 64, heads: 4, attn_reg: 0.001, gamma: 0.95, tau: 0.01, lr_actor: 0.001,
+  # gamma 0.99 (P2 gives no value): a 100-step horizon spans an episode (120 steps of 0.5 s);
+  # with 0.95 (10 s) seed 1 caught adversarial_2 in 9 % and sampling in 92.5 %, with 0.99 in
+  # 42.5 % and 100 % (docs/robustness.md).
+  params: {hidden: 64, heads: 4, attn_reg: 0.001, gamma: 0.99, tau: 0.01, lr_actor: 0.001,
            lr_critic: 0.001, alpha: 0.03,
            batch_size: 512, warmup_steps: 2000}
 train:
