@@ -4,8 +4,7 @@ seed: 0
 scenario: p2
 # boundary_weight 0.1: 83 % of scripted captures of `flee` happen beyond P2's 2 m area, where
 # the full boundary term (up to 10 per step) teaches pursuers not to chase (docs/learning.md).
-# capture_bonus_shared as p2_mhsa (this is its ablation: only the critic's attention differs).
-scenario_overrides: {actions: discrete, boundary_weight: 0.1, capture_bonus_shared: true}
+scenario_overrides: {actions: discrete, boundary_weight: 0.1}
 evader: flee
 algo:
   name: ac

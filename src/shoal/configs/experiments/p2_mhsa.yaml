@@ -11,10 +11,7 @@ seed: 0
 scenario: p2
 # boundary_weight 0.1: 83 % of scripted captures of `flee` happen beyond P2's 2 m area, where
 # the full boundary term (up to 10 per step) teaches pursuers not to chase (docs/learning.md).
-# capture_bonus_shared: every pursuer gets the capture bonus (P2: only those within R_c),
-# so a pursuer that cuts the evader off is paid for the capture: seed 1 caught adversarial_2 in
-# 94 % instead of 42.5 %, and its own best response in 24 % instead of 5 % (docs/robustness.md).
-scenario_overrides: {actions: discrete, boundary_weight: 0.1, capture_bonus_shared: true}
+scenario_overrides: {actions: discrete, boundary_weight: 0.1}
 evader: {adversarial: 0.2, adversarial_1: 0.2, adversarial_2: 0.2, sampling: 0.2, flee: 0.2}
 algo:
   name: mhsa
