@@ -204,6 +204,8 @@ def _learned_cell(
     over: dict[str, Any] = {
         "seed": seed,
         "eval.evaders": list(evaders),
+        # one selection rule for every method: its best checkpoint on the training opponents
+        "train.policy_checkpoint": "best",
         **extra,
         **budget.overrides.get(base.scenario, {}),
         **budget.overrides.get(config, {}),

@@ -835,7 +835,11 @@ def _add_deploy_parsers(sub: Any) -> None:
     p = sub.add_parser("export", help="export a run's actor to ONNX with its policy.json")
     p.add_argument("run", help="training run folder")
     p.add_argument("--out", required=True, help="export folder to write")
-    p.add_argument("--checkpoint", default="last.pt", help="checkpoint in the run (last.pt)")
+    p.add_argument(
+        "--checkpoint",
+        default=None,
+        help="checkpoint in the run (default: the run's policy, train.policy_checkpoint)",
+    )
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("deploy", help="run the deployment runtime on an exported policy")

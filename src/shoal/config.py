@@ -539,6 +539,12 @@ class TrainSection(Record):
     # evader training: who plays the pursuers (a run folder, a scripted team, or a pool
     # {spec: weight} / [spec, ...] of them, see shoal.make)
     opponent_run: str | list[str] | dict[str, float] | None = None
+    # the run's policy, what the final evaluation, `shoal eval`, export, deploy and an
+    # opponent naming the run folder load: "last" (checkpoints/last.pt, the end of training)
+    # or "best" (checkpoints/best.pt, the highest periodic evaluation success on the full task
+    # against the training opponents; last.pt where no evaluation reached the full task).
+    # last.pt stays the checkpoint that --resume continues from.
+    policy_checkpoint: Literal["last", "best"] = "last"
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,14 @@ from shoal.config import deep_merge, load_experiment
 from shoal.env.pettingzoo import parallel_env
 from shoal.evaluate import env_factory, run_episodes
 from shoal.policies import make_pursuers
-from shoal.policies.learned import load_policy
-from shoal.train.runner import Runner, TrainingDiverged, episodes_to_convergence, resume_runner
+from shoal.policies.learned import load_policy, policy_checkpoint
+from shoal.train.runner import (
+    Runner,
+    TrainingDiverged,
+    episodes_to_convergence,
+    finish_run,
+    resume_runner,
+)
 
 TINY = {
     "scenario_overrides": {
@@ -205,3 +211,47 @@ def test_core_env_imports_nothing_above_it():
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def _best_run(tmp_path, choice):
+    """A short run without curriculum (so every periodic evaluation saves best.pt) that
+    trains on after its best checkpoint."""
+    run = tmp_path / choice
+    runner = Runner(
+        tiny(train={"curriculum": False, "policy_checkpoint": choice}), run, progress=False
+    )
+    runner.run(max_iterations=67)  # evaluations at 8 and 16 episodes (iteration 60)
+    best = load_checkpoint(run / "checkpoints" / "best.pt")["algo"]["actor"]
+    last = load_checkpoint(run / "checkpoints" / "last.pt")["algo"]["actor"]
+    assert any(not torch.equal(best[k], last[k]) for k in best)
+    return runner, run, best, last
+
+
+def test_the_runs_policy_is_its_best_checkpoint_where_configured(tmp_path, monkeypatch):
+    runner, run, best, _ = _best_run(tmp_path, "best")
+    assert policy_checkpoint(run) == "best.pt"
+    loaded = load_policy(run).actor.state_dict()
+    assert all(torch.equal(loaded[k], best[k]) for k in best)
+    played = []
+    evaluate = Runner.evaluate
+
+    def spy(self, opponent, episodes, seed, record=False, actor=None):
+        played.append(actor)
+        return evaluate(self, opponent, episodes, seed, record, actor)
+
+    monkeypatch.setattr(Runner, "evaluate", spy)
+    res = finish_run(runner, episodes=4)
+    assert res["checkpoint"] == "best.pt"
+    assert played and all(a is not None for a in played)
+    assert all(torch.equal(played[0].state_dict()[k], best[k]) for k in best)
+    # without best.pt the run's policy is last.pt
+    (run / "checkpoints" / "best.pt").unlink()
+    assert policy_checkpoint(run) == "last.pt"
+
+
+def test_the_runs_policy_is_last_by_default(tmp_path):
+    runner, run, _, last = _best_run(tmp_path, "last")
+    assert policy_checkpoint(run) == "last.pt"
+    loaded = load_policy(run).actor.state_dict()
+    assert all(torch.equal(loaded[k], last[k]) for k in last)
+    assert finish_run(runner, episodes=4)["checkpoint"] == "last.pt"

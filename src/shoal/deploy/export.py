@@ -283,7 +283,7 @@ def export_run(
     run: str | Path | TrainedTeam,
     out_dir: str | Path,
     *,
-    checkpoint: str = "last.pt",
+    checkpoint: str | None = None,
     parity_batch: int = 64,
     seed: int = 0,
 ) -> ExportResult:

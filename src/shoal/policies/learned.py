@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from shoal.checkpoint import CheckpointError, inside_package, load_checkpoint, save_checkpoint
-from shoal.config import ConfigError, ExperimentConfig, from_dict
+from shoal.config import ConfigError, ExperimentConfig, from_dict, load_experiment
 from shoal.env.core import Team
 from shoal.policies.actors import RESIZABLE, Actor, build_actor
 
@@ -161,13 +161,30 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def load_policy(run_dir: str | Path, checkpoint: str = "last.pt") -> TrainedTeam:
-    """The trained team of a run folder (its checkpoints/<checkpoint>) or a checkpoint file.
+def policy_checkpoint(run_dir: str | Path) -> str:
+    """The file name, in ``run_dir/checkpoints``, of a run folder's policy: ``best.pt`` when
+    its config.yaml says ``train.policy_checkpoint: best`` and that file exists, else
+    ``last.pt``."""
+    run_dir = Path(run_dir)
+    try:
+        cfg = load_experiment(run_dir / "config.yaml")
+    except (OSError, ConfigError):
+        return "last.pt"
+    if cfg.train.policy_checkpoint == "best" and (run_dir / "checkpoints" / "best.pt").is_file():
+        return "best.pt"
+    return "last.pt"
+
+
+def load_policy(run_dir: str | Path, checkpoint: str | None = None) -> TrainedTeam:
+    """The trained team of a run folder (its checkpoints/<checkpoint>; by default the run's
+    policy, :func:`policy_checkpoint`) or a checkpoint file.
 
     Raises CheckpointError for a missing, corrupt or foreign file.
     """
     run_dir = Path(run_dir)
-    path = run_dir / "checkpoints" / checkpoint if run_dir.is_dir() else run_dir
+    if checkpoint is None and run_dir.is_dir():
+        checkpoint = policy_checkpoint(run_dir)
+    path = run_dir / "checkpoints" / str(checkpoint) if run_dir.is_dir() else run_dir
     if run_dir.is_dir() and not path.is_file():
         raise CheckpointError(f"{run_dir}: no checkpoints/{checkpoint}: not a training run folder")
     blob = load_checkpoint(path)
@@ -255,5 +272,6 @@ __all__ = [
     "load_actor_file",
     "load_adversarial",
     "load_policy",
+    "policy_checkpoint",
     "shipped_evaders",
 ]

@@ -42,7 +42,7 @@ from shoal.evaluate import EvalResult, run_episodes
 from shoal.logs import RunLogger, read_metrics
 from shoal.make import PolicySpec, attach
 from shoal.policies.actors import actor_record
-from shoal.policies.learned import LearnedPolicy
+from shoal.policies.learned import LearnedPolicy, load_policy, policy_checkpoint
 from shoal.train.curriculum import Curriculum, apply_stage
 from shoal.viz import plot_learning_curve
 
@@ -312,9 +312,15 @@ class Runner:
     # -- evaluation -----------------------------------------------------------------------
 
     def evaluate(
-        self, opponent: PolicySpec, episodes: int, seed: int, record: bool = False
+        self,
+        opponent: PolicySpec,
+        episodes: int,
+        seed: int,
+        record: bool = False,
+        actor: torch.nn.Module | None = None,
     ) -> EvalResult:
-        """The learner's deterministic policy against ``opponent`` on the full task."""
+        """The learner's deterministic policy (or ``actor``'s, e.g. a saved checkpoint's)
+        against ``opponent`` on the full task."""
         key = (str(opponent), min(episodes, 4096))
 
         def factory(n: int) -> PursuitEnv:
@@ -325,7 +331,7 @@ class Runner:
             return self._eval_envs[(str(opponent), n)]
 
         factory(key[1])  # fail early on a bad opponent
-        policy = LearnedPolicy(self.learner.actor)
+        policy = LearnedPolicy(self.learner.actor if actor is None else actor)
         return run_episodes(
             factory,
             lambda env: policy,
@@ -513,12 +519,18 @@ def finish_run(runner: Runner, episodes: int | None = None) -> dict:
 def _finish(runner: Runner, episodes: int | None) -> dict:
     cfg = runner.cfg
     n = episodes or cfg.eval.episodes
+    # the run's policy (train.policy_checkpoint): the learner as it ends, or best.pt's actor
+    checkpoint = policy_checkpoint(runner.run_dir)
+    actor = None
+    if checkpoint != "last.pt":
+        actor = load_policy(runner.run_dir, checkpoint).actor
     results: dict[str, Any] = {
         "run": str(runner.run_dir),
         "algo": cfg.algo.name,
         "team": runner.team.name,
         "scenario": cfg.scenario,
         "seed": cfg.seed,
+        "checkpoint": checkpoint,
         "train_episodes": runner.episodes,
         "train_wall_s": round(runner.wall_s, 2),
         "evaders" if runner.team.name == "pursuer" else "pursuers": {},
@@ -526,7 +538,7 @@ def _finish(runner: Runner, episodes: int | None) -> dict:
     table = results["evaders" if runner.team.name == "pursuer" else "pursuers"]
     for opp in final_opponents(runner):
         try:
-            res = runner.evaluate(opp, n, seed=20_000)
+            res = runner.evaluate(opp, n, seed=20_000, actor=actor)
         except (ValueError, FileNotFoundError, CheckpointError) as exc:
             table[str(opp)] = {"error": str(exc)}
             continue

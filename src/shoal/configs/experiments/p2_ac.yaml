@@ -19,6 +19,7 @@ train:
   eval_every: 250
   eval_episodes: 100
   curriculum: true
+  policy_checkpoint: best   # as p2_mhsa
 eval:
   episodes: 200
   evaders: [flee, sampling]
