@@ -15,7 +15,7 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev,deploy]"
 	touch $@
 
-# The main job: train the default MARL-MHSA team (~3 min on 2 cores, 4.5 min with setup), evaluate, render.
+# The main job: train the default MARL-MHSA team (5-6 min on 2 quiet cores, capped at 10), evaluate, render.
 demo: setup
 	rm -rf $(OUT)  # the demo's own folder: each demo is a fresh run
 	OMP_NUM_THREADS=1 $(VENV)/bin/shoal train p2_mhsa --out $(OUT)

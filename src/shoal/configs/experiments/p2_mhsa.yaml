@@ -2,10 +2,10 @@
 # trained with P2's protocol: against adversarially trained evaders (drawn per episode per env
 # slot from a pool with scripted ones). The learned pool members are shipped
 # (policies/data/adversarial*.pt, three best responses made by `shoal selfplay` with seeds
-# 0-2, docs/robustness.md). With adversarial_2 held out of the pool, seed 0 caught it in only
-# 4.4 % of 500 episodes (and the other two in 100 %): learned teams overfit the evaders they
-# met, so every shipped one is in the pool, and unseen evaders are measured by
-# `shoal exploit` and against the best responses to voronoi and pronav (docs/robustness.md).
+# 0-2, docs/robustness.md). In the previous release, with adversarial_2 held out of the pool,
+# seed 0 caught it in only 4.4 % of 500 episodes (and the other two in 100 %): learned teams
+# overfit the evaders they met, so every shipped one is in the pool, and unseen evaders are
+# measured by `shoal exploit` and against benchmarks/heldout_evaders/ (docs/robustness.md).
 name: p2_mhsa
 seed: 0
 scenario: p2
