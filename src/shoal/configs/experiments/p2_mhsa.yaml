@@ -16,8 +16,8 @@ evader: {adversarial: 0.2, adversarial_1: 0.2, adversarial_2: 0.2, sampling: 0.2
 algo:
   name: mhsa
   # gamma 0.99 (P2 gives no value): a 100-step horizon spans an episode (120 steps of 0.5 s);
-  # with 0.95 (10 s) seed 1 caught adversarial_2 in 9 % and sampling in 92.5 %, with 0.99 in
-  # 42.5 % and 100 % (docs/robustness.md).
+  # with 0.95 (10 s) seed 1 caught the previous release's adversarial_2 in 9 % and sampling
+  # in 92.5 %, with 0.99 in 42.5 % and 100 % (docs/robustness.md).
   params: {hidden: 64, heads: 4, attn_reg: 0.001, gamma: 0.99, tau: 0.01, lr_actor: 0.001,
            lr_critic: 0.001, alpha: 0.03,
            batch_size: 512, warmup_steps: 2000}
@@ -29,8 +29,9 @@ train:
   eval_episodes: 100
   curriculum: true
   # the run's policy is its best periodic evaluation on the full task against the pool:
-  # the policy oscillates (seed 1's evaluations: 79-97 % over the last 1500 episodes),
-  # and seed 1's last checkpoint caught adversarial in 68 %, its best in 93 %
+  # the policy oscillates (seed 1's evaluations: 79-97 % over the last 1500 episodes); seed
+  # 1's last checkpoint caught evaders it never met in 36-99 %, its best in 60-100 %
+  # (docs/robustness.md)
   policy_checkpoint: best
 eval:
   episodes: 200
