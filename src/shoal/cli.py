@@ -291,13 +291,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     summary = {
         "run": str(args.run),
         "team": team.team_name,
+        "checkpoint": Path(team.source).name,  # the run's policy (train.policy_checkpoint)
         "opponent": opponent,
         ("evader" if team.team_name == "pursuer" else "pursuers"): opponent,
         "seed": args.seed,
         "overrides": _overrides(args.overrides),
         **res.summary(),
     }
-    print(f"{args.run} ({team.team_name}s) vs {opponent}: {res.line()}")
+    print(f"{args.run} ({team.team_name}s, {summary['checkpoint']}) vs {opponent}: {res.line()}")
     if args.json:
         atomic_write(Path(args.json), lambda p: p.write_text(json.dumps(summary, indent=2)))
     return 0
