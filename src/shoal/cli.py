@@ -60,7 +60,7 @@ from shoal.train.selfplay import (
     Interrupted,
     SelfPlayPlan,
     crossplay,
-    exploit,
+    exploit_seeds,
     selfplay,
 )
 from shoal.viz import animate_episode, plot_crossplay, plot_trajectory
@@ -536,12 +536,14 @@ def cmd_exploit(args: argparse.Namespace) -> int:
                 f"team {args.team!r}: not a run folder nor a scripted team "
                 f"({', '.join(pursuer_names())})"
             )
-        res = exploit(
+        if len(set(args.seed)) != len(args.seed):
+            raise BadInput(f"--seed: the seeds must differ, got {args.seed}")
+        res = exploit_seeds(
             args.team,
             out,
-            args.budget_steps,
             args.seed,
-            args.episodes,
+            budget_steps=args.budget_steps,
+            episodes=args.episodes,
             overrides=_overrides(args.overrides),
             budget_episodes=args.budget_episodes,
         )
@@ -550,12 +552,18 @@ def cmd_exploit(args: argparse.Namespace) -> int:
         return 0
     except (BadInput, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
         return _fail(_one_line(exc))
-    lo, hi = res["success_rate_ci"]
-    print(
-        f"{args.team}: capture {res['success_rate']:.1%} [{lo:.1%}, {hi:.1%}] against a "
-        f"best-response evader ({res['train_episodes']} training episodes, seed {args.seed}, "
-        f"{res['train_wall_s']:.0f} s) -> {out}"
-    )
+    for r in res.get("per_seed", [res]):
+        lo, hi = r["success_rate_ci"]
+        print(
+            f"{args.team}: capture {r['success_rate']:.1%} [{lo:.1%}, {hi:.1%}] against a "
+            f"best-response evader ({r['train_episodes']} training episodes, seed {r['seed']}, "
+            f"{r['train_wall_s']:.0f} s) -> {r['evader_run']}"
+        )
+    if "per_seed" in res:
+        print(
+            f"exploitability (the worst of seeds {res['seeds']}): capture {res['success_rate']:.1%}"
+            f" (seed {res['seed']}); mean over the seeds {res['mean_success_rate']:.1%}"
+        )
     if args.json:
         atomic_write(Path(args.json), lambda p: p.write_text(json.dumps(res, indent=2)))
     return 0
@@ -1044,7 +1052,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="also stop the best response's training after this many episodes",
     )
     p.add_argument("--episodes", type=int, default=500, help="evaluation episodes")
-    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument(
+        "--seed",
+        type=_seed,
+        nargs="+",
+        default=[0],
+        help="the best response's seed; several train one each and report the worst",
+    )
     p.add_argument("--out", help="folder of the evader's run (default runs/exploit-<team>)")
     p.add_argument("--json", help="write the result to this JSON file")
     p.set_defaults(func=cmd_exploit)

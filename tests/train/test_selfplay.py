@@ -10,7 +10,7 @@ import torch
 from shoal.cli import main
 from shoal.config import load_experiment
 from shoal.train.runner import Runner
-from shoal.train.selfplay import SelfPlayPlan, exploit, selfplay
+from shoal.train.selfplay import SelfPlayPlan, exploit, exploit_seeds, selfplay
 
 TINY = {
     "train.total_episodes": 16,
@@ -95,10 +95,29 @@ def test_exploit_against_a_scripted_team(tmp_path):
     assert blob["counters"]["env_steps"] == 320 and steps["budget_steps"] == 320
 
 
+def test_exploit_over_seeds_reports_the_worst(tmp_path):
+    kw = {"budget_episodes": 16, "episodes": 10, "overrides": {"max_steps": 12}}
+    res = exploit_seeds("pure-pursuit", tmp_path / "ex", [1, 2], **kw)
+    rates = [r["success_rate"] for r in res["per_seed"]]
+    assert [r["seed"] for r in res["per_seed"]] == [1, 2] and res["seeds"] == [1, 2]
+    assert res["success_rate"] == min(rates) and res["mean_success_rate"] == sum(rates) / 2
+    assert res["seed"] == res["per_seed"][rates.index(min(rates))]["seed"]
+    for s in (1, 2):  # each seed's own best response, the same as a one-seed exploit
+        one = exploit("pure-pursuit", tmp_path / f"one{s}", seed=s, **kw)
+        assert (tmp_path / "ex" / f"seed{s}" / "exploit.json").is_file()
+        assert one["success_rate"] == res["per_seed"][s - 1]["success_rate"]
+    saved = json.loads((tmp_path / "ex" / "exploit.json").read_text())
+    assert saved["success_rate"] == res["success_rate"] and len(saved["per_seed"]) == 2
+    with pytest.raises(ValueError, match="distinct"):
+        exploit_seeds("pure-pursuit", tmp_path / "ex3", [1, 1], **kw)
+
+
 def test_exploit_command_line_errors(tmp_path, capsys):
     assert main(["exploit", "nope", "--out", str(tmp_path / "x")]) == 2
     assert "not a run folder nor a scripted team" in capsys.readouterr().err
     assert main(["exploit", "voronoi", "--budget-episodes", "0", "--out", str(tmp_path)]) == 2
+    assert main(["exploit", "voronoi", "--seed", "3", "3", "--out", str(tmp_path)]) == 2
+    assert "the seeds must differ" in capsys.readouterr().err
     assert not (tmp_path / "evader").exists()
 
 

@@ -15,14 +15,16 @@ evader's actor, usable as ``evader=DIR/evader_latest.pt``).
 
 ``exploit`` trains a fresh best-response evader from scratch against a frozen team (a run
 folder or a scripted team) with a fixed budget and reports the team's capture rate against it:
-the lower, the more exploitable.
+the lower, the more exploitable. ``exploit_seeds`` does it for several best-response seeds
+and reports the worst: one seed's best response can miss what another finds (measured: the
+same team caught 79.6 % by one seed's, 37.2 % by another's).
 """
 
 from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -233,6 +235,29 @@ def exploit(
         "evader_run": str(out / "evader"),
         "train_wall_s": report["train_wall_s"],
         "wall_s": round(time.perf_counter() - t0, 1),
+    }
+    atomic_write(out / "exploit.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    return summary
+
+
+def exploit_seeds(team: str, out: Path, seeds: Sequence[int], **kwargs: Any) -> dict[str, Any]:
+    """:func:`exploit` once per best-response seed, each in ``out/seed<S>``; the result is the
+    worst seed's (lowest capture rate: the team's exploitability), with every seed's summary
+    under ``per_seed`` and their mean capture rate. Written to ``out/exploit.json``. A single
+    seed is plain :func:`exploit` in ``out``."""
+    seeds = list(seeds)
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"exploit: give one or more distinct seeds, got {seeds}")
+    if len(seeds) == 1:
+        return exploit(team, out, seed=seeds[0], **kwargs)
+    runs = [exploit(team, out / f"seed{s}", seed=s, **kwargs) for s in seeds]
+    worst = min(runs, key=lambda r: r["success_rate"])
+    summary = {
+        **worst,
+        "seeds": seeds,
+        "mean_success_rate": sum(r["success_rate"] for r in runs) / len(runs),
+        "per_seed": runs,
+        "wall_s": round(sum(r["wall_s"] for r in runs), 1),
     }
     atomic_write(out / "exploit.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
     return summary
