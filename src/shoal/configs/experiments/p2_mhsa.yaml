@@ -1,18 +1,21 @@
 # The flagship: MARL-MHSA on P2 (3 pursuers, data-driven model with noise), discrete actions,
 # trained with P2's protocol: against adversarially trained evaders (drawn per episode per env
 # slot from a pool with scripted ones). The learned pool members are shipped
-# (policies/data/adversarial*.pt, three best responses made by `shoal selfplay` with seeds
-# 0-2, docs/robustness.md). In the previous release, with adversarial_2 held out of the pool,
-# seed 0 caught it in only 4.4 % of 500 episodes (and the other two in 100 %): learned teams
-# overfit the evaders they met, so every shipped one is in the pool, and unseen evaders are
-# measured by `shoal exploit` and against benchmarks/heldout_evaders/ (docs/robustness.md).
+# (policies/data/adversarial*.pt, made by `shoal selfplay`, docs/robustness.md): two
+# generations of best responses, adversarial..adversarial_2 against teams trained on
+# {flee, sampling}, adversarial_3..adversarial_5 against teams trained on the first
+# generation. With the first generation only, the flagship caught the evader shipped when
+# issue 9 was filed (never met) in 28-68 %; with both, in 94.4 and 99.6 % (seeds 1, 2). Learned
+# teams overfit the evaders they met, so every shipped one is in the pool, and unseen evaders
+# are measured by `shoal exploit` and against benchmarks/heldout_evaders/.
 name: p2_mhsa
 seed: 0
 scenario: p2
 # boundary_weight 0.1: 83 % of scripted captures of `flee` happen beyond P2's 2 m area, where
 # the full boundary term (up to 10 per step) teaches pursuers not to chase (docs/learning.md).
 scenario_overrides: {actions: discrete, boundary_weight: 0.1}
-evader: {adversarial: 0.2, adversarial_1: 0.2, adversarial_2: 0.2, sampling: 0.2, flee: 0.2}
+evader: [adversarial, adversarial_1, adversarial_2, adversarial_3, adversarial_4, adversarial_5,
+         sampling, flee]
 algo:
   name: mhsa
   # gamma 0.99 (P2 gives no value): a 100-step horizon spans an episode (120 steps of 0.5 s);
@@ -35,4 +38,5 @@ train:
   policy_checkpoint: best
 eval:
   episodes: 200
-  evaders: [flee, sampling, adversarial, adversarial_1, adversarial_2]
+  evaders: [flee, sampling, adversarial, adversarial_1, adversarial_2, adversarial_3,
+            adversarial_4, adversarial_5]
