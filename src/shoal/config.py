@@ -545,6 +545,11 @@ class TrainSection(Record):
     # against the training opponents; last.pt where no evaluation reached the full task).
     # last.pt stays the checkpoint that --resume continues from.
     policy_checkpoint: Literal["last", "best"] = "last"
+    # how a pool of opponents is drawn during training: "uniform" (by the pool's weights) or
+    # "pfsp" (prioritized fictitious self-play: weight x (the member's win rate against the
+    # learner + 0.1), win rates over about the last 1000 batched steps; shoal.policies.mixture).
+    # Evaluations always play the pool's own weights.
+    opponent_sampling: Literal["uniform", "pfsp"] = "uniform"
 
 
 @dataclass(frozen=True)

@@ -106,7 +106,7 @@ def resolve_mixture(
         weights = [float(w) for _, w in items]
     except (TypeError, ValueError):
         raise ValueError(f"{team.name} pool: weights must be numbers, got {spec!r}") from None
-    return MixturePolicy(members, weights, names, generator)
+    return MixturePolicy(members, weights, names, generator, team=team.name)
 
 
 def attach(env: PursuitEnv, team: str, spec: PolicySpec) -> None:

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from shoal.checkpoint import CheckpointError, load_checkpoint
-from shoal.config import deep_merge, load_experiment
+from shoal.config import ConfigError, deep_merge, load_experiment
 from shoal.env.pettingzoo import parallel_env
 from shoal.evaluate import env_factory, run_episodes
 from shoal.policies import make_pursuers
@@ -79,6 +79,32 @@ def test_resumed_run_matches_uninterrupted_run_bitwise(tmp_path, evader):
     # the checkpoint is weights-only loadable and carries the curriculum stage
     blob = torch.load(tmp_path / "part" / "checkpoints" / "last.pt", weights_only=True)
     assert blob["curriculum"]["stage"] == resumed.curriculum.stage
+
+
+def test_prioritized_pool_run_resumes_bitwise_and_needs_a_pool(tmp_path):
+    cfg = tiny(evader=["flee", "random"], train={"opponent_sampling": "pfsp"})
+    full = Runner(cfg, tmp_path / "full", progress=False)
+    full.run(max_iterations=60)
+    pool = full.env.policies["evader"]
+    assert pool.prioritized and pool.games.sum() > 0  # the training pool counts its games
+    assert not pool.probs.equal(pool.base)
+    for env in full._eval_envs.values():  # evaluations play the pool's own weights
+        assert not env.policies["evader"].prioritized
+    part = Runner(cfg, tmp_path / "part", progress=False)
+    part.run(max_iterations=25)
+    resumed = resume_runner(tmp_path / "part", progress=False)
+    resumed.run(max_iterations=35)
+    assert torch.equal(resumed.env.policies["evader"].wins, pool.wins)
+    assert torch.equal(resumed.env.pose, full.env.pose)
+    a, b = params(full), params(resumed)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    with pytest.raises(ConfigError, match="needs a pool"):
+        Runner(
+            tiny(evader="flee", train={"opponent_sampling": "pfsp"}),
+            tmp_path / "one",
+            progress=False,
+        )
 
 
 def test_corrupt_or_truncated_checkpoint_is_a_clear_error_and_overwrites_nothing(tmp_path):

@@ -229,8 +229,10 @@ class PursuitEnv:
         ``None`` hands the team back to the caller, who then passes its actions to
         :meth:`step`. ``holds_position``: the team's robots keep their poses whatever they
         play (the ``stationary`` evader). A policy may define ``reset_envs(mask [E] bool)``
-        (called when envs reset), and ``state_dict()`` / ``load_state_dict()`` (saved with the
-        env); its random draws should come from ``env.policy_gens[team]``.
+        (called when envs reset), ``episode_end(done [E] bool, captured [E] bool)`` (called by
+        :meth:`step` before it resets the finished envs), and ``state_dict()`` /
+        ``load_state_dict()`` (saved with the env); its random draws should come from
+        ``env.policy_gens[team]``.
         """
         _check_team(team)
         if policy is None:
@@ -560,6 +562,10 @@ class PursuitEnv:
                 info["final_observation"] = {k: v.clone() for k, v in obs.items()}
                 for k in obs:
                     obs[k].index_copy_(0, idx, fresh[k])
+            for pol in self.policies.values():
+                hook = getattr(pol, "episode_end", None)
+                if callable(hook):
+                    hook(done, captured)
             self._notify_reset(done)
         self._obs = obs
         return obs, rewards, terminated, truncated, info

@@ -43,6 +43,7 @@ from shoal.logs import RunLogger, read_metrics
 from shoal.make import PolicySpec, attach
 from shoal.policies.actors import actor_record
 from shoal.policies.learned import LearnedPolicy, load_policy, policy_checkpoint
+from shoal.policies.mixture import MixturePolicy
 from shoal.train.curriculum import Curriculum, apply_stage
 from shoal.viz import plot_learning_curve
 
@@ -186,6 +187,14 @@ class Runner:
         self.env = PursuitEnv(self.scenario, num_envs=t.num_envs)
         self.team = self.env.team(t.team)
         attach(self.env, self.team.opponent, self.opponent_spec)
+        if t.opponent_sampling == "pfsp":
+            pool = self.env.policies[self.team.opponent]
+            if not isinstance(pool, MixturePolicy):
+                raise ConfigError(
+                    f"train.opponent_sampling=pfsp needs a pool of opponents, got "
+                    f"{self.opponent_spec!r}"
+                )
+            pool.prioritize()
         self.curriculum = Curriculum(self.scenario, enabled=t.curriculum)
         apply_stage(self.env, self.curriculum.stage)
         self.env.reset(seed=cfg.seed)
