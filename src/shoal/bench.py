@@ -253,8 +253,12 @@ def plan(
     picked = _pick(suite, methods)
     cells: list[Cell] = []
     if suite in ("p2-table", "scaling"):
-        pool = load_experiment(PROTOCOL_CONFIG).evader
-        extra = {"evader": pool}
+        protocol = load_experiment(PROTOCOL_CONFIG)
+        # every learned cell meets the same pool, drawn the same way
+        extra = {
+            "evader": protocol.evader,
+            "train.opponent_sampling": protocol.train.opponent_sampling,
+        }
         ref = load_experiment(PROTOCOL_CONFIG, budget.overrides.get("p2", {}))
         sizes: tuple[int | None, ...] = SCALING_SIZES if suite == "scaling" else (None,)
         for label in picked:

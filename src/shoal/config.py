@@ -522,6 +522,7 @@ class TrainSection(Record):
         "eval_episodes": AT_LEAST_ONE,
         "time_limit_s": POSITIVE,
         "threads": AT_LEAST_ONE,
+        "pfsp_floor": POSITIVE,
     }
 
     total_episodes: int = 3000
@@ -547,9 +548,13 @@ class TrainSection(Record):
     policy_checkpoint: Literal["last", "best"] = "last"
     # how a pool of opponents is drawn during training: "uniform" (by the pool's weights) or
     # "pfsp" (prioritized fictitious self-play: weight x (the member's win rate against the
-    # learner + 0.1), win rates over about the last 1000 batched steps; shoal.policies.mixture).
-    # Evaluations always play the pool's own weights.
+    # learner + pfsp_floor), win rates over about the last 1000 batched steps;
+    # shoal.policies.mixture).
+    # Evaluations always play the pool's own weights; a single opponent is always played.
     opponent_sampling: Literal["uniform", "pfsp"] = "uniform"
+    # pfsp's floor: the priority of a member that never wins (a member that always wins has
+    # 1 + floor); larger is closer to uniform
+    pfsp_floor: float = 0.1
 
 
 @dataclass(frozen=True)

@@ -10,11 +10,12 @@ import pytest
 import torch
 
 from shoal.checkpoint import CheckpointError, load_checkpoint
-from shoal.config import ConfigError, deep_merge, load_experiment
+from shoal.config import deep_merge, load_experiment
 from shoal.env.pettingzoo import parallel_env
 from shoal.evaluate import env_factory, run_episodes
 from shoal.policies import make_pursuers
 from shoal.policies.learned import load_policy, policy_checkpoint
+from shoal.policies.mixture import MixturePolicy
 from shoal.train.runner import (
     Runner,
     TrainingDiverged,
@@ -99,12 +100,8 @@ def test_prioritized_pool_run_resumes_bitwise_and_needs_a_pool(tmp_path):
     a, b = params(full), params(resumed)
     for k in a:
         assert torch.equal(a[k], b[k]), k
-    with pytest.raises(ConfigError, match="needs a pool"):
-        Runner(
-            tiny(evader="flee", train={"opponent_sampling": "pfsp"}),
-            tmp_path / "one",
-            progress=False,
-        )
+    one = Runner(tiny(evader="flee", train={"opponent_sampling": "pfsp"}), tmp_path / "1")
+    assert not isinstance(one.env.policies["evader"], MixturePolicy)  # one opponent: as it is
 
 
 def test_corrupt_or_truncated_checkpoint_is_a_clear_error_and_overwrites_nothing(tmp_path):

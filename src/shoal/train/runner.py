@@ -187,14 +187,9 @@ class Runner:
         self.env = PursuitEnv(self.scenario, num_envs=t.num_envs)
         self.team = self.env.team(t.team)
         attach(self.env, self.team.opponent, self.opponent_spec)
-        if t.opponent_sampling == "pfsp":
-            pool = self.env.policies[self.team.opponent]
-            if not isinstance(pool, MixturePolicy):
-                raise ConfigError(
-                    f"train.opponent_sampling=pfsp needs a pool of opponents, got "
-                    f"{self.opponent_spec!r}"
-                )
-            pool.prioritize()
+        pool = self.env.policies.get(self.team.opponent)
+        if t.opponent_sampling == "pfsp" and isinstance(pool, MixturePolicy):
+            pool.prioritize(floor=t.pfsp_floor)  # (a single opponent: nothing to prioritize)
         self.curriculum = Curriculum(self.scenario, enabled=t.curriculum)
         apply_stage(self.env, self.curriculum.stage)
         self.env.reset(seed=cfg.seed)

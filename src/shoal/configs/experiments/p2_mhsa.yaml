@@ -36,6 +36,10 @@ train:
   # 1's last checkpoint caught evaders it never met in 36-99 %, its best in 60-100 %
   # (docs/robustness.md)
   policy_checkpoint: best
+  # prioritized draws from the pool (the evaders the team loses to are met more often): with
+  # uniform draws seed 0 caught adversarial / adversarial_2 in 31 / 21.5 % (200 episodes),
+  # with pfsp in 93 / 88 %; seed 1: 100 / 97 % uniform, 100 / 100 % pfsp (docs/robustness.md)
+  opponent_sampling: pfsp
 eval:
   episodes: 200
   evaders: [flee, sampling, adversarial, adversarial_1, adversarial_2, adversarial_3,
