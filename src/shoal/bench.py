@@ -258,6 +258,7 @@ def plan(
         extra = {
             "evader": protocol.evader,
             "train.opponent_sampling": protocol.train.opponent_sampling,
+            "train.pfsp_floor": protocol.train.pfsp_floor,
         }
         ref = load_experiment(PROTOCOL_CONFIG, budget.overrides.get("p2", {}))
         sizes: tuple[int | None, ...] = SCALING_SIZES if suite == "scaling" else (None,)
