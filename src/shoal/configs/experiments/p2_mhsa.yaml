@@ -5,9 +5,9 @@
 # generations of best responses, adversarial..adversarial_2 against teams trained on
 # {flee, sampling}, adversarial_3..adversarial_5 against teams trained on the first
 # generation. With the first generation only, the flagship caught the evader shipped when
-# issue 9 was filed (never met) in 28-68 %; with both, in 94.4 and 99.6 % (seeds 1, 2). Learned
-# teams overfit the evaders they met, so every shipped one is in the pool, and unseen evaders
-# are measured by `shoal exploit` and against benchmarks/heldout_evaders/.
+# issue 9 was filed (never met) in 28-68 %; with both, in 92-100 % on every seed measured.
+# Learned teams overfit the evaders they met, so every shipped one is in the pool, and unseen
+# evaders are measured by `shoal exploit` and against benchmarks/heldout_evaders/.
 name: p2_mhsa
 seed: 0
 scenario: p2
