@@ -68,7 +68,7 @@ def test_p2_table_plan_follows_p2s_protocol():
         cfg = load_experiment(c.config, c.overrides)
         assert cfg.evader == pool, c.key
         assert cfg.train.opponent_sampling == "pfsp", c.key  # drawn as the flagship draws
-        assert cfg.train.pfsp_floor == load_experiment("p2_mhsa").train.pfsp_floor == 1.0
+        assert cfg.train.pfsp_floor == load_experiment("p2_mhsa").train.pfsp_floor == 0.1
         assert cfg.eval.evaders == list(P2_EVADERS)
         assert cfg.scenario_overrides["actions"] == "discrete"
         assert cfg.train.total_episodes == 300 and cfg.train.time_limit_s is None

@@ -36,13 +36,13 @@ train:
   # 1's last checkpoint caught evaders it never met in 36-99 %, its best in 60-100 %
   # (docs/robustness.md)
   policy_checkpoint: best
-  # prioritized draws from the pool, weight ~ (the member's win rate against the team + 1):
-  # an evader the team loses to is met up to twice as often as one it always catches. Seed 0
-  # with uniform draws caught adversarial / adversarial_2 in 31 / 21.5 % (200 episodes), with
-  # pfsp_floor 0.1 (up to 11x) in 93 / 88 %, with 1.0 in 100 / 100 %, and evaders it never
-  # met in 79-100 % (docs/robustness.md)
+  # prioritized draws from the pool, weight ~ (the member's win rate against the team + 0.1):
+  # an evader the team loses to is met up to 11x as often as one it always catches. With
+  # uniform draws seed 0 caught adversarial / adversarial_2 in 31 / 21.5 % (200 episodes);
+  # with pfsp in 93 / 88 %, seed 1 in 100 / 100 %. A floor of 1.0 (up to 2x) did as well on
+  # seed 0 and failed on seed 1 (37 / 19.5 %) (docs/robustness.md)
   opponent_sampling: pfsp
-  pfsp_floor: 1.0
+  pfsp_floor: 0.1
 eval:
   episodes: 200
   evaders: [flee, sampling, adversarial, adversarial_1, adversarial_2, adversarial_3,
