@@ -94,6 +94,18 @@ MUTATIONS = [
         "truncated = done ^ captured  # max_steps reached without capture",
         "truncated = done & captured",
     ),
+    Mutation(
+        "prioritized pool counts the learner's wins as the member's",
+        "policies/mixture.py",
+        'won = captured.cpu() if self.team == "pursuer" else ~captured.cpu()',
+        'won = ~captured.cpu() if self.team == "pursuer" else captured.cpu()',
+    ),
+    Mutation(
+        "prioritized pool never told of finished episodes",
+        "env/core.py",
+        'hook = getattr(pol, "episode_end", None)',
+        "hook = None",
+    ),
 ]
 
 
