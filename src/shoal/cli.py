@@ -536,8 +536,6 @@ def cmd_exploit(args: argparse.Namespace) -> int:
                 f"team {args.team!r}: not a run folder nor a scripted team "
                 f"({', '.join(pursuer_names())})"
             )
-        if len(set(args.seed)) != len(args.seed):
-            raise BadInput(f"--seed: the seeds must differ, got {args.seed}")
         res = exploit_seeds(
             args.team,
             out,

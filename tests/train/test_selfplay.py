@@ -117,7 +117,7 @@ def test_exploit_command_line_errors(tmp_path, capsys):
     assert "not a run folder nor a scripted team" in capsys.readouterr().err
     assert main(["exploit", "voronoi", "--budget-episodes", "0", "--out", str(tmp_path)]) == 2
     assert main(["exploit", "voronoi", "--seed", "3", "3", "--out", str(tmp_path)]) == 2
-    assert "the seeds must differ" in capsys.readouterr().err
+    assert "distinct seeds" in capsys.readouterr().err
     assert not (tmp_path / "evader").exists()
 
 
