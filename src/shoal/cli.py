@@ -43,7 +43,7 @@ from shoal.deploy.export import ExportError, export_run, manifest_scenario, read
 from shoal.deploy.session_log import read_session_log, trajectory_from_log, trials_from_logs
 from shoal.deploy.settings import load_deploy_config
 from shoal.evaluate import EvalResult, env_factory, run_episodes, team_policy
-from shoal.make import evader_names, pursuer_names
+from shoal.make import evader_names, make_env, pursuer_names
 from shoal.policies.learned import TrainedTeam, export_actor, load_policy
 from shoal.robot.dynamics import DEFAULT_TABLE
 from shoal.robot.fit import DataError, fit_dynamics, load_trials, plot_fit, save_weights
@@ -490,10 +490,16 @@ def cmd_selfplay(args: argparse.Namespace) -> int:
         _writable_target(out, "--out", is_dir=True)
         _check_positive("--rounds", args.rounds)
         _check_positive("--crossplay-episodes", args.crossplay_episodes)
-        pool = _names(args.pool)
         overrides = _overrides(args.overrides)
-        # validate both configs and the pool before any training
-        load_experiment(args.config, {**overrides, "evader": pool})
+        if args.pool is None:
+            # the pursuer experiment's own opponents (a weighted pool is played uniformly)
+            spec = load_experiment(args.config, overrides).evader
+            pool = [spec] if isinstance(spec, str) else [str(s) for s in spec]
+        else:
+            pool = _names(args.pool)
+        # validate both configs and the pool (every member resolves) before any training
+        cfg = load_experiment(args.config, {**overrides, "evader": pool})
+        make_env(cfg.scenario, evader=pool, **cfg.scenario_overrides)
         load_experiment(args.evader_config, {"train.opponent_run": "voronoi"})
         plan = SelfPlayPlan(
             pursuer_config=str(args.config),
@@ -1013,7 +1019,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=2, help="rounds (default 2)")
     p.add_argument("--out", required=True, help="self-play folder (rerun to resume)")
     p.add_argument(
-        "--pool", default="flee,sampling", help="initial evader pool, comma-separated specs"
+        "--pool",
+        default=None,
+        help="initial evader pool, comma-separated specs (default: the config's evader)",
     )
     p.add_argument("--evader-config", default="p2_evader", help="the evaders' experiment")
     p.add_argument("--seed", type=_seed, default=0)

@@ -121,6 +121,16 @@ def test_exploit_command_line_errors(tmp_path, capsys):
     assert not (tmp_path / "evader").exists()
 
 
+def test_selfplay_command_checks_the_pool_before_training(tmp_path, capsys):
+    out = tmp_path / "sp"
+    # without --pool the pursuer config's own evader pool is the initial pool
+    assert main(["selfplay", "p2_mhsa", "evader=[flee,nope]", "--out", str(out)]) == 2
+    assert "unknown evader 'nope'" in capsys.readouterr().err
+    assert main(["selfplay", "p2_mhsa", "--pool", "sampling,nope2", "--out", str(out)]) == 2
+    assert "unknown evader 'nope2'" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_crossplay_command_writes_the_matrix(tmp_path):
     out = tmp_path / "cp"
     argv = ["crossplay", "--pursuers", "voronoi,random", "--evaders", "stationary,random"]
