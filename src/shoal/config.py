@@ -446,6 +446,9 @@ class ScenarioConfig(Record):
     # Per decision step: subtracted from every pursuer, added to the evader. 0.0 is the
     # papers' reward; a positive value pays the pursuers for shorter captures.
     time_penalty: float = 0.0
+    # Whose distance a pursuer's -alpha d_ie term uses: "own" (the papers') or "nearest" (the
+    # team's nearest pursuer's, shared, so the others may cut the evader off; rewards.py).
+    distance_term: Literal["own", "nearest"] = "own"
     area_radius: float = 2.0  # P2's operational area |p| < 2 m
     area_soft_radius: float = 1.5
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)

@@ -270,6 +270,28 @@ def test_p2_rewards_on_hand_placed_positions():
     torch.testing.assert_close(timed - r, torch.tensor([[-0.25, -0.25, -0.25, 0.25]]))
 
 
+def test_p2_nearest_distance_term_is_the_teams():
+    # evader at the origin, pursuers 0.5, 1.75 and 2.2 m away, one env per row with a second
+    # env mirrored so the nearest pursuer differs per env
+    pos = torch.tensor(
+        [
+            [[0.5, 0.0], [0.0, 1.75], [-2.2, 0.0], [0.0, 0.0]],
+            [[0.0, 1.75], [-2.2, 0.0], [0.5, 0.0], [0.0, 0.0]],
+        ]
+    )
+    d = pos[:, :3].norm(dim=-1)
+    kw = dict(capture_radius=0.3, capture_bonus=10.0, capture_bonus_shared=False, alpha=0.15)
+    stay = torch.zeros(2, 4, dtype=torch.bool)
+    args = ("p2", pos, d, torch.tensor([False, False]), stay, 3)
+    own = compute_rewards(*args, beta=10.0, **kw)
+    near = compute_rewards(*args, beta=10.0, distance_term="nearest", **kw)
+    # every pursuer's distance term becomes -0.15 * 0.5; boundary terms and the evader stay
+    diff = torch.tensor([[0.0, 0.15 * 1.25, 0.15 * 1.7, 0.0], [0.15 * 1.25, 0.15 * 1.7, 0.0, 0.0]])
+    torch.testing.assert_close(near - own, diff)
+    with pytest.raises(ValueError, match="distance_term"):
+        compute_rewards(*args, beta=10.0, distance_term="mean", **kw)
+
+
 def test_p2_rewards_through_step():
     env = make_env("p2", num_envs=1, evader="agent", **NOISE_FREE)
     env.reset(seed=0)
@@ -286,6 +308,13 @@ def test_p2_rewards_through_step():
     assert torch.allclose(r[0, :3], expect, atol=1e-5)
     assert r[0, 0] > 9.9 and r[0, 1] < -0.2 and r[0, 2] < -0.9
     assert r[0, 3].item() == pytest.approx(-10 + 0.15 * d.min().item() - sub[3].item(), abs=1e-5)
+    # the scenario's distance_term reaches the rewards: the team's nearest distance for all
+    env = make_env("p2", num_envs=1, evader="agent", distance_term="nearest", **NOISE_FREE)
+    env.reset(seed=0)
+    place(env, [[[0.0, 0.0, 0.0], [1.75, 0.0, 0.0], [0.0, -1.9, 0.0], [0.1, 0.0, 0.0]]])
+    _, r2, _, _, info2 = env.step({"pursuer": a[:, :3], "evader": a[:, 3:]})
+    torch.testing.assert_close(info2["pose"], info["pose"])
+    torch.testing.assert_close(r2[0, 1:3], -0.15 * d.min() - sub[1:3])
 
 
 def test_p1_rewards_leaving_the_pool_and_capture():

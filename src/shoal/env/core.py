@@ -534,6 +534,7 @@ class PursuitEnv:
             c.area_radius,
             c.boundary_weight,
             c.time_penalty,
+            c.distance_term,
         )
         self.steps += 1
         terminated = captured

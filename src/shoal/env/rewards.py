@@ -43,12 +43,16 @@ def compute_rewards(
     hard: float = 2.0,
     boundary_weight: float = 1.0,
     time_penalty: float = 0.0,
+    distance_term: str = "own",
 ) -> torch.Tensor:
     """Rewards [E, N] (pursuers, then the evader).
 
     ``boundary_weight`` scales the boundary term (p2's r_sub, p1's beta); 1.0 is the paper's.
     ``time_penalty`` is taken from every pursuer and given to the evader on every step (0.0,
-    the papers' reward, by default).
+    the papers' reward, by default). ``distance_term`` picks the d_ie of a pursuer's
+    -alpha d_ie: ``own`` (the papers': its own distance to the evader) or ``nearest`` (the
+    team's nearest pursuer's, the same for every pursuer, as MPE's simple_tag shapes its
+    adversaries: only one pursuer need be close, the others are free to cut the evader off).
 
     pos [E, N, 2] m; d_pe [E, P] pursuer-evader distances (m); captured [E] bool;
     left_pool [E, N] bool, robots whose move would have left the pool (before clamping).
@@ -69,8 +73,14 @@ def compute_rewards(
         )
         boundary = boundary_term(pos, soft, hard).mul_(boundary_weight)
     out = torch.empty(E, N, dtype=dtype, device=pos.device)
-    torch.sub(bonus, torch.mul(d_pe, alpha), out=out[:, :P])
-    evader = torch.mul(d_pe.amin(1), alpha, out=out[:, P])  # -capture_bonus on capture
+    nearest = d_pe.amin(1)  # [E]
+    if distance_term == "own":
+        torch.sub(bonus, torch.mul(d_pe, alpha), out=out[:, :P])
+    elif distance_term == "nearest":
+        torch.sub(bonus, torch.mul(nearest, alpha)[:, None], out=out[:, :P])
+    else:
+        raise ValueError(f"distance_term: 'own' or 'nearest', got {distance_term!r}")
+    evader = torch.mul(nearest, alpha, out=out[:, P])  # -capture_bonus on capture
     evader.sub_(torch.where(captured, capture_bonus, 0.0))
     if time_penalty:
         out[:, :P] -= time_penalty
