@@ -79,8 +79,14 @@ MUTATIONS = [
     Mutation(
         "evader's distance reward sign flipped",
         "env/rewards.py",
-        "evader = torch.mul(d_pe.amin(1), alpha, out=out[:, P])",
-        "evader = torch.mul(d_pe.amin(1), -alpha, out=out[:, P])",
+        "evader = torch.mul(nearest, alpha, out=out[:, P])",
+        "evader = torch.mul(nearest, -alpha, out=out[:, P])",
+    ),
+    Mutation(
+        "nearest distance term uses each pursuer's own distance",
+        "env/rewards.py",
+        "torch.sub(bonus, torch.mul(nearest, alpha)[:, None], out=out[:, :P])",
+        "torch.sub(bonus, torch.mul(d_pe, alpha), out=out[:, :P])",
     ),
     Mutation(
         "target network never updated",
