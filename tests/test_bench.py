@@ -21,7 +21,7 @@ from shoal.bench import (
     run_bench,
 )
 from shoal.cli import main
-from shoal.config import load_experiment
+from shoal.config import load_experiment, load_scenario
 from shoal.logs import read_metrics
 from shoal.report import P2_REPORTED, RESULT_FIELDS, marl_eval_data, t_interval, write_outputs
 from shoal.train.runner import Runner
@@ -71,6 +71,11 @@ def test_p2_table_plan_follows_p2s_protocol():
         assert cfg.train.pfsp_floor == load_experiment("p2_mhsa").train.pfsp_floor == 0.1
         assert cfg.eval.evaders == list(P2_EVADERS)
         assert cfg.scenario_overrides["actions"] == "discrete"
+        flagship = load_experiment("p2_mhsa")  # the same reward as the flagship's
+        assert (
+            load_scenario(cfg.scenario, cfg.scenario_overrides).distance_term
+            == load_scenario(flagship.scenario, flagship.scenario_overrides).distance_term
+        )
         assert cfg.train.total_episodes == 300 and cfg.train.time_limit_s is None
     assert all(c.evaders == P2_EVADERS and c.n_pursuers == 3 for c in cells)
 

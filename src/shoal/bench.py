@@ -254,11 +254,13 @@ def plan(
     cells: list[Cell] = []
     if suite in ("p2-table", "scaling"):
         protocol = load_experiment(PROTOCOL_CONFIG)
-        # every learned cell meets the same pool, drawn the same way
+        # every learned cell meets the same pool, drawn the same way, for the same reward
+        flagship_scenario = load_scenario(protocol.scenario, protocol.scenario_overrides)
         extra = {
             "evader": protocol.evader,
             "train.opponent_sampling": protocol.train.opponent_sampling,
             "train.pfsp_floor": protocol.train.pfsp_floor,
+            "scenario_overrides.distance_term": flagship_scenario.distance_term,
         }
         ref = load_experiment(PROTOCOL_CONFIG, budget.overrides.get("p2", {}))
         sizes: tuple[int | None, ...] = SCALING_SIZES if suite == "scaling" else (None,)
