@@ -1,21 +1,27 @@
 # The flagship: MARL-MHSA on P2 (3 pursuers, data-driven model with noise), discrete actions,
 # trained with P2's protocol: against adversarially trained evaders (drawn per episode per env
 # slot from a pool with scripted ones). The learned pool members are shipped
-# (policies/data/adversarial*.pt, made by `shoal selfplay`, docs/robustness.md): two
+# (policies/data/adversarial*.pt, docs/robustness.md gives each one's command): three
 # generations of best responses, adversarial..adversarial_2 against teams trained on
 # {flee, sampling}, adversarial_3..adversarial_5 against teams trained on the first
-# generation. With the first generation only, the flagship caught the evader shipped when
-# issue 9 was filed (never met) in 28-68 %; with both, in 92-100 % on every seed measured.
-# Learned teams overfit the evaders they met, so every shipped one is in the pool, and unseen
-# evaders are measured by `shoal exploit` and against benchmarks/heldout_evaders/.
+# generation, adversarial_6..adversarial_9 against teams trained on the first two. With the
+# first generation only, the flagship caught the evader shipped when issue 9 was filed (never
+# met) in 28-68 %; with two, in 92-100 %. The third lifted the capture rate against the
+# team's own fresh best responses (worst of two) from 18.8 / 17.6 / 21.6 % to 48.4 / 25.0 /
+# 69.2 % on seeds 0 / 1 / 2. Learned teams overfit the evaders they met, so every shipped one
+# is in the pool, and unseen evaders are measured by `shoal exploit` and against
+# benchmarks/heldout_evaders/.
 name: p2_mhsa
 seed: 0
 scenario: p2
 # boundary_weight 0.1: 83 % of scripted captures of `flee` happen beyond P2's 2 m area, where
 # the full boundary term (up to 10 per step) teaches pursuers not to chase (docs/learning.md).
+# distance_term stays P2's own: the team's nearest distance (distance_term: nearest) over the
+# first two generations missed the capture target on seed 2 (adversarial 89.8 %) and was no
+# less exploitable there (19.0 %) (docs/robustness.md).
 scenario_overrides: {actions: discrete, boundary_weight: 0.1}
 evader: [adversarial, adversarial_1, adversarial_2, adversarial_3, adversarial_4, adversarial_5,
-         sampling, flee]
+         adversarial_6, adversarial_7, adversarial_8, adversarial_9, sampling, flee]
 algo:
   name: mhsa
   # gamma 0.99 (P2 gives no value): a 100-step horizon spans an episode (120 steps of 0.5 s);
@@ -46,4 +52,5 @@ train:
 eval:
   episodes: 200
   evaders: [flee, sampling, adversarial, adversarial_1, adversarial_2, adversarial_3,
-            adversarial_4, adversarial_5]
+            adversarial_4, adversarial_5, adversarial_6, adversarial_7, adversarial_8,
+            adversarial_9]
