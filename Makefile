@@ -2,6 +2,10 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 OUT ?= runs/demo
+# torch threads of the demo's training: the machine's cores, at most 2 (on 2 idle cores, 2
+# threads train p2_mhsa about 23 % faster than 1, with bitwise the same result; a job beside
+# the demo makes the second thread a loss, so run `make demo THREADS=1` then)
+THREADS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 2 ] && n=2; echo $$n)
 
 .PHONY: setup demo test lint format bench mutate clean
 
@@ -15,10 +19,10 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev,deploy]"
 	touch $@
 
-# The main job: train the default MARL-MHSA team (5-6 min on 2 quiet cores, capped at 10), evaluate, render.
+# The main job: train the default MARL-MHSA team (6-7 min on 2 quiet cores, capped at 10), evaluate, render.
 demo: setup
 	rm -rf $(OUT)  # the demo's own folder: each demo is a fresh run
-	OMP_NUM_THREADS=1 $(VENV)/bin/shoal train p2_mhsa --out $(OUT)
+	OMP_NUM_THREADS=$(THREADS) $(VENV)/bin/shoal train p2_mhsa train.threads=$(THREADS) --out $(OUT)
 	OMP_NUM_THREADS=1 $(VENV)/bin/shoal eval $(OUT) --evader sampling --json $(OUT)/eval_sampling.json
 	OMP_NUM_THREADS=1 $(VENV)/bin/shoal render $(OUT)
 	@echo "report: $(OUT)/eval.json  curves: $(OUT)/learning_curve.png $(OUT)/success_vs_wallclock.png"

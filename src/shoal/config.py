@@ -538,7 +538,7 @@ class TrainSection(Record):
     eval_episodes: int = 100
     curriculum: bool = True
     time_limit_s: float | None = None  # stop (and checkpoint) after this much training time
-    threads: int = 1  # torch threads; 1 is fastest for these small networks on 2 cores
+    threads: int = 1  # torch threads (1 lets two runs share 2 cores; `make demo` uses 2)
     team: Literal["pursuer", "evader"] = "pursuer"
     # evader training: who plays the pursuers (a run folder, a scripted team, or a pool
     # {spec: weight} / [spec, ...] of them, see shoal.make)
