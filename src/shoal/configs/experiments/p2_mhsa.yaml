@@ -1,16 +1,16 @@
 # The flagship: MARL-MHSA on P2 (3 pursuers, data-driven model with noise), discrete actions,
 # trained with P2's protocol: against adversarially trained evaders (drawn per episode per env
 # slot from a pool with scripted ones). The learned pool members are shipped
-# (policies/data/adversarial*.pt, docs/robustness.md gives each one's command): three
+# (policies/data/adversarial*.pt, docs/robustness.md gives each one's command): four
 # generations of best responses, adversarial..adversarial_2 against teams trained on
 # {flee, sampling}, adversarial_3..adversarial_5 against teams trained on the first
-# generation, adversarial_6..adversarial_9 against teams trained on the first two. With the
-# first generation only, the flagship caught the evader shipped when issue 9 was filed (never
-# met) in 28-68 %; with two, in 92-100 %. The third lifted the capture rate against the
-# team's own fresh best responses (worst of two) from 18.8 / 17.6 / 21.6 % to 48.4 / 25.0 /
-# 69.2 % on seeds 0 / 1 / 2. Learned teams overfit the evaders they met, so every shipped one
-# is in the pool, and unseen evaders are measured by `shoal exploit` and against
-# benchmarks/heldout_evaders/.
+# generation, adversarial_6..adversarial_9 against teams trained on the first two,
+# adversarial_10..adversarial_13 against this flagship's previous release (three
+# generations). Each generation lifted the capture rate against the team's own fresh best
+# responses (worst of two, seeds 0 / 1 / 2): two generations 18.8 / 17.6 / 21.6 %, three
+# 89.6 / 27.8 / 59.2 %, four 97.2 / 97.2 / 91.0 %. Learned teams overfit the evaders they
+# met, so every shipped one is in the pool, and unseen evaders are measured by
+# `shoal exploit` and against benchmarks/heldout_evaders/.
 name: p2_mhsa
 seed: 0
 scenario: p2
@@ -21,7 +21,8 @@ scenario: p2
 # less exploitable there (19.0 %) (docs/robustness.md).
 scenario_overrides: {actions: discrete, boundary_weight: 0.1}
 evader: [adversarial, adversarial_1, adversarial_2, adversarial_3, adversarial_4, adversarial_5,
-         adversarial_6, adversarial_7, adversarial_8, adversarial_9, sampling, flee]
+         adversarial_6, adversarial_7, adversarial_8, adversarial_9, adversarial_10,
+         adversarial_11, adversarial_12, adversarial_13, sampling, flee]
 algo:
   name: mhsa
   # gamma 0.99 (P2 gives no value): a 100-step horizon spans an episode (120 steps of 0.5 s);
@@ -31,8 +32,10 @@ algo:
            lr_critic: 0.001, alpha: 0.03,
            batch_size: 512, warmup_steps: 2000}
 train:
-  total_episodes: 5000
-  time_limit_s: 600   # at most 10 min of training, then the final evaluation
+  # 7000: with four generations, 5000 episodes left seed 0 at 20 % against adversarial_2 and
+  # seed 1 at 50 % against adversarial_4; 7000 take about 8 min on 2 idle cores (2 threads)
+  total_episodes: 7000
+  time_limit_s: 720   # at most 12 min of training (a slow or shared machine), then the final evaluation
   num_envs: 32
   eval_every: 250
   eval_episodes: 100
@@ -53,4 +56,4 @@ eval:
   episodes: 200
   evaders: [flee, sampling, adversarial, adversarial_1, adversarial_2, adversarial_3,
             adversarial_4, adversarial_5, adversarial_6, adversarial_7, adversarial_8,
-            adversarial_9]
+            adversarial_9, adversarial_10, adversarial_11, adversarial_12, adversarial_13]
