@@ -12,6 +12,7 @@ import sys
 import pytest
 
 from shoal.bench import (
+    FULL,
     P2_EVADERS,
     QUICK,
     BenchError,
@@ -78,6 +79,13 @@ def test_p2_table_plan_follows_p2s_protocol():
         )
         assert cfg.train.total_episodes == 300 and cfg.train.time_limit_s is None
     assert all(c.evaders == P2_EVADERS and c.n_pursuers == 3 for c in cells)
+    # the full budget: every learned cell trains as many episodes as the flagship, untimed
+    episodes = load_experiment("p2_mhsa").train.total_episodes
+    for c in plan("p2-table", seeds=1, budget=FULL):
+        if c.kind == "learned":
+            cfg = load_experiment(c.config, c.overrides)
+            assert cfg.train.total_episodes == episodes, c.key
+            assert cfg.train.time_limit_s is None, c.key
 
 
 def test_scaling_and_p1_plans():

@@ -254,13 +254,15 @@ def plan(
     cells: list[Cell] = []
     if suite in ("p2-table", "scaling"):
         protocol = load_experiment(PROTOCOL_CONFIG)
-        # every learned cell meets the same pool, drawn the same way, for the same reward
+        # every learned cell meets the same pool, drawn the same way, for the same reward and
+        # (full budget) as many episodes as the flagship
         flagship_scenario = load_scenario(protocol.scenario, protocol.scenario_overrides)
         extra = {
             "evader": protocol.evader,
             "train.opponent_sampling": protocol.train.opponent_sampling,
             "train.pfsp_floor": protocol.train.pfsp_floor,
             "scenario_overrides.distance_term": flagship_scenario.distance_term,
+            "train.total_episodes": protocol.train.total_episodes,
         }
         ref = load_experiment(PROTOCOL_CONFIG, budget.overrides.get("p2", {}))
         sizes: tuple[int | None, ...] = SCALING_SIZES if suite == "scaling" else (None,)
