@@ -23,8 +23,9 @@ evader; bitwise reproducible, hence no wall-clock in it), ``timings.csv`` (the w
 per cell), ``report.md``, learning curves with bands over seeds (PNG) and ``marl_eval.json``
 (marl-eval's raw-data format).
 
-Budgets: ``full`` is each config's own episode budget without its time limit (a wall-clock
-limit makes a cell's length depend on the machine's load); ``quick`` trains a few hundred
+Budgets: ``full`` is the flagship's episode budget for every learned p2 cell (each config's
+own on p1) without its time limit (a wall-clock limit makes a cell's length depend on the
+machine's load); ``quick`` trains a few hundred
 episodes per cell, to check the plumbing in minutes: every output says so.
 
 Backends: ``local`` runs every cell in a fresh process (spawned, one torch thread), ``jobs``
@@ -125,8 +126,8 @@ QUICK = Budget(
 FULL = Budget(
     "full",
     {"p2": {"train.time_limit_s": None}, "p1": {"train.time_limit_s": None}},
-    "each config's own episode budget (its time limit dropped: cells must not depend on the "
-    "machine's load)",
+    "the flagship's episode budget on p2, each config's own on p1 (the time limit dropped: "
+    "cells must not depend on the machine's load)",
 )
 BUDGETS = {"quick": QUICK, "full": FULL}
 
