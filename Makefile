@@ -3,8 +3,8 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 OUT ?= runs/demo
 # torch threads of the demo's training: the machine's cores, at most 2 (on 2 idle cores, 2
-# threads train p2_mhsa about 23 % faster than 1, with bitwise the same result; a job beside
-# the demo makes the second thread a loss, so run `make demo THREADS=1` then)
+# threads trained p2_mhsa's first 1000 episodes 23 % faster than 1, with bitwise the same
+# result; a job beside the demo makes the second thread a loss: `make demo THREADS=1` then)
 THREADS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 2 ] && n=2; echo $$n)
 
 .PHONY: setup demo test lint format bench mutate clean
@@ -19,7 +19,7 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev,deploy]"
 	touch $@
 
-# The main job: train the default MARL-MHSA team (6-7 min on 2 quiet cores, capped at 10), evaluate, render.
+# The main job: train the default MARL-MHSA team (about 11 min on 2 quiet cores, capped at 12), evaluate, render.
 demo: setup
 	rm -rf $(OUT)  # the demo's own folder: each demo is a fresh run
 	OMP_NUM_THREADS=$(THREADS) $(VENV)/bin/shoal train p2_mhsa train.threads=$(THREADS) --out $(OUT)
