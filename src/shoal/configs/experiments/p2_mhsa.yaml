@@ -35,7 +35,7 @@ train:
   # 7000: with four generations, 5000 episodes left seed 0 at 20 % against adversarial_2 and
   # seed 1 at 50 % against adversarial_4; 7000 took 639 s on 2 idle cores (2 threads)
   total_episodes: 7000
-  time_limit_s: 720   # at most 12 min of training (a slow or shared machine), then the final evaluation
+  time_limit_s: 840   # at most 14 min of training (a machine up to 30 % slower), then the final evaluation
   num_envs: 32
   eval_every: 250
   eval_episodes: 100
