@@ -8,7 +8,8 @@
 # adversarial_10..adversarial_13 against this flagship's previous release (three
 # generations). Each generation lifted the capture rate against the team's own fresh best
 # responses (worst of two, seeds 0 / 1 / 2): two generations 18.8 / 17.6 / 21.6 %, three
-# 89.6 / 27.8 / 59.2 %, four 97.2 / 97.2 / 91.0 %. Learned teams overfit the evaders they
+# 48.4 / 25.0 / 69.2 % (89.6 / 27.8 / 59.2 % retrained on the fourth's machine), four (7000
+# episodes) 97.2 / 97.2 / 91.0 %. Learned teams overfit the evaders they
 # met, so every shipped one is in the pool, and unseen evaders are measured by
 # `shoal exploit` and against benchmarks/heldout_evaders/.
 name: p2_mhsa
