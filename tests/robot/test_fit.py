@@ -35,8 +35,10 @@ def test_fit_dynamics_command_reproduces_shipped_weights(tmp_path, capsys):
     assert plot.stat().st_size > 10_000
     new = torch.load(out, weights_only=True)["state_dict"]
     shipped = torch.load(str(DEFAULT_WEIGHTS), weights_only=True)["state_dict"]
+    # 5e-5: CPUs differ in their float paths (an AVX2 machine refits the shipped weights to
+    # 2.5e-6); one optimiser step fewer moves them by 2.6e-4, a 0.1 % lr change by 5.9e-4
     for k in shipped:
-        torch.testing.assert_close(new[k], shipped[k], atol=1e-6, rtol=0)
+        torch.testing.assert_close(new[k], shipped[k], atol=5e-5, rtol=0)
     assert "in-sample RMSE" in capsys.readouterr().out
 
 
