@@ -35,6 +35,18 @@ class Mutation:
 
 MUTATIONS = [
     Mutation(
+        "update schedule ignores update_every",
+        "algos/buffers.py",
+        "if self.warming_up or self.steps % self.settings.update_every:",
+        "if self.warming_up:",
+    ),
+    Mutation(
+        "stacked pool gives every slot the first stacked member's action",
+        "policies/mixture.py",
+        "return idx, every[k, rank]",
+        "return idx, every[torch.zeros_like(k), rank]",
+    ),
+    Mutation(
         "time-outs stored as terminal",
         "algos/buffers.py",
         "done=step.terminated.float(),",

@@ -62,7 +62,15 @@ def test_p2_table_plan_follows_p2s_protocol():
     cells = plan("p2-table", seeds=2, budget=QUICK)
     learned = [c for c in cells if c.kind == "learned"]
     assert [c.key for c in cells[:2]] == ["mhsa-s0", "mhsa-s1"]
-    assert {c.method for c in learned} == {"MARL-MHSA", "AC", "MAPPO", "QMIX", "COMA", "MADDPG"}
+    assert {c.method for c in learned} == {
+        "MARL-MHSA",
+        "MARL-MHSA (P2)",
+        "AC",
+        "MAPPO",
+        "QMIX",
+        "COMA",
+        "MADDPG",
+    }
     assert {c.team for c in cells if c.kind == "scripted"} == {"voronoi", "pronav"}
     pool = load_experiment("p2_mhsa").evader  # the flagship config's pool, read, not copied
     for c in learned:
@@ -195,7 +203,7 @@ def test_outputs_columns_report_and_claim(tmp_path):
     ref = P2_REPORTED["MARL-MHSA"]
     assert f"| {ref[0]} | {ref[1]} | ~{ref[2]:,} |" in report
     # MAPPO 10 % [-2.4, 22.4] lies below MARL-MHSA's 60 % [35.2, 84.8]: the claim holds
-    assert "Holds here" in report and "MAPPO" in report.split("Holds here")[1]
+    assert "MARL-MHSA: holds here" in report and "MAPPO" in report.split("holds here")[1]
     assert "t-interval" in report or "Student-t" in report
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
 

@@ -65,6 +65,7 @@ PROTOCOL_CONFIG = "p2_mhsa"  # P2's protocol: its `evader:` pool trains every le
 P2_EVADERS = ("adversarial", "sampling", "flee")
 P2_METHODS = {  # row label -> (folder slug, experiment config)
     "MARL-MHSA": ("mhsa", "p2_mhsa"),
+    "MARL-MHSA (P2)": ("mhsa-p2", "p2_mhsa_p2"),  # P2's formulas read literally
     "AC": ("ac", "p2_ac"),
     "MAPPO": ("mappo", "p2_mappo"),
     "QMIX": ("qmix", "p2_qmix"),

@@ -11,6 +11,7 @@ work starts and before anything is written.
 from __future__ import annotations
 
 import argparse
+import math
 import json
 import os
 import signal
@@ -169,8 +170,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     runner: Runner | None = None
     try:
         if args.resume:
-            if args.config or args.overrides or args.out:
-                raise BadInput("--resume takes no config, --out or overrides (the run's own)")
+            if args.config or args.overrides or args.out or args.time_limit is not None:
+                raise BadInput(
+                    "--resume takes no config, --out, --time-limit or overrides (the run's own)"
+                )
             runner = resume_runner(args.resume)
             runner.lock()
             print(
@@ -178,7 +181,12 @@ def cmd_train(args: argparse.Namespace) -> int:
                 f"(stage {runner.curriculum.name})"
             )
         else:
-            cfg = load_experiment(args.config, _overrides(args.overrides))
+            over = _overrides(args.overrides)
+            if args.time_limit is not None:
+                if not math.isfinite(args.time_limit) or args.time_limit <= 0:
+                    raise BadInput(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
+                over["train.time_limit_s"] = args.time_limit
+            cfg = load_experiment(args.config, over)
             run_dir = Path(args.out) if args.out else new_run_dir(cfg)
             _writable_target(run_dir, "--out", is_dir=True)
             _check_fresh(run_dir)
@@ -208,6 +216,12 @@ def _train(runner: Runner) -> int:
         f"{summary['status']}: {summary['episodes']} episodes, {summary['updates']} updates, "
         f"{summary['wall_s']:.0f} s, stage {summary['stage']}"
     )
+    if summary["status"] == "time limit":
+        print(
+            f"stopped by the time limit (train.time_limit_s={runner.cfg.train.time_limit_s}) "
+            f"before the budget of {runner.cfg.train.total_episodes} episodes: the team is "
+            "less trained than the recipe's; eval.json records it"
+        )
     if summary["status"] == "interrupted":
         print(f"checkpoint saved; continue with: shoal train --resume {runner.run_dir}")
         return 0
@@ -568,6 +582,16 @@ def cmd_exploit(args: argparse.Namespace) -> int:
             f"exploitability (the worst of seeds {res['seeds']}): capture {res['success_rate']:.1%}"
             f" (seed {res['seed']}); mean over the seeds {res['mean_success_rate']:.1%}"
         )
+    at = ", ".join(
+        f"{int(b) / 1e6:g}M: {v:.1%}" for b, v in res["capture_at_steps"].items() if v is not None
+    )
+    knees = ", ".join(
+        f"< {th} % first at {'never' if v is None else f'{v / 1e6:.2f}M'}"
+        for th, v in res["first_steps_below"].items()
+    )
+    worst = "the worst attacker's " if "per_seed" in res else ""
+    print(f"capture against {worst}best response by its budget (env steps): {at}; {knees}")
+    print(f"curve: {out / 'exploit_curve.png'} (points in {out / 'exploit.json'})")
     if args.json:
         atomic_write(Path(args.json), lambda p: p.write_text(json.dumps(res, indent=2)))
     return 0
@@ -941,6 +965,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", help="run folder (default: runs/<name>-s<seed>-<time>)")
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint")
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        metavar="SECONDS",
+        default=None,
+        help="stop training after this much wall-clock time (train.time_limit_s; default: "
+        "none, the run trains its whole episode budget); the summary and eval.json say so",
+    )
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a trained run: capture rate with interval, steps")

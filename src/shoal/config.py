@@ -588,10 +588,13 @@ class ExperimentConfig(Record):
     eval: EvalSection = field(default_factory=EvalSection)
 
 
-def load_experiment(
-    path: str | Path | None, overrides: dict[str, Any] | None = None
-) -> ExperimentConfig:
-    """An experiment from YAML (default: configs/experiments/p2_mhsa.yaml) plus overrides."""
+def _experiment_data(path: str | Path | None, seen: tuple[str, ...] = ()) -> tuple[dict, str]:
+    """An experiment YAML's data with its ``base`` resolved, and its source label.
+
+    ``base: NAME`` (an experiment name or YAML path) makes a config a variant of another: the
+    base's data, then this file's keys merged over it (nested sections key by key), except
+    ``algo``, which a variant that gives one replaces whole (another learner has other
+    params)."""
     if path is None:
         source = "configs/experiments/p2_mhsa.yaml"
         data = load_yaml(Path(str(CONFIG_DIR / "experiments" / "p2_mhsa.yaml")), source)
@@ -600,6 +603,24 @@ def load_experiment(
         if not p.exists() and (CONFIG_DIR / "experiments" / f"{path}.yaml").is_file():
             p = Path(str(CONFIG_DIR / "experiments" / f"{path}.yaml"))
         data, source = load_yaml(p), str(path)
+    base = data.pop("base", None) if isinstance(data, dict) else None
+    if base is None:
+        return data, source
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{source}: base: expected an experiment name or path, got {base!r}")
+    if base in seen or base == str(path):
+        raise ConfigError(f"{source}: base: {base!r} extends itself (through {list(seen)})")
+    parent, _ = _experiment_data(base, (*seen, str(path)))
+    if "algo" in data:
+        parent = {k: v for k, v in parent.items() if k != "algo"}
+    return deep_merge(parent, data), source
+
+
+def load_experiment(
+    path: str | Path | None, overrides: dict[str, Any] | None = None
+) -> ExperimentConfig:
+    """An experiment from YAML (default: configs/experiments/p2_mhsa.yaml) plus overrides."""
+    data, source = _experiment_data(path)
     if overrides:
         data = deep_merge(data, nest(overrides))
         source = f"{source} (with overrides)"

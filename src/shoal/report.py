@@ -24,6 +24,7 @@ from shoal.checkpoint import atomic_write
 from shoal.viz import plot_learning_curve
 
 FLAGSHIP = "MARL-MHSA"  # the method P2's claim is about
+P2_VARIANT = "MARL-MHSA (P2)"  # the same method with P2's formulas read literally
 # P2's own table (paper-marl-mhsa-pursuit, the comparison table): success %, avg success
 # steps, training episodes to convergence, from P2's simulator (reference, not our result).
 P2_REPORTED = {
@@ -256,14 +257,23 @@ def report_p2(
 
 
 def _claim(groups: dict[tuple[str, int], list[dict[str, Any]]]) -> str:
-    ours = next((rs for (m, _), rs in groups.items() if m == FLAGSHIP), None)
+    """P2's claim (MARL-MHSA above every learned baseline, intervals not overlapping) for the
+    flagship and, when the suite ran it, for MARL-MHSA as P2 writes it (the variants of
+    MARL-MHSA are not each other's baselines)."""
+    variants = [m for m in (FLAGSHIP, P2_VARIANT) if any(k == m for k, _ in groups)]
+    parts = [_claim_for(groups, m) for m in variants] or [_claim_for(groups, FLAGSHIP)]
+    return " ".join(parts)
+
+
+def _claim_for(groups: dict[tuple[str, int], list[dict[str, Any]]], method: str) -> str:
+    ours = next((rs for (m, _), rs in groups.items() if m == method), None)
     others = {
         m: rs
         for (m, _), rs in groups.items()
-        if rs[0]["cell"]["config"] is not None and m != FLAGSHIP
+        if rs[0]["cell"]["config"] is not None and not m.startswith(FLAGSHIP)
     }
     if ours is None or not others:
-        return "Not testable: the suite ran without MARL-MHSA or without a learned baseline."
+        return f"Not testable: the suite ran without {method} or without a learned baseline."
     _, lo, _ = t_interval(_values(ours, "adversarial", "success_rate"))
     if lo is None:
         return "Not testable with one seed (no interval over seeds); run with --seeds 3."
@@ -273,11 +283,11 @@ def _claim(groups: dict[tuple[str, int], list[dict[str, Any]]]) -> str:
         (beaten if hi is not None and lo > hi else not_beaten).append(m)
     if not not_beaten:
         return (
-            "Holds here: MARL-MHSA's interval lies above every learned baseline's "
+            f"{method}: holds here: its interval lies above every learned baseline's "
             f"({', '.join(beaten)})."
         )
     return (
-        "Does not hold here: MARL-MHSA's interval does not lie above those of "
+        f"{method}: does not hold here: its interval does not lie above those of "
         f"{', '.join(not_beaten)}"
         + (f" (it does above {', '.join(beaten)})" if beaten else "")
         + ". See the learning curves."

@@ -148,6 +148,29 @@ def test_replay_warm_up_and_schedule():
     assert a.dtype == torch.long and 0 <= int(a.min()) and int(a.max()) < team.n_actions
 
 
+def test_update_every_spaces_the_updates_and_resumes_on_schedule():
+    env = make_env("p2", num_envs=2, evader="flee", actions="discrete")
+    team = env.team("pursuer")
+    settings = ReplaySettings(batch_size=4, warmup_steps=2, updates_per_step=2, update_every=3)
+    rep = Replay(settings, team, seed=0)
+    step = env_step(team, *_one_step(env))
+    due = []
+    for _ in range(9):
+        rep.store(step)
+        due.append(len(list(rep.batches())))
+    # learning starts once warm (after step 1); then 2 updates after every 3rd stored step
+    assert due == [0, 0, 2, 0, 0, 2, 0, 0, 2]
+    twin = Replay(settings, team, seed=5)
+    rep.store(step)  # step 10: not due
+    twin.load_state_dict(rep.state_dict())
+    twin.store(step)
+    rep.store(step)
+    assert len(list(twin.batches())) == len(list(rep.batches())) == 0
+    twin.store(step)
+    rep.store(step)
+    assert len(list(twin.batches())) == len(list(rep.batches())) == 2  # step 12
+
+
 def _one_step(env):
     obs, _ = env.reset(seed=0)
     state = env.state()

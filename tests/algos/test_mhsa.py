@@ -144,3 +144,51 @@ def test_state_dict_round_trip_gives_identical_actions_and_updates():
     assert torch.equal(a.act(b.obs, explore=True), c.act(b.obs, explore=True))
     la, lc = a.learn(b), c.learn(b)
     assert la == lc
+
+
+def test_p2_attention_is_p2s_formula_by_hand():
+    """mhsa-p2's weights: exp(l_ik) / sum_{k' != i} exp(l_ik' + lambda Reg_k'), per head."""
+    from shoal.algos.mhsa_p2 import p2_attention
+
+    g = torch.Generator().manual_seed(0)
+    B, N, H, d, lam = 2, 3, 2, 4, 0.5
+    q, k, v = (torch.randn(B, N, H, d, generator=g) for _ in range(3))
+    reg = torch.rand(B, N, generator=g) * 3
+    out, w = p2_attention(q, k, v, reg, lam)
+    for b in range(B):
+        for h in range(H):
+            for i in range(N):
+                others = [j for j in range(N) if j != i]
+                logit = {j: float(k[b, j, h] @ q[b, i, h]) for j in others}
+                den = sum(math.exp(logit[j] + lam * float(reg[b, j])) for j in others)
+                expect = {j: math.exp(logit[j]) / den for j in others}
+                assert float(w[b, h, i, i]) == 0.0
+                for j in others:
+                    assert float(w[b, h, i, j]) == pytest.approx(expect[j], rel=1e-5)
+                x = sum(expect[j] * v[b, j, h] for j in others)
+                assert torch.allclose(out[b, i, h], x, atol=1e-5)
+    # lambda 0: a plain softmax over the others; lambda > 0 shrinks every row below 1
+    _, w0 = p2_attention(q, k, v, reg, 0.0)
+    assert torch.allclose(w0.sum(-1), torch.ones(B, H, N), atol=1e-6)
+    assert bool((w.sum(-1) < 1).all())
+
+
+def test_p2_critic_reads_q_from_the_heads_and_learns_a_fixed_target():
+    from shoal.algos.base import make_learner
+
+    env = make_env("p2", num_envs=4, evader="flee", actions="discrete")
+    team = env.team("pursuer")
+    learner = make_learner("mhsa-p2", team, {"warmup_steps": 0, "batch_size": 8}, 0, 4)
+    obs = torch.randn(64, 3, team.obs_dim)
+    acts = torch.randint(0, team.n_actions, (64, 3))
+    target = torch.randn(64, 3)
+    critic, opt = learner.critic, torch.optim.Adam(learner.critic.parameters(), lr=3e-3)
+    with torch.no_grad():
+        first = float(torch.nn.functional.mse_loss(critic(obs, acts), target))
+    for _ in range(300):
+        loss = torch.nn.functional.mse_loss(critic(obs, acts), target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert critic(obs, acts).shape == (64, 3)
+    assert float(loss.detach()) < 0.5 * first

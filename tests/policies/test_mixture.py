@@ -120,3 +120,25 @@ def test_prioritized_pool_resumes_bitwise():
         assert torch.equal(env.step(a)[0]["evader"], twin.step(b)[0]["evader"])
     assert torch.equal(env.policies["evader"].wins, twin.policies["evader"].wins)
     assert torch.equal(env.policies["evader"].assignment, twin.policies["evader"].assignment)
+
+
+def test_stacked_learned_members_act_as_each_member_alone():
+    """The learned members of one architecture act in one vmapped call; every slot still gets
+    exactly its own member's action (checked member by member on a long run)."""
+    names = ["adversarial", "adversarial_1", "adversarial_4", "flee", "adversarial_9"]
+    env = make_env("p2", num_envs=96, evader=names, actions="discrete", max_steps=20)
+    env.reset(seed=3)
+    mix: MixturePolicy = env.policies["evader"]
+    stacked = [members for members, stack in mix.groups if stack is not None]
+    assert stacked == [[0, 1, 2, 4]]  # flee acts alone
+    checked = 0
+    for _ in range(40):
+        obs = env.observations()["evader"]
+        acts = mix(obs)
+        for k, member in enumerate(mix.members):
+            idx = (mix.assignment == k).nonzero().view(-1)
+            if idx.numel():
+                assert torch.equal(acts[idx], member(obs[idx])), mix.names[k]
+                checked += idx.numel()
+        env.step(env.sample_actions())
+    assert checked == 40 * 96

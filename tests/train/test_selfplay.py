@@ -10,7 +10,15 @@ import torch
 from shoal.cli import main
 from shoal.config import load_experiment
 from shoal.train.runner import Runner
-from shoal.train.selfplay import SelfPlayPlan, exploit, exploit_seeds, selfplay
+from shoal.train.selfplay import (
+    SelfPlayPlan,
+    capture_at,
+    curve_summary,
+    exploit,
+    exploit_curve,
+    exploit_seeds,
+    selfplay,
+)
 
 TINY = {
     "train.total_episodes": 16,
@@ -76,6 +84,9 @@ def test_exploit_against_a_scripted_team(tmp_path):
         overrides={"max_steps": 12},
     )
     assert res["team"] == "pure-pursuit" and res["budget_episodes"] == 16 and res["seed"] == 1
+    # the curve ends in the final evaluation; its picture is written beside exploit.json
+    assert res["curve"][-1]["final"] and res["curve"][-1]["success_rate"] == res["success_rate"]
+    assert (tmp_path / "ex" / "exploit_curve.png").stat().st_size > 0
     lo, hi = res["success_rate_ci"]
     assert lo <= res["success_rate"] <= hi and res["episodes"] == 10
     saved = json.loads((tmp_path / "ex" / "exploit.json").read_text())
@@ -93,6 +104,28 @@ def test_exploit_against_a_scripted_team(tmp_path):
     )
     blob = torch.load(tmp_path / "ex2" / "evader" / "checkpoints" / "last.pt", weights_only=True)
     assert blob["counters"]["env_steps"] == 320 and steps["budget_steps"] == 320
+
+
+def test_exploit_curve_reads_the_attack_as_it_trains(tmp_path):
+    run = tmp_path / "evader"
+    run.mkdir()
+    rows = [(100_000, 1.0), (400_000, 0.95), (700_000, 0.6), (1_000_000, 0.45), (1_500_000, 0.3)]
+    lines = ["episodes,env_steps,success_rate,success_rate_lo,success_rate_hi"]
+    lines += [f"{k},{s},{c},{c - 0.05},{min(1, c + 0.05)}" for k, (s, c) in enumerate(rows)]
+    (run / "metrics.csv").write_text("\n".join(lines) + "\n")
+    final = {"success_rate": 0.25, "success_rate_ci": [0.2, 0.3]}
+    curve = exploit_curve(run, final, 1_600_000)
+    assert [p["env_steps"] for p in curve] == [s for s, _ in rows] + [1_600_000]
+    assert curve[-1]["final"] and curve[-1]["success_rate"] == 0.25
+    assert curve[2]["success_rate_lo"] == pytest.approx(0.55)
+    summary = curve_summary(curve, 1_600_000)
+    at = summary["capture_at_steps"]
+    assert at["400000"] == 0.95 and at["800000"] == 0.6 and at["1600000"] == 0.25
+    assert at["3200000"] is None  # the attack did not run that long
+    assert summary["first_steps_below"] == {"90": 700_000, "50": 1_000_000}
+    assert capture_at(curve, 50_000) is None  # no evaluation that early
+    never = curve_summary(exploit_curve(run, {"success_rate": 0.97, "success_rate_ci": [0.9, 1]}, None), None)
+    assert never["first_steps_below"]["50"] == 1_000_000
 
 
 def test_exploit_over_seeds_reports_the_worst(tmp_path):

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from shoal.checkpoint import CheckpointError, load_checkpoint
-from shoal.config import deep_merge, load_experiment
+from shoal.config import ConfigError, deep_merge, load_experiment
 from shoal.env.pettingzoo import parallel_env
 from shoal.evaluate import env_factory, run_episodes
 from shoal.policies import make_pursuers
@@ -278,3 +278,22 @@ def test_the_runs_policy_is_last_by_default(tmp_path):
     loaded = load_policy(run).actor.state_dict()
     assert all(torch.equal(loaded[k], last[k]) for k in last)
     assert finish_run(runner, episodes=4)["checkpoint"] == "last.pt"
+
+
+def test_a_config_may_extend_another_by_base(tmp_path):
+    """``base:`` takes the other experiment's keys; the variant's keys win, nested sections
+    merge key by key, and an ``algo`` section replaces the base's whole."""
+    variant = load_experiment("p2_mhsa_p2")
+    flagship = load_experiment("p2_mhsa")
+    assert variant.name == "p2_mhsa_p2" and variant.algo.name == "mhsa-p2"
+    assert "alpha" not in variant.algo.params  # not merged from the flagship's mhsa params
+    assert variant.evader == flagship.evader and variant.train == flagship.train
+    path = tmp_path / "mine.yaml"
+    path.write_text("base: p2_mhsa_p2\nname: mine\ntrain: {total_episodes: 40}\n")
+    mine = load_experiment(path)
+    assert mine.train.total_episodes == 40 and mine.train.num_envs == flagship.train.num_envs
+    assert mine.algo == variant.algo
+    loop = tmp_path / "loop.yaml"
+    loop.write_text(f"base: {loop}\nname: loop\n")
+    with pytest.raises(ConfigError, match="extends itself"):
+        load_experiment(loop)

@@ -135,19 +135,25 @@ class ReplaySettings(Record):
         "buffer_size": AT_LEAST_ONE,
         "warmup_steps": NON_NEGATIVE,
         "updates_per_step": AT_LEAST_ONE,
+        "update_every": AT_LEAST_ONE,
     }
 
     batch_size: int = 512
     buffer_size: int = 200_000
     warmup_steps: int = 2000  # transitions collected (with random actions) before learning
-    updates_per_step: int = 1  # gradient updates per batched env step
+    # The update-to-data ratio: ``updates_per_step`` gradient updates every ``update_every``
+    # batched env steps, i.e. updates_per_step / (update_every * num_envs) updates per stored
+    # transition, each replaying ``batch_size`` of them (docs/learning.md, "Update schedule").
+    updates_per_step: int = 1
+    update_every: int = 1
 
 
 class Replay:
     """A replay learner's data path: buffer, random warm-up, the update schedule.
 
     ``store(step)`` writes an env step (:meth:`ReplayBuffer.add_step`); ``batches()`` yields
-    the minibatches due after it (none while warming up, else ``updates_per_step``);
+    the minibatches due after it (none while warming up; else ``updates_per_step`` after
+    every ``update_every``-th stored env step);
     ``random_actions(obs)`` gives uniform actions for the warm-up.
     """
 
@@ -163,6 +169,7 @@ class Replay:
             team.discrete,
         )
         self.gen = torch.Generator().manual_seed(seed + 17)
+        self.steps = 0  # batched env steps stored (the update schedule counts them)
 
     @property
     def warming_up(self) -> bool:
@@ -180,10 +187,11 @@ class Replay:
     def store(self, step: EnvStep) -> None:
         """Write one env step into the buffer."""
         self.buffer.add_step(step)
+        self.steps += 1
 
     def batches(self) -> Iterator[Batch]:
         """The minibatches to learn from now."""
-        if self.warming_up:
+        if self.warming_up or self.steps % self.settings.update_every:
             return
         for _ in range(self.settings.updates_per_step):
             yield self.buffer.sample(self.settings.batch_size, self.gen)
@@ -197,12 +205,13 @@ class Replay:
 
     def state_dict(self) -> dict[str, Any]:
         """Buffer contents and the sampling RNG."""
-        return {"buffer": self.buffer.state_dict(), "gen": self.gen.get_state()}
+        return {"buffer": self.buffer.state_dict(), "gen": self.gen.get_state(), "steps": self.steps}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Inverse of :meth:`state_dict`."""
         self.buffer.load_state_dict(state["buffer"])
         self.gen.set_state(state["gen"])
+        self.steps = int(state.get("steps", 0))  # older checkpoints: every step updated
 
 
 class RolloutBuffer:

@@ -64,6 +64,8 @@ def attention(
     is excluded (weight 0) and each row sums to 1 when N > 1 (all zeros when N = 1).
     """
     B, N, H, d = query.shape
+    if 1 < N <= SMALL_TEAM:
+        return _attention_small(query, keys, values)
     q = query.permute(0, 2, 1, 3)  # [B, H, N, d]
     k = keys.permute(0, 2, 1, 3)
     v = values.permute(0, 2, 1, 3)
@@ -74,6 +76,27 @@ def attention(
     eye = torch.eye(N, dtype=torch.bool, device=query.device)
     w = torch.softmax(logits.masked_fill(eye, float("-inf")), dim=-1)
     out = (w @ v).permute(0, 2, 1, 3)  # [B, N, H, d]
+    return out, w, logits.masked_fill(eye, 0.0)
+
+
+# Up to this many agents the attention runs as broadcast products instead of batched
+# matmuls: B * H products of [N, d] x [d, N] are tiny matmuls, each paying a kernel call
+# (3 agents: 2048 bmm calls of 3 x 16 x 3 per attention, about 4x slower than the broadcast).
+SMALL_TEAM = 8
+
+
+def _attention_small(
+    query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`attention` for small N (1 < N <= ``SMALL_TEAM``) by broadcasting: the same
+    maths, summed in another order (equal to float rounding)."""
+    B, N, H, d = query.shape
+    logits = (query.unsqueeze(2) * keys.unsqueeze(1)).sum(-1) / math.sqrt(d)  # [B, Ni, Nj, H]
+    logits = logits.permute(0, 3, 1, 2)  # [B, H, N, N]
+    eye = torch.eye(N, dtype=torch.bool, device=query.device)
+    w = torch.softmax(logits.masked_fill(eye, float("-inf")), dim=-1)
+    # out[b, i, h] = sum_j w[b, h, i, j] values[b, j, h]
+    out = (w.permute(0, 2, 3, 1).unsqueeze(-1) * values.unsqueeze(1)).sum(2)  # [B, N, H, d]
     return out, w, logits.masked_fill(eye, 0.0)
 
 
@@ -253,7 +276,7 @@ class MARLMHSA:
         critic_loss = F.mse_loss(q, y) + c.attn_reg * reg
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip)
+        nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip, foreach=True)
         self.critic_opt.step()
 
         # actor: every agent's action resampled from the current policies
@@ -275,7 +298,7 @@ class MARLMHSA:
             actor_loss = (logp * (c.alpha * logp - adv).detach()).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
-        nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
+        nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip, foreach=True)
         self.actor_opt.step()
 
         soft_update(self.target_critic, self.critic, c.tau)

@@ -20,6 +20,9 @@ def one_hot_or_value(action: torch.Tensor, n_actions: int, discrete: bool) -> to
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """target <- (1 - tau) target + tau source, in place (Polyak averaging)."""
-    with torch.no_grad():
-        for t, s in zip(target.parameters(), source.parameters(), strict=True):
-            t.mul_(1 - tau).add_(s, alpha=tau)
+    targets, sources = list(target.parameters()), list(source.parameters())
+    if len(targets) != len(sources):
+        raise ValueError(f"soft_update: {len(targets)} target and {len(sources)} source tensors")
+    with torch.no_grad():  # one fused call per op over every tensor (same rounding as a loop)
+        torch._foreach_mul_(targets, 1 - tau)
+        torch._foreach_add_(targets, sources, alpha=tau)

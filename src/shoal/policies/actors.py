@@ -65,7 +65,9 @@ class ObsEncoder(nn.Module):
         if slots.shape[-2] == 0:
             pooled = torch.zeros_like(own)
         else:
-            emb = self.phi(slots) * mask[..., None]
+            # contiguous slots: a Linear on a strided 4-d view falls back to a batched matmul
+            # with an expanded weight (about 3x slower forward and backward on CPU)
+            emb = self.phi(slots.contiguous()) * mask[..., None]
             pooled = emb.sum(-2) / mask.sum(-1, keepdim=True).clamp(min=1.0)
         return self.out(torch.cat([own, pooled], -1))
 

@@ -11,6 +11,12 @@ env reports every finished episode (``episode_end`` hook), the pool keeps a deca
 of each member's wins against the learner, and draws member k with probability proportional
 to ``weight_k * (win_rate_k + floor)``: the members the learner loses to are played more
 often, the ones it beats are still played (``floor``) so it does not forget them.
+
+Learned members with the same network (:class:`~shoal.policies.learned.LearnedPolicy` of one
+actor architecture) act together: their weights are stacked (``torch.func.stack_module_state``)
+and one vmapped forward gives every such member's actions on every env slot, of which each
+slot keeps its own member's (:class:`StackedActors`). Fourteen learned pool members then cost
+one call per step instead of fourteen.
 """
 
 from __future__ import annotations
@@ -19,8 +25,86 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
+from torch import nn
+from torch.func import functional_call, stack_module_state
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
+
+
+class StackedActors:
+    """K actors of one architecture evaluated in one vmapped call.
+
+    ``actors``: K modules with the same ``actor_record`` (class and kwargs) and a ``mode``
+    method. ``__call__(obs [E, n, D]) -> [K, E, n]`` (or ``[K, E, n, A]``): every actor's most
+    likely action on every env. The weights are a stacked copy taken here (the members are
+    frozen opponents; rebuild the stack if one of them changes).
+    """
+
+    def __init__(self, actors: Sequence[nn.Module]) -> None:
+        if not actors:
+            raise ValueError("StackedActors needs at least one actor")
+        self.params, self.buffers = stack_module_state(list(actors))
+        for t in [*self.params.values(), *self.buffers.values()]:
+            t.requires_grad_(False)
+        self.base = actors[0]
+        self.k = len(actors)
+
+    def _mode(self, params: dict, buffers: dict, obs: torch.Tensor) -> torch.Tensor:
+        return functional_call(self.base, (params, buffers), (obs,), strict=True, tie_weights=False)
+
+    @torch.no_grad()
+    def act_grouped(
+        self, obs: torch.Tensor, assignment: torch.Tensor, members: Sequence[int]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each env its own actor's action, in one call: obs [E, n, D], assignment [E] (a
+        member index per env), ``members`` the member index of each stacked actor ->
+        (env indices [E'] whose member is stacked here, their actions [E', ...]).
+
+        The envs are grouped by actor into a padded [K, M, n, D] batch (M: the largest
+        group), so the work is K x M rows, not K x E."""
+        dev = obs.device
+        lookup = torch.full((int(max(members)) + 1,), -1, dtype=torch.long, device=dev)
+        lookup[torch.as_tensor(list(members), device=dev)] = torch.arange(self.k, device=dev)
+        slot = lookup[assignment.clamp(max=lookup.numel() - 1)]
+        slot = torch.where(assignment < lookup.numel(), slot, -1)  # [E]: stack position or -1
+        idx = (slot >= 0).nonzero().view(-1)
+        if idx.numel() == 0:
+            return idx, obs.new_zeros(0)
+        k = slot.index_select(0, idx)
+        counts = torch.bincount(k, minlength=self.k)
+        order = torch.argsort(k, stable=True)
+        starts = torch.cumsum(counts, 0) - counts
+        rank = torch.empty_like(order)
+        rank[order] = torch.arange(order.numel(), device=dev) - starts[k[order]]
+        pad = torch.zeros(self.k, int(counts.max()), dtype=torch.long, device=dev)
+        pad[k, rank] = idx
+        every = self(obs[pad], stacked=True)  # [K, M, ...]
+        return idx, every[k, rank]
+
+    @torch.no_grad()
+    def __call__(self, obs: torch.Tensor, stacked: bool = False) -> torch.Tensor:
+        """obs [E, n, D] -> actions of every actor [K, E, ...]; with ``stacked``, obs
+        [K, E, n, D] gives actor k the rows obs[k]."""
+        if stacked:
+            out = torch.vmap(self._mode, in_dims=(0, 0, 0))(self.params, self.buffers, obs)
+            if self.base.discrete:
+                return out.argmax(-1)
+            return torch.tanh(out.chunk(2, -1)[0])
+        out = torch.vmap(self._mode, in_dims=(0, 0, None))(self.params, self.buffers, obs)
+        if self.base.discrete:
+            return out.argmax(-1)
+        return torch.tanh(out.chunk(2, -1)[0])
+
+
+def _stack_key(member: Any) -> str | None:
+    """A grouping key for members that can share a stacked forward (None: acts alone)."""
+    actor = getattr(member, "actor", None)
+    if actor is None or getattr(member, "grid", None) is not None:
+        return None
+    spec = getattr(actor, "spec", None)
+    if not callable(spec) or type(actor).__name__ != "Actor":
+        return None
+    return repr(sorted(spec().items()))
 
 
 class MixturePolicy:
@@ -56,6 +140,7 @@ class MixturePolicy:
         self.wins = torch.zeros(len(self.members), dtype=torch.float64)  # decayed counts
         self.games = torch.zeros(len(self.members), dtype=torch.float64)
         self.assignment: torch.Tensor | None = None  # [E] long: each slot's member
+        self.groups = self._group(self.members)
         self.__name__ = (
             "mixture("
             + ", ".join(
@@ -63,6 +148,25 @@ class MixturePolicy:
             )
             + ")"
         )
+
+    @staticmethod
+    def _group(members: Sequence[Policy]) -> list[tuple[list[int], StackedActors | None]]:
+        """Members that act together: (indices, stacked actors) per learned architecture with
+        two or more members, ([k], None) for every other member."""
+        by_key: dict[str, list[int]] = {}
+        groups: list[tuple[list[int], StackedActors | None]] = []
+        for k, m in enumerate(members):
+            key = _stack_key(m)
+            if key is None:
+                groups.append(([k], None))
+            else:
+                by_key.setdefault(key, []).append(k)
+        for idx in by_key.values():
+            if len(idx) == 1:
+                groups.append((idx, None))
+            else:
+                groups.append((idx, StackedActors([members[k].actor for k in idx])))
+        return groups
 
     def prioritize(self, decay: float = 0.999, floor: float = 0.1) -> None:
         """Draw members in proportion to weight * (their win rate against the learner + floor).
@@ -113,17 +217,24 @@ class MixturePolicy:
 
     @torch.no_grad()
     def __call__(self, obs: torch.Tensor) -> torch.Tensor:
-        """obs [E, n, D] -> actions, each slot's from its member."""
+        """obs [E, n, D] -> actions, each slot's from its member (a stacked group of learned
+        members acts in one call on its slots, see :class:`StackedActors`)."""
         E = obs.shape[0]
         if self.assignment is None or self.assignment.shape[0] != E:
             self.reset_envs(torch.ones(E, dtype=torch.bool))
         assert self.assignment is not None
+        assignment = self.assignment.to(obs.device)
         out: torch.Tensor | None = None
-        for k, member in enumerate(self.members):
-            idx = (self.assignment == k).nonzero().view(-1).to(obs.device)
-            if idx.numel() == 0:
-                continue
-            act = member(obs.index_select(0, idx))
+        for members, stack in self.groups:
+            if stack is None:
+                idx = (assignment == members[0]).nonzero().view(-1)
+                if idx.numel() == 0:
+                    continue
+                act = self.members[members[0]](obs.index_select(0, idx))
+            else:
+                idx, act = stack.act_grouped(obs, assignment, members)
+                if idx.numel() == 0:
+                    continue
             if out is None:
                 out = act.new_zeros((E, *act.shape[1:]))
             out.index_copy_(0, idx, act)

@@ -209,6 +209,7 @@ class Runner:
         self.best = -1.0
         self.last_losses: dict[str, float] = {}
         self.stop_requested = False
+        self.stop_status: str | None = None  # how the last run() ended (payload: "counters")
         self._eval_envs: dict[tuple[str, int], PursuitEnv] = {}
         self._lock = RunLock(self.run_dir)
 
@@ -282,6 +283,7 @@ class Runner:
                 "env_steps": self.env_steps,
                 "wall_s": self.wall_s,
                 "best": self.best,
+                "stop_status": self.stop_status,
             },
             "success_window": list(self.success_window),
             "torch_rng": torch.get_rng_state(),
@@ -310,6 +312,7 @@ class Runner:
         c = blob["counters"]
         self.episodes, self.env_steps = int(c["episodes"]), int(c["env_steps"])
         self.wall_s, self.best = float(c["wall_s"]), float(c["best"])
+        self.stop_status = c.get("stop_status")
         self.success_window = [float(x) for x in blob["success_window"]]
         torch.set_rng_state(blob["torch_rng"])
 
@@ -432,6 +435,7 @@ class Runner:
         )
         next_eval = (self.episodes // t.eval_every + 1) * t.eval_every
         iterations, status = 0, "finished"
+        self.stop_status = None
         start = time.perf_counter() - self.wall_s
         try:
             while self.episodes < t.total_episodes and (
@@ -456,6 +460,7 @@ class Runner:
                 if self.episodes >= next_eval:
                     self._periodic_eval(logger)
                     next_eval = (self.episodes // t.eval_every + 1) * t.eval_every
+            self.stop_status = status
             self.save()
         finally:
             for s, h in handlers.items():
@@ -536,7 +541,13 @@ def _finish(runner: Runner, episodes: int | None) -> dict:
         "seed": cfg.seed,
         "checkpoint": checkpoint,
         "train_episodes": runner.episodes,
+        "train_env_steps": runner.env_steps,
         "train_wall_s": round(runner.wall_s, 2),
+        # how training ended: "finished" (its whole budget) or "time limit" (the explicit
+        # train.time_limit_s cap stopped it first: a less trained team than the recipe's)
+        "train_status": runner.stop_status or "finished",
+        "train_budget_episodes": cfg.train.total_episodes,
+        "train_time_limit_s": cfg.train.time_limit_s,
         "evaders" if runner.team.name == "pursuer" else "pursuers": {},
     }
     table = results["evaders" if runner.team.name == "pursuer" else "pursuers"]

@@ -32,14 +32,22 @@ from typing import Any
 from shoal.checkpoint import atomic_write
 from shoal.config import ExperimentConfig, load_experiment, to_dict
 from shoal.evaluate import env_factory, run_episodes, team_policy
+from shoal.logs import read_metrics
 from shoal.make import PolicySpec
 from shoal.policies.learned import export_actor
 from shoal.train.runner import Runner, finish_run, resume_runner
-from shoal.viz import plot_crossplay
+from shoal.viz import plot_crossplay, plot_learning_curve
 
 EVADER_CONFIG = "p2_evader"
 DEFAULT_POOL = ("flee", "sampling")
-EXPLOIT_BUDGET_STEPS = 400_000  # the documented default budget of `shoal exploit` (env steps)
+# The default budget of `shoal exploit` (env steps of the best response's training): long
+# enough to pass the knee where a best response starts to find a learned team's weakness
+# (one of today's flagship seeds: 99 % capture at 0.37M steps, 70 % at 0.54M, 21 % at 1.02M);
+# `--budget-steps 400000` gives the earlier, shorter figure.
+EXPLOIT_BUDGET_STEPS = 1_600_000
+# The budgets at which the exploitability curve is read off and reported (env steps).
+CURVE_BUDGETS = (400_000, 800_000, 1_600_000, 3_200_000)
+CURVE_THRESHOLDS = (0.9, 0.5)  # the summary names the budget where capture first falls below
 
 
 class Interrupted(RuntimeError):
@@ -222,6 +230,7 @@ def exploit(
     t0 = time.perf_counter()
     report = run_phase(cfg, out / "evader", progress)
     res = report["pursuers"][str(team)]
+    curve = exploit_curve(out / "evader", res, report.get("train_env_steps"))
     summary = {
         "team": team,
         "success_rate": res["success_rate"],
@@ -235,9 +244,79 @@ def exploit(
         "evader_run": str(out / "evader"),
         "train_wall_s": report["train_wall_s"],
         "wall_s": round(time.perf_counter() - t0, 1),
+        **curve_summary(curve, budget_steps),
+        "curve": curve,
     }
+    plot_exploit_curves({f"seed {seed}": curve}, out / "exploit_curve.png", str(team))
     atomic_write(out / "exploit.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
     return summary
+
+
+def exploit_curve(
+    evader_run: Path, final: dict[str, Any], final_steps: int | None
+) -> list[dict[str, Any]]:
+    """The team's capture rate against the best response as its training goes on: one point
+    per periodic evaluation of the evader run (its ``metrics.csv``: ``env_steps``, the capture
+    rate over ``train.eval_episodes`` episodes on the fixed evaluation seed, its Wilson
+    interval), then the final evaluation (``final``: the eval.json entry) at the budget."""
+    points = [
+        {
+            "env_steps": int(r["env_steps"]),
+            "success_rate": float(r["success_rate"]),
+            "success_rate_lo": float(r.get("success_rate_lo", r["success_rate"])),
+            "success_rate_hi": float(r.get("success_rate_hi", r["success_rate"])),
+            "final": False,
+        }
+        for r in read_metrics(evader_run)
+        if "success_rate" in r and "env_steps" in r
+    ]
+    if final_steps is not None:
+        lo, hi = final["success_rate_ci"]
+        points.append(
+            {
+                "env_steps": int(final_steps),
+                "success_rate": float(final["success_rate"]),
+                "success_rate_lo": float(lo),
+                "success_rate_hi": float(hi),
+                "final": True,
+            }
+        )
+    return sorted(points, key=lambda p: (p["env_steps"], p["final"]))
+
+
+def capture_at(curve: Sequence[dict[str, Any]], budget: int) -> float | None:
+    """The capture rate of the last point of ``curve`` at or before ``budget`` env steps
+    (None when the curve does not reach that far: the attack was shorter)."""
+    if not curve or curve[-1]["env_steps"] < budget * 0.98:  # a budget's last batched step
+        return None
+    before = [p for p in curve if p["env_steps"] <= budget]
+    return before[-1]["success_rate"] if before else None
+
+
+def curve_summary(curve: Sequence[dict[str, Any]], budget_steps: int | None) -> dict[str, Any]:
+    """What a reader of the curve wants: the capture rate at the standard budgets, and the
+    first budget at which capture falls below 90 % and 50 % (None: it never did)."""
+    at = {str(b): capture_at(curve, b) for b in CURVE_BUDGETS}
+    if budget_steps is not None and str(budget_steps) not in at:
+        at[str(budget_steps)] = capture_at(curve, budget_steps)
+    below = {}
+    for th in CURVE_THRESHOLDS:
+        first = next((p["env_steps"] for p in curve if p["success_rate"] < th), None)
+        below[f"{int(th * 100)}"] = first
+    return {"capture_at_steps": at, "first_steps_below": below}
+
+
+def plot_exploit_curves(
+    curves: dict[str, Sequence[dict[str, Any]]], path: Path, team: str
+) -> Path:
+    """exploit_curve.png: capture rate against the attacker's env steps, one line per attack."""
+    return plot_learning_curve(
+        {k: list(v) for k, v in curves.items()},
+        path,
+        x="env_steps",
+        title=f"exploitability of {Path(team).name}: capture vs the attacker's budget",
+        xlabel="best response's training (env steps)",
+    )
 
 
 def exploit_seeds(team: str, out: Path, seeds: Sequence[int], **kwargs: Any) -> dict[str, Any]:
@@ -252,13 +331,29 @@ def exploit_seeds(team: str, out: Path, seeds: Sequence[int], **kwargs: Any) -> 
         return exploit(team, out, seed=seeds[0], **kwargs)
     runs = [exploit(team, out / f"seed{s}", seed=s, **kwargs) for s in seeds]
     worst = min(runs, key=lambda r: r["success_rate"])
+    budgets = sorted({b for r in runs for b in r["capture_at_steps"]}, key=int)
+    worst_at = {}
+    for b in budgets:
+        vals = [r["capture_at_steps"].get(b) for r in runs]
+        worst_at[b] = None if any(v is None for v in vals) else min(vals)
+    below = {}
+    for th in CURVE_THRESHOLDS:
+        firsts = [r["first_steps_below"][f"{int(th * 100)}"] for r in runs]
+        hits = [f for f in firsts if f is not None]
+        below[f"{int(th * 100)}"] = min(hits) if hits else None
     summary = {
-        **worst,
+        **{k: v for k, v in worst.items() if k != "curve"},
         "seeds": seeds,
         "mean_success_rate": sum(r["success_rate"] for r in runs) / len(runs),
+        # the worst attacker's capture rate at each budget, and the earliest knee of any seed
+        "capture_at_steps": worst_at,
+        "first_steps_below": below,
         "per_seed": runs,
         "wall_s": round(sum(r["wall_s"] for r in runs), 1),
     }
+    plot_exploit_curves(
+        {f"seed {r['seed']}": r["curve"] for r in runs}, out / "exploit_curve.png", str(team)
+    )
     atomic_write(out / "exploit.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
     return summary
 

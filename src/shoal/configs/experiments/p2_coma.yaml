@@ -12,7 +12,6 @@ algo:
            entropy_coef: 0.01}
 train:
   total_episodes: 5000
-  time_limit_s: 480   # about 8 min of training, then the final evaluation
   num_envs: 32
   eval_every: 250
   eval_episodes: 100
