@@ -57,6 +57,7 @@ from shoal.train.runner import (
     resume_runner,
 )
 from shoal.train.selfplay import (
+    EVADER_CONFIG,
     EXPLOIT_BUDGET_STEPS,
     Interrupted,
     SelfPlayPlan,
@@ -556,10 +557,20 @@ def cmd_exploit(args: argparse.Namespace) -> int:
                 f"team {args.team!r}: not a run folder nor a scripted team "
                 f"({', '.join(pursuer_names())})"
             )
+        try:
+            attacker = load_experiment(args.attacker, {"train.opponent_run": "voronoi"})
+        except ConfigError as exc:
+            raise BadInput(f"--attacker: {_one_line(exc)}") from None
+        if attacker.train.team != "evader":
+            raise BadInput(
+                f"--attacker {args.attacker}: trains the {attacker.train.team} team; a best "
+                "response needs an evader config (train.team: evader)"
+            )
         res = exploit_seeds(
             args.team,
             out,
             args.seed,
+            evader_config=args.attacker,
             budget_steps=args.budget_steps,
             episodes=args.episodes,
             overrides=_overrides(args.overrides),
@@ -1096,6 +1107,12 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         default=[0],
         help="the best response's seed; several train one each and report the worst",
+    )
+    p.add_argument(
+        "--attacker",
+        default=EVADER_CONFIG,
+        help=f"the best response's experiment config (default {EVADER_CONFIG}: MARL-MHSA; "
+        "p2_evader_mappo: MAPPO)",
     )
     p.add_argument("--out", help="folder of the evader's run (default runs/exploit-<team>)")
     p.add_argument("--json", help="write the result to this JSON file")

@@ -4,6 +4,17 @@ Each of the requested episodes runs in its own env slot of one batch, so every s
 exactly one episode from its reset: no bias toward short episodes. Either team can be the one
 evaluated; the env (from the factory) plays the other. The figures are always the capture
 statistics (SPEC 5): ``success_rate`` is the pursuers' capture rate, so an evader wants it low.
+
+Beside capture rate and time, the two other measures P1 reports for a pursuit team, read
+here as (docs/learning.md, "Evaluation measures"):
+
+* energy: ``mean_energy`` = the mean over episodes of sum_t sum_pursuers f_t^2 dt (Hz^2 s),
+  f the tail-beat frequency the CPG plays for the command (``cpg_command`` of the motion
+  model). A fin beating at fixed amplitude needs power growing with its frequency; f^2 is a
+  proxy, not watts.
+* stability: ``mean_turn_jerk`` = the mean over episodes, pursuers and steps t >= 2 of
+  |omega_t - omega_(t-1)| (rad/s), omega_t = wrap(psi_t - psi_(t-1)) / dt from the poses: how
+  abruptly the fish change their turning; 0 for steady turns and straight runs.
 """
 
 from __future__ import annotations
@@ -19,6 +30,7 @@ from tqdm.auto import tqdm
 from shoal.config import ScenarioConfig
 from shoal.env.core import Policy, PursuitEnv
 from shoal.make import PolicySpec, make_env, resolve_policy
+from shoal.robot.motion import wrap_angle
 
 MAX_BATCH = 4096
 
@@ -59,6 +71,9 @@ class EvalResult:
     mean_success_steps: float | None
     mean_capture_time_s: float | None
     successes: int = 0
+    mean_episode_steps: float | None = None  # over all episodes: the evader's survival time
+    mean_energy: float | None = None  # Hz^2 s per episode (the team's sum of f^2 dt)
+    mean_turn_jerk: float | None = None  # rad/s, mean |omega_t - omega_(t-1)| of pursuers
     trajectory: Trajectory | None = field(default=None, repr=False)
 
     def summary(self) -> dict:
@@ -73,9 +88,14 @@ class EvalResult:
         lo, hi = self.success_rate_ci
         steps = "n/a" if self.mean_success_steps is None else f"{self.mean_success_steps:.1f}"
         t = "n/a" if self.mean_capture_time_s is None else f"{self.mean_capture_time_s:.1f} s"
+        extra = ""
+        if self.mean_energy is not None:
+            extra += f", energy {self.mean_energy:.1f} Hz^2 s"
+        if self.mean_turn_jerk is not None:
+            extra += f", turn jerk {self.mean_turn_jerk:.3f} rad/s"
         return (
             f"success {self.success_rate:.1%} [{lo:.1%}, {hi:.1%}] over {self.episodes} "
-            f"episodes, mean success steps {steps}, mean capture time {t}"
+            f"episodes, mean success steps {steps}, mean capture time {t}{extra}"
         )
 
 
@@ -98,7 +118,8 @@ def run_episodes(
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    successes, steps_sum, done_count = 0, 0, 0
+    successes, steps_sum, done_count, all_steps = 0, 0, 0, 0
+    energy_sum, jerk_sum, jerk_count = 0.0, 0.0, 0
     traj: Trajectory | None = None
     bar = tqdm(total=episodes, desc=desc, disable=not progress, leave=False)
     batch_idx = 0
@@ -113,8 +134,10 @@ def run_episodes(
             steps = torch.zeros(n, dtype=torch.long)
             keep = record and batch_idx == 0
             poses, acts = [env.pose[0].clone()], []
+            measures = TeamMeasures(env)
             while not bool(finished.all()):
                 obs, _, term, trunc, info = env.step({team: act(obs[team])})
+                measures.add(info, ~finished)
                 end = (term | trunc).cpu() & ~finished
                 succ |= term.cpu() & end
                 steps[end] = info["steps"].cpu()[end]
@@ -137,6 +160,10 @@ def run_episodes(
                 )
             successes += int(succ.sum())
             steps_sum += int(steps[succ].sum())
+            all_steps += int(steps.sum())
+            energy_sum += float(measures.energy.sum())
+            jerk_sum += float(measures.jerk.sum())
+            jerk_count += int(measures.jerk_n.sum())
             done_count += n
             dt = env.cfg.dt
             batch_idx += 1
@@ -149,8 +176,46 @@ def run_episodes(
         mean_success_steps=mean_steps,
         mean_capture_time_s=None if mean_steps is None else mean_steps * dt,
         successes=successes,
+        mean_episode_steps=all_steps / episodes,
+        mean_energy=energy_sum / episodes,
+        mean_turn_jerk=jerk_sum / jerk_count if jerk_count else None,
         trajectory=traj,
     )
+
+
+class TeamMeasures:
+    """P1's energy and stability measures of the pursuers, accumulated per env slot over one
+    episode each (see the module docstring): ``energy`` [E] Hz^2 s, ``jerk`` [E] the sum of
+    |omega_t - omega_(t-1)| over pursuers and steps, ``jerk_n`` [E] its number of terms."""
+
+    def __init__(self, env: PursuitEnv) -> None:
+        self.env = env
+        self.P = env.n_pursuers
+        self.dt = float(env.cfg.dt)
+        E = env.num_envs
+        self.prev_psi = env.pose[:, : self.P, 2].detach().cpu().double().clone()
+        self.prev_omega: torch.Tensor | None = None
+        self.energy = torch.zeros(E, dtype=torch.float64)
+        self.jerk = torch.zeros(E, dtype=torch.float64)
+        self.jerk_n = torch.zeros(E, dtype=torch.long)
+
+    def add(self, info: dict[str, Any], live: torch.Tensor) -> None:
+        """One env step's info (``actions`` [E, N, ...] as played, ``pose`` [E, N, 3] after the
+        step, before any reset); ``live`` [E] bool: the slots still in their episode."""
+        live = live.cpu()
+        acts = info["actions"][:, : self.P]
+        f, _ = self.env.model.cpg_command(acts, discrete=self.env.discrete)
+        self.energy += torch.where(live, (f.cpu() ** 2).sum(-1) * self.dt, 0.0)
+        psi = info["pose"][:, : self.P, 2].detach().cpu().double()
+        omega = wrap_angle(psi - self.prev_psi) / self.dt  # [E, P] rad/s
+        if self.prev_omega is not None:
+            ok = live & self.started
+            d = (omega - self.prev_omega).abs().sum(-1)
+            self.jerk += torch.where(ok, d, 0.0)
+            self.jerk_n += torch.where(ok, self.P, 0)
+        self.started = live.clone()
+        self.prev_omega = omega
+        self.prev_psi = self.env.pose[:, : self.P, 2].detach().cpu().double().clone()
 
 
 def env_factory(

@@ -14,8 +14,12 @@ class RunLogger:
 
     def __init__(self, run_dir: str | Path, fields: list[str]) -> None:
         self.path = Path(run_dir) / "metrics.csv"
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        if not new:  # a resumed run keeps its file's columns (a run of an older release too)
+            with self.path.open(newline="") as fh:
+                header = next(csv.reader(fh), None)
+            fields = header or fields
         self.fields = fields
-        new = not self.path.exists()
         self._fh = self.path.open("a", newline="")
         self._csv = csv.DictWriter(self._fh, fieldnames=fields, extrasaction="ignore")
         if new:

@@ -83,6 +83,8 @@ RESULT_FIELDS = [
     "success_hi",
     "mean_success_steps",
     "mean_capture_time_s",
+    "mean_energy",
+    "mean_turn_jerk",
     "episodes_to_convergence",
     "train_episodes",
 ]
@@ -118,6 +120,9 @@ def result_rows(records: list[dict[str, Any]], budget: str) -> list[dict[str, st
                     "success_hi": _num(hi),
                     "mean_success_steps": _num(s["mean_success_steps"], 3),
                     "mean_capture_time_s": _num(s["mean_capture_time_s"], 3),
+                    # P1's other measures (shoal.evaluate; absent from older records)
+                    "mean_energy": _num(s.get("mean_energy"), 4),
+                    "mean_turn_jerk": _num(s.get("mean_turn_jerk"), 4),
                     "episodes_to_convergence": _num(r["episodes_to_convergence"]),
                     "train_episodes": _num(r["train_episodes"]),
                 }

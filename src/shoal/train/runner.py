@@ -58,6 +58,7 @@ METRIC_FIELDS = [
     "success_rate_lo",
     "success_rate_hi",
     "mean_success_steps",
+    "mean_episode_steps",  # over every evaluation episode: the evader's survival time
     "critic_loss",
     "actor_loss",
     "entropy",
@@ -491,6 +492,7 @@ class Runner:
             "success_rate_lo": res.success_rate_ci[0],
             "success_rate_hi": res.success_rate_ci[1],
             "mean_success_steps": res.mean_success_steps or "",
+            "mean_episode_steps": res.mean_episode_steps,
             **{k: round(v, 5) for k, v in self.last_losses.items() if k in METRIC_FIELDS},
         }
         logger.log(row, self.episodes)
