@@ -11,8 +11,8 @@ work starts and before anything is written.
 from __future__ import annotations
 
 import argparse
-import math
 import json
+import math
 import os
 import signal
 import sys
@@ -185,7 +185,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             over = _overrides(args.overrides)
             if args.time_limit is not None:
                 if not math.isfinite(args.time_limit) or args.time_limit <= 0:
-                    raise BadInput(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
+                    raise BadInput(
+                        f"--time-limit must be a positive number of seconds, got {args.time_limit}"
+                    )
                 over["train.time_limit_s"] = args.time_limit
             cfg = load_experiment(args.config, over)
             run_dir = Path(args.out) if args.out else new_run_dir(cfg)
@@ -675,6 +677,8 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         _deploy_extra()
         read_manifest(args.policy)
         cfg = load_deploy_config(args.config, _overrides(args.overrides))
+        if cfg.log:
+            _new_log(Path(cfg.log), "log=")
     except (BadInput, ConfigError, ExportError) as exc:
         return _fail(_one_line(exc))
     try:
@@ -689,6 +693,24 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         f"{summary['frames_sent']} frames, latency p50 {p50} ms p99 {p99} ms"
     )
     return 0
+
+
+def _new_log(path: Path, option: str) -> None:
+    """BadInput unless ``path`` can be a new session log (an existing one is never replaced)."""
+    if path.exists():
+        raise BadInput(
+            f"{option} {path}: exists; session logs are never overwritten: give a new path"
+        )
+    _writable_target(path, option, is_dir=False)
+
+
+def _fresh_workdir(work: Path) -> None:
+    """BadInput if the dry-run folder ``work`` holds an earlier dry run's logs."""
+    if work.is_dir() and any(work.glob("*.jsonl")):
+        raise BadInput(
+            f"--workdir {work}: holds an earlier dry run's session logs, which would be "
+            "overwritten; give a new or empty folder"
+        )
 
 
 def cmd_virtual_robot(args: argparse.Namespace) -> int:
@@ -713,6 +735,8 @@ def cmd_virtual_robot(args: argparse.Namespace) -> int:
         for path in (args.result, args.ready):
             if path:
                 _writable_target(Path(path), "--result/--ready", is_dir=False)
+        if args.log:
+            _new_log(Path(args.log), "--log")
     except (BadInput, ConfigError, ExportError, ValueError) as exc:
         return _fail(_one_line(exc))
     result = run_virtual_robots(
@@ -760,6 +784,8 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
             _load_run(args.policy)
         if not 0.1 <= args.speedup <= 100:
             raise BadInput(f"--speedup {args.speedup}: expected a number in [0.1, 100]")
+        if args.workdir:
+            _fresh_workdir(Path(args.workdir))
         report = run_dry_run(
             args.policy,
             fault=args.fault,

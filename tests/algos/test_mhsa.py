@@ -7,8 +7,10 @@ import torch
 
 from helpers import TeamStub
 from shoal.algos.ac import ActorCritic
+from shoal.algos.base import make_learner
 from shoal.algos.buffers import Batch
 from shoal.algos.mhsa import MARLMHSA, attention
+from shoal.algos.mhsa_p2 import p2_attention
 from shoal.make import make_env
 
 
@@ -148,8 +150,6 @@ def test_state_dict_round_trip_gives_identical_actions_and_updates():
 
 def test_p2_attention_is_p2s_formula_by_hand():
     """mhsa-p2's weights: exp(l_ik) / sum_{k' != i} exp(l_ik' + lambda Reg_k'), per head."""
-    from shoal.algos.mhsa_p2 import p2_attention
-
     g = torch.Generator().manual_seed(0)
     B, N, H, d, lam = 2, 3, 2, 4, 0.5
     q, k, v = (torch.randn(B, N, H, d, generator=g) for _ in range(3))
@@ -174,8 +174,6 @@ def test_p2_attention_is_p2s_formula_by_hand():
 
 
 def test_p2_critic_reads_q_from_the_heads_and_learns_a_fixed_target():
-    from shoal.algos.base import make_learner
-
     env = make_env("p2", num_envs=4, evader="flee", actions="discrete")
     team = env.team("pursuer")
     learner = make_learner("mhsa-p2", team, {"warmup_steps": 0, "batch_size": 8}, 0, 4)

@@ -3,7 +3,9 @@ log of logged commands and pose-differenced velocities recovers the model."""
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import time
 
 import pytest
@@ -13,7 +15,13 @@ from shoal.cli import main
 from shoal.config import load_scenario
 from shoal.deploy.dry_run import dry_run
 from shoal.deploy.link import SerialCommandLink, UdpPoseListener
-from shoal.deploy.session_log import read_session_log, trajectory_from_log, trials_from_logs
+from shoal.deploy.session_log import (
+    SessionLog,
+    SessionLogExists,
+    read_session_log,
+    trajectory_from_log,
+    trials_from_logs,
+)
 from shoal.deploy.virtual_robot import VirtualRobots
 from shoal.robot.dynamics import ForwardModel, default_forward_model
 from shoal.robot.fit import DataError, fit_dynamics
@@ -94,3 +102,34 @@ def test_a_log_without_repeated_commands_is_a_clear_error(runs, tmp_path):
     rep = dry_run(runs["continuous"][1].out_dir, max_steps=4, in_process=True, workdir=tmp_path)
     with pytest.raises(DataError, match="at least 6 are needed"):
         trials_from_logs([rep["runs"][0]["session_log"]])
+
+
+def test_a_session_log_is_never_overwritten(runs, tmp_path, capsys):
+    """SessionLog creates its file exclusively; deploy, virtual-robot and dry-run refuse an
+    existing log (or a workdir holding one) before doing anything, with one error line."""
+    old = tmp_path / "trial.jsonl"
+    old.write_text('{"kind": "header"}\n{"kind": "decision"}\n')
+    digest = hashlib.sha256(old.read_bytes()).hexdigest()
+    with pytest.raises(SessionLogExists, match="never overwritten"):
+        SessionLog(old, {"robots": {}})
+    export = str(runs["discrete"][1].out_dir)
+    master, slave = os.openpty()
+    deploy = ["deploy", "--policy", export, "--config", str(tmp_path / "deploy.yaml")]
+    (tmp_path / "deploy.yaml").write_text(
+        f"robots: {{1: 0, 2: 1, 3: 2, 4: 3}}\nserial: {os.ttyname(slave)}\nlog: {old}\n"
+    )
+    vr = ["virtual-robot", "--robots", "4", "--serial", "pty", "--poses", "udp://127.0.0.1:9"]
+    vr += ["--policy", export, "--log", str(old)]
+    (tmp_path / "w").mkdir()
+    earlier = tmp_path / "w" / "ep0_session.jsonl"
+    earlier.write_text(old.read_text())
+    dry = ["dry-run", "--policy", export, "--workdir", str(tmp_path / "w"), "--max-steps", "4"]
+    for argv, needle in [(deploy, "log="), (vr, "--log"), (dry, "--workdir")]:
+        capsys.readouterr()
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("shoal: error:") and needle in err[0], err
+    assert hashlib.sha256(old.read_bytes()).hexdigest() == digest
+    assert hashlib.sha256(earlier.read_bytes()).hexdigest() == digest
+    os.close(master)
+    os.close(slave)

@@ -124,7 +124,9 @@ def test_exploit_curve_reads_the_attack_as_it_trains(tmp_path):
     assert at["3200000"] is None  # the attack did not run that long
     assert summary["first_steps_below"] == {"90": 700_000, "50": 1_000_000}
     assert capture_at(curve, 50_000) is None  # no evaluation that early
-    never = curve_summary(exploit_curve(run, {"success_rate": 0.97, "success_rate_ci": [0.9, 1]}, None), None)
+    never = curve_summary(
+        exploit_curve(run, {"success_rate": 0.97, "success_rate_ci": [0.9, 1]}, None), None
+    )
     assert never["first_steps_below"]["50"] == 1_000_000
 
 

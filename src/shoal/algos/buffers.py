@@ -205,7 +205,11 @@ class Replay:
 
     def state_dict(self) -> dict[str, Any]:
         """Buffer contents and the sampling RNG."""
-        return {"buffer": self.buffer.state_dict(), "gen": self.gen.get_state(), "steps": self.steps}
+        return {
+            "buffer": self.buffer.state_dict(),
+            "gen": self.gen.get_state(),
+            "steps": self.steps,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Inverse of :meth:`state_dict`."""

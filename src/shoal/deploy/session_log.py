@@ -47,13 +47,26 @@ FORMAT = "shoal-session"
 VERSION = 1
 
 
+class SessionLogExists(FileExistsError):
+    """A session log is never overwritten: the path names an existing file."""
+
+
 class SessionLog:
-    """A JSON-lines session log being written; ``write(kind, t, **fields)`` adds a record."""
+    """A JSON-lines session log being written; ``write(kind, t, **fields)`` adds a record.
+
+    The file is created exclusively (``O_EXCL``): a session log is a pool trial's record, so
+    an existing file is never replaced (:class:`SessionLogExists`)."""
 
     def __init__(self, path: str | Path, header: dict[str, Any]) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: IO[str] | None = self.path.open("w", buffering=1)  # one line, one flush
+        try:
+            self._fh: IO[str] | None = self.path.open("x", buffering=1)  # one line, one flush
+        except FileExistsError:
+            raise SessionLogExists(
+                f"session log {self.path} exists; session logs are never overwritten: "
+                "give a new path"
+            ) from None
         self.records = 0
         self.write("header", 0.0, format=FORMAT, version=VERSION, created=time.time(), **header)
 

@@ -306,9 +306,7 @@ def curve_summary(curve: Sequence[dict[str, Any]], budget_steps: int | None) -> 
     return {"capture_at_steps": at, "first_steps_below": below}
 
 
-def plot_exploit_curves(
-    curves: dict[str, Sequence[dict[str, Any]]], path: Path, team: str
-) -> Path:
+def plot_exploit_curves(curves: dict[str, Sequence[dict[str, Any]]], path: Path, team: str) -> Path:
     """exploit_curve.png: capture rate against the attacker's env steps, one line per attack."""
     return plot_learning_curve(
         {k: list(v) for k, v in curves.items()},
