@@ -103,8 +103,8 @@ MUTATIONS = [
     Mutation(
         "target network never updated",
         "algos/nets.py",
-        "t.mul_(1 - tau).add_(s, alpha=tau)",
-        "t.mul_(1.0)",
+        "torch._foreach_add_(targets, sources, alpha=tau)",
+        "torch._foreach_add_(targets, sources, alpha=0.0)",
     ),
     Mutation(
         "truncation reported as termination",

@@ -6,9 +6,13 @@ looked up on first use, so ``import shoal.env.core`` loads only the env and the 
 """
 
 import importlib
+import importlib.metadata
 from typing import Any
 
-__version__ = "0.2.0"
+try:  # one home for the version: pyproject.toml's, through the installed metadata
+    __version__ = importlib.metadata.version("shoal")
+except importlib.metadata.PackageNotFoundError:  # a source tree that was never installed
+    __version__ = "0+unknown"
 
 _LAZY = {"make_env": "shoal.make", "load_policy": "shoal.policies.learned"}
 

@@ -50,7 +50,7 @@ import torch
 from tqdm.auto import tqdm
 
 from shoal.algos.base import algorithm_class
-from shoal.checkpoint import atomic_write
+from shoal.checkpoint import write_json
 from shoal.config import load_experiment, load_scenario
 from shoal.evaluate import env_factory, run_episodes, team_policy
 from shoal.logs import read_metrics
@@ -335,7 +335,7 @@ def _evaluate_scripted(cell: Cell, run_dir: Path) -> dict[str, Any]:
         "episodes_to_convergence": None,
         "evaders": table,
     }
-    atomic_write(done, lambda p: p.write_text(json.dumps(report, indent=2)))
+    write_json(done, report)
     return report
 
 
@@ -521,7 +521,7 @@ def run_bench(
             bar.write(f"cell {cell.key} failed: {exc}")
         else:
             path = cell_dir(root, cell) / "cell.json"
-            atomic_write(path, lambda p: p.write_text(json.dumps(record, indent=1)))
+            write_json(path, record, indent=1)
             records[cell.key] = record
             main = record["evaders"][cell.evaders[0]]["success_rate"]
             bar.set_postfix_str(f"{cell.key}: {main:.0%} vs {cell.evaders[0]}")

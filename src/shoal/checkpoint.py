@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from collections.abc import Callable
@@ -48,6 +49,12 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def write_json(path: str | Path, data: Any, indent: int = 2) -> None:
+    """Write ``data`` as JSON (and a final newline) atomically, see :func:`atomic_write`."""
+    text = json.dumps(data, indent=indent) + "\n"
+    atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:

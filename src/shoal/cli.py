@@ -11,7 +11,6 @@ work starts and before anything is written.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import signal
@@ -25,7 +24,7 @@ import torch
 
 from shoal.bench import BACKENDS, BUDGETS, SUITES, BenchError, run_bench
 from shoal.calibrate import replace_section, run_calibration
-from shoal.checkpoint import CheckpointError, atomic_write, inside_package
+from shoal.checkpoint import CheckpointError, atomic_write, inside_package, write_json
 from shoal.config import (
     ConfigError,
     load_experiment,
@@ -317,7 +316,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     }
     print(f"{args.run} ({team.team_name}s, {summary['checkpoint']}) vs {opponent}: {res.line()}")
     if args.json:
-        atomic_write(Path(args.json), lambda p: p.write_text(json.dumps(summary, indent=2)))
+        write_json(Path(args.json), summary)
     return 0
 
 
@@ -400,7 +399,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "wall_s": round(wall, 3),
     }
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(out / "summary.json", summary)
     title = f"{args.scenario}: {args.pursuers} x{env.n_pursuers} vs {args.evader}"
     if result.trajectory is not None:
         plot_trajectory(result.trajectory, out / "trajectory.png", title=title)
@@ -489,7 +488,7 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
     save_weights(result, out)
     print(f"weights -> {out} (simulate it with: dynamics_weights={out})")
     if args.report:
-        atomic_write(Path(args.report), lambda p: p.write_text(json.dumps(rep, indent=2)))
+        write_json(Path(args.report), rep)
         print(f"report  -> {args.report}")
     if args.plot:
         plot_fit(result, trials, args.plot)
@@ -606,7 +605,7 @@ def cmd_exploit(args: argparse.Namespace) -> int:
     print(f"capture against {worst}best response by its budget (env steps): {at}; {knees}")
     print(f"curve: {out / 'exploit_curve.png'} (points in {out / 'exploit.json'})")
     if args.json:
-        atomic_write(Path(args.json), lambda p: p.write_text(json.dumps(res, indent=2)))
+        write_json(Path(args.json), res)
     return 0
 
 
@@ -800,7 +799,7 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
     except (BadInput, CheckpointError, ConfigError, ExportError, RuntimeError, ValueError) as exc:
         return _fail(_one_line(exc))
     if args.json:
-        atomic_write(Path(args.json), lambda p: p.write_text(json.dumps(report, indent=2)))
+        write_json(Path(args.json), report)
     lo, hi = report["capture_rate_ci"]
     print(
         f"dry run of {args.policy} (fault {args.fault}, x{args.speedup:g}): captured "
@@ -853,7 +852,7 @@ def cmd_crossplay(args: argparse.Namespace) -> int:
     except (BadInput, ConfigError, CheckpointError, ValueError) as exc:
         return _fail(_one_line(exc))
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write(out / "crossplay.json", lambda p: p.write_text(json.dumps(res, indent=2)))
+    write_json(out / "crossplay.json", res)
     plot_crossplay(
         res["capture_rate"], pursuers, evaders, out / "crossplay.png", title="capture rate"
     )

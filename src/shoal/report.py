@@ -20,7 +20,7 @@ from typing import Any, Protocol
 
 from scipy import stats
 
-from shoal.checkpoint import atomic_write
+from shoal.checkpoint import atomic_write, write_json
 from shoal.viz import plot_learning_curve
 
 FLAGSHIP = "MARL-MHSA"  # the method P2's claim is about
@@ -532,7 +532,7 @@ def write_outputs(
     atomic_write(out / "report.md", lambda p: p.write_text(text))
     paths["report.md"] = str(out / "report.md")
     data = marl_eval_data(suite, budget.name, records)
-    atomic_write(out / "marl_eval.json", lambda p: p.write_text(json.dumps(data, indent=1)))
+    write_json(out / "marl_eval.json", data, indent=1)
     paths["marl_eval.json"] = str(out / "marl_eval.json")
     return paths
 

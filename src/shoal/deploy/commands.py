@@ -12,6 +12,7 @@ import importlib.util
 from pathlib import Path
 from typing import Any
 
+from shoal.checkpoint import write_json
 from shoal.config import ScenarioConfig
 
 EXTRA_MODULES = {"serial": "pyserial", "cobs": "cobs", "onnxruntime": "onnxruntime"}
@@ -71,8 +72,8 @@ def run_virtual_robots(
         **kwargs,
     )
     if ready is not None:
-        vr.write_json(ready, {"serial": world.serial_path, "robots": world.ids})
-    finish = None if result is None else (lambda res: vr.write_json(result, res))
+        write_json(ready, {"serial": world.serial_path, "robots": world.ids})
+    finish = None if result is None else (lambda res: write_json(result, res))
     return world.run(duration_s, on_finish=finish, hold_s=hold_s)
 
 

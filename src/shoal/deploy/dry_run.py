@@ -36,12 +36,13 @@ from typing import Any
 
 import yaml
 
+from shoal.checkpoint import write_json
 from shoal.deploy import virtual_robot as vr
 from shoal.deploy.export import MANIFEST_FILE, export_run, manifest_scenario, read_manifest
 from shoal.deploy.runtime import Runtime
 from shoal.deploy.session_log import read_session_log
 from shoal.deploy.settings import load_deploy_config
-from shoal.deploy.virtual_robot import FAULTS, write_json
+from shoal.deploy.virtual_robot import FAULTS
 from shoal.evaluate import wilson_interval
 
 
@@ -119,7 +120,7 @@ def _threads(
     done = threading.Event()
 
     def finished(result: dict[str, Any]) -> None:
-        vr.write_json(world_json, result)
+        write_json(world_json, result)
         done.set()
 
     def guard(name: str, fn: Any) -> None:

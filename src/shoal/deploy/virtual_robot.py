@@ -32,7 +32,6 @@ Times are session seconds, scaled by ``speedup`` (see :mod:`shoal.deploy.runtime
 from __future__ import annotations
 
 import errno
-import json
 import math
 import os
 import random
@@ -49,7 +48,6 @@ from typing import Any, Literal
 
 import torch
 
-from shoal.checkpoint import atomic_write
 from shoal.config import ScenarioConfig, to_dict
 from shoal.deploy.commands import FAULTS
 from shoal.deploy.link import SerialCommandReader, UdpSender
@@ -648,12 +646,6 @@ class VirtualRobots:
         return res
 
 
-def write_json(path: str | Path, data: dict[str, Any]) -> None:
-    """Write ``data`` as JSON atomically."""
-    text = json.dumps(data, indent=2) + "\n"
-    atomic_write(Path(path), lambda p: p.write_text(text))
-
-
 __all__ = [
     "FAULTS",
     "FaultPlan",
@@ -661,5 +653,4 @@ __all__ = [
     "PtyPort",
     "VirtualRobots",
     "open_serial",
-    "write_json",
 ]

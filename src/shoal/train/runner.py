@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import csv
 import fcntl
-import json
 import math
 import os
 import signal
@@ -35,7 +34,13 @@ import yaml
 from tqdm.auto import tqdm
 
 from shoal.algos.base import env_step, make_learner
-from shoal.checkpoint import CheckpointError, atomic_write, load_checkpoint, save_checkpoint
+from shoal.checkpoint import (
+    CheckpointError,
+    atomic_write,
+    load_checkpoint,
+    save_checkpoint,
+    write_json,
+)
 from shoal.config import ConfigError, ExperimentConfig, from_dict, load_scenario, load_yaml, to_dict
 from shoal.env.core import PursuitEnv
 from shoal.evaluate import EvalResult, run_episodes
@@ -562,7 +567,7 @@ def _finish(runner: Runner, episodes: int | None) -> dict:
         table[str(opp)] = res.summary()
     rows = read_metrics(runner.run_dir)
     results["episodes_to_convergence"] = episodes_to_convergence(rows)
-    (runner.run_dir / "eval.json").write_text(json.dumps(results, indent=2))
+    write_json(runner.run_dir / "eval.json", results)
     if rows:
         plot_learning_curve(
             rows,

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from shoal.checkpoint import atomic_write
+from shoal.checkpoint import atomic_write, write_json
 from shoal.config import ExperimentConfig, load_experiment, to_dict
 from shoal.evaluate import env_factory, run_episodes, team_policy
 from shoal.logs import read_metrics
@@ -155,7 +155,7 @@ def selfplay(plan: SelfPlayPlan, out: Path, progress: bool = True, log: Callable
                 f"{out} holds a self-play with other settings ({record}); use another --out"
             )
     else:
-        atomic_write(record, lambda p: p.write_text(json.dumps(to_dict(plan), indent=2)))
+        write_json(record, to_dict(plan))
     pool = list(plan.pool)
     gens: list[tuple[str, Path, Path]] = []
     t0 = time.perf_counter()
@@ -180,7 +180,7 @@ def _write_crossplay(
     pursuers = [(f"{g} pursuers", str(p)) for g, p, _ in gens]
     evaders = [(name, name) for name in plan.pool] + [(f"{g} evader", str(e)) for g, _, e in gens]
     res = crossplay(pursuers, evaders, cfg, plan.crossplay_episodes)
-    atomic_write(out / "crossplay.json", lambda p: p.write_text(json.dumps(res, indent=2)))
+    write_json(out / "crossplay.json", res)
     plot_crossplay(
         res["capture_rate"],
         res["pursuers"],
@@ -248,7 +248,7 @@ def exploit(
         "curve": curve,
     }
     plot_exploit_curves({f"seed {seed}": curve}, out / "exploit_curve.png", str(team))
-    atomic_write(out / "exploit.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    write_json(out / "exploit.json", summary)
     return summary
 
 
@@ -352,7 +352,7 @@ def exploit_seeds(team: str, out: Path, seeds: Sequence[int], **kwargs: Any) -> 
     plot_exploit_curves(
         {f"seed {r['seed']}": r["curve"] for r in runs}, out / "exploit_curve.png", str(team)
     )
-    atomic_write(out / "exploit.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    write_json(out / "exploit.json", summary)
     return summary
 
 
