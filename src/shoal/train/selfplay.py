@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from shoal.checkpoint import atomic_write, write_json
+from shoal.checkpoint import write_json
 from shoal.config import ExperimentConfig, load_experiment, to_dict
 from shoal.evaluate import env_factory, run_episodes, team_policy
 from shoal.logs import read_metrics
@@ -308,12 +308,13 @@ def curve_summary(curve: Sequence[dict[str, Any]], budget_steps: int | None) -> 
 
 def plot_exploit_curves(curves: dict[str, Sequence[dict[str, Any]]], path: Path, team: str) -> Path:
     """exploit_curve.png: capture rate against the attacker's env steps, one line per attack."""
+    rows = {k: [{**p, "env_steps_m": p["env_steps"] / 1e6} for p in v] for k, v in curves.items()}
     return plot_learning_curve(
-        {k: list(v) for k, v in curves.items()},
+        rows,
         path,
-        x="env_steps",
+        x="env_steps_m",
         title=f"exploitability of {Path(team).name}: capture vs the attacker's budget",
-        xlabel="best response's training (env steps)",
+        xlabel="best response's training (million env steps)",
     )
 
 

@@ -29,13 +29,13 @@ algo:
   # gamma 0.99 (P2 gives no value): a 100-step horizon spans an episode (120 steps of 0.5 s);
   # with 0.95 (10 s) seed 1 caught the previous release's adversarial_2 in 9 % and sampling
   # in 92.5 %, with 0.99 in 42.5 % and 100 % (docs/robustness.md).
-  # batch_size 256 (was 512): one update per batched env step of 32 envs as before (the
-  # same number of gradient steps per episode), each replaying 256 transitions: every stored
-  # transition is replayed 8 times instead of 16, and an update costs 0.55x (docs/learning.md,
-  # "Update schedule")
+  # batch_size 512, one update per batched env step of 32 envs (algo.params.update_every,
+  # docs/learning.md "Update schedule"): with batch 256 (the update 0.55x as costly) seed 1
+  # caught adversarial in 86 % and adversarial_2 in 78 % (512: 100 % and >= 98 %), and its
+  # own 1.6M-step best responses got below 90 % capture sooner (docs/robustness.md)
   params: {hidden: 64, heads: 4, attn_reg: 0.001, gamma: 0.99, tau: 0.01, lr_actor: 0.001,
            lr_critic: 0.001, alpha: 0.03,
-           batch_size: 256, warmup_steps: 2000, updates_per_step: 1, update_every: 1}
+           batch_size: 512, warmup_steps: 2000, updates_per_step: 1, update_every: 1}
 train:
   # 7000: with four generations, 5000 episodes left seed 0 at 20 % against adversarial_2 and
   # seed 1 at 50 % against adversarial_4; 7000 took 639 s on 2 idle cores (2 threads)

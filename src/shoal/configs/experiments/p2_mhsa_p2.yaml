@@ -10,5 +10,5 @@ algo:
   # network sizes, learning rates, gamma and data settings as the flagship
   name: mhsa-p2
   params: {hidden: 64, heads: 4, attn_reg: 0.001, gamma: 0.99, tau: 0.01, lr_actor: 0.001,
-           lr_critic: 0.001, batch_size: 256, warmup_steps: 2000, updates_per_step: 1,
+           lr_critic: 0.001, batch_size: 512, warmup_steps: 2000, updates_per_step: 1,
            update_every: 1}
