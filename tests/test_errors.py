@@ -115,6 +115,7 @@ PKG = str(PACKAGE_DIR)
 C = pytest.param
 
 # (argv, needle): {ws} {run} {mixed} {pkg} {readonly} are filled in
+VR = "virtual-robot --robots 4 --serial pty --poses udp://127.0.0.1:9"  # p2's 4 robots
 CLI_CASES = [
     # -- train: config files and values
     C("train {ws}/empty.yaml", "empty.yaml: empty file", id="train-empty-yaml"),
@@ -221,6 +222,32 @@ CLI_CASES = [
         "inside the installed shoal package",
         id="fit-out-shipped-weights",
     ),
+    # -- virtual-robot, dry-run and deploy: every numeric option has a range
+    *[
+        C(f"{VR} {opt}", needle, id=f"vr{opt.split()[0]}-{k}")
+        for k, (opt, needle) in enumerate(
+            [
+                ("--ids 1,2,3,300", "robot ids are one byte"),
+                ("--ids 1,2,x,4", "--ids '1,2,x,4': expected comma-separated integers"),
+                ("--batch 0", "--batch 0: expected a finite number in [1, inf]"),
+                ("--episode 3", "--episode 3: expected a finite number in [0, 0]"),
+                ("--tracker-hz 0", "--tracker-hz 0.0: expected a finite number in (0, 1000]"),
+                ("--speedup 0", "--speedup 0.0"),
+                ("--speedup -5", "--speedup -5.0"),
+                ("--duration nan", "--duration nan: expected a finite number"),
+                ("--duration -1", "--duration -1.0"),
+                ("--drop 2", "--drop 2.0: expected a finite number in [0, 1]"),
+                ("--corrupt -0.5", "--corrupt -0.5"),
+                ("--corrupt-commands 1.5", "--corrupt-commands 1.5"),
+                ("--delay inf", "--delay inf"),
+                ("--max-steps -3", "--max-steps -3"),
+                ("--fault-step -1", "--fault-step -1"),
+            ]
+        )
+    ],
+    C("dry-run --policy {run} --max-steps 0", "--max-steps 0", id="dry-max-steps-0"),
+    C("dry-run --policy {run} --speedup nan", "--speedup nan", id="dry-speedup-nan"),
+    C("dry-run --policy {run} --fault-step -2", "--fault-step -2", id="dry-fault-step"),
     # -- the command line itself
     C("train p2_mhsa --bogus", "unrecognized arguments: --bogus", id="unknown-option"),
     C("nope", "invalid choice: 'nope'", id="unknown-command"),

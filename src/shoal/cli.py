@@ -138,6 +138,26 @@ def _check_positive(name: str, value: int) -> None:
         raise BadInput(f"{name} must be >= 1, got {value}")
 
 
+def _check_range(
+    name: str,
+    value: float | None,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+) -> None:
+    """BadInput naming option ``name`` unless ``value`` (None: not given) is a finite number
+    in [lo, hi] (``lo_open``: (lo, hi]); one home for the numeric options' ranges."""
+    if value is None:
+        return
+    left = "(" if lo_open else "["
+    span = f"{left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+    bad = not math.isfinite(value)
+    bad = bad or (lo is not None and (value <= lo if lo_open else value < lo))
+    bad = bad or (hi is not None and value > hi)
+    if bad:
+        raise BadInput(f"{name} {value}: expected a finite number in {span}")
+
+
 def _format_overrides(items: list[str] | None) -> str:
     """The override words as the user typed them (whitespace around ``=`` dropped)."""
     return " ".join(
@@ -676,6 +696,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         _deploy_extra()
         read_manifest(args.policy)
         cfg = load_deploy_config(args.config, _overrides(args.overrides))
+        _check_range("--duration", args.duration, 0, lo_open=True)
         if cfg.log:
             _new_log(Path(cfg.log), "log=")
     except (BadInput, ConfigError, ExportError) as exc:
@@ -728,9 +749,25 @@ def cmd_virtual_robot(args: argparse.Namespace) -> int:
         n = scenario.n_pursuers + 1
         if args.robots != n:
             raise BadInput(f"--robots {args.robots}: the scenario has {n} robots")
-        ids = [int(x) for x in args.ids.split(",")] if args.ids else list(range(1, n + 1))
+        try:
+            ids = [int(x) for x in args.ids.split(",")] if args.ids else list(range(1, n + 1))
+        except ValueError:
+            raise BadInput(f"--ids {args.ids!r}: expected comma-separated integers") from None
         if len(ids) != n or len(set(ids)) != n:
             raise BadInput(f"--ids: {n} distinct robot ids expected, got {args.ids!r}")
+        if not all(0 <= i <= 255 for i in ids):
+            raise BadInput(f"--ids {args.ids!r}: robot ids are one byte on the wire (0-255)")
+        _check_range("--batch", args.batch, 1)
+        _check_range("--episode", args.episode, 0, args.batch - 1)
+        _check_range("--speedup", args.speedup, 0.1, 100)
+        _check_range("--tracker-hz", args.tracker_hz, 0, 1000, lo_open=True)
+        for opt in ("drop", "corrupt", "corrupt_commands"):
+            _check_range(f"--{opt.replace('_', '-')}", getattr(args, opt), 0, 1)
+        _check_range("--delay", args.delay, 0, 60)
+        _check_range("--hold", args.hold, 0)
+        _check_range("--duration", args.duration, 0, lo_open=True)
+        _check_range("--fault-step", args.fault_step, 0)
+        _check_range("--max-steps", args.max_steps, 1)
         for path in (args.result, args.ready):
             if path:
                 _writable_target(Path(path), "--result/--ready", is_dir=False)
@@ -781,8 +818,9 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
             _writable_target(Path(args.json), "--json", is_dir=False)
         if not (Path(args.policy) / "policy.json").is_file():
             _load_run(args.policy)
-        if not 0.1 <= args.speedup <= 100:
-            raise BadInput(f"--speedup {args.speedup}: expected a number in [0.1, 100]")
+        _check_range("--speedup", args.speedup, 0.1, 100)
+        _check_range("--fault-step", args.fault_step, 0)
+        _check_range("--max-steps", args.max_steps, 1)
         if args.workdir:
             _fresh_workdir(Path(args.workdir))
         report = run_dry_run(
