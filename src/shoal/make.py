@@ -26,6 +26,7 @@ from shoal.env.core import Policy, PursuitEnv, Team
 from shoal.env.core import make_env as make_core_env
 from shoal.policies.evaders import EVADERS, HOLDS_POSITION, make_evader
 from shoal.policies.learned import (
+    TrainedTeam,
     load_actor_file,
     load_adversarial,
     load_policy,
@@ -137,9 +138,31 @@ def make_env(
     return env
 
 
+def make_env_for(
+    run: str | Path | TrainedTeam,
+    num_envs: int = 1,
+    device: str | torch.device = "cpu",
+    opponent: PolicySpec = None,
+    **overrides: Any,
+) -> PursuitEnv:
+    """The env a trained team was trained for: its scenario and ``scenario_overrides``
+    (``actions``, team size, ...), the team played by the caller, the other team by
+    ``opponent`` (default: the run's own opponent, its ``evader`` pool for a pursuer run).
+    ``overrides`` change scenario fields on top (validated)."""
+    team = run if isinstance(run, TrainedTeam) else load_policy(run)
+    cfg = team.cfg
+    scen = {**cfg.scenario_overrides, **overrides}
+    if team.team_name == "pursuer":
+        other = cfg.evader if opponent is None else opponent
+        return make_env(cfg.scenario, num_envs, device, evader=other, pursuers=None, **scen)
+    other = cfg.train.opponent_run if opponent is None else opponent
+    return make_env(cfg.scenario, num_envs, device, evader=None, pursuers=other, **scen)
+
+
 __all__ = [
     "PolicySpec",
     "attach",
+    "make_env_for",
     "resolve_mixture",
     "evader_names",
     "make_env",

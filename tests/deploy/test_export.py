@@ -23,6 +23,7 @@ from shoal.deploy.export import (
 )
 from shoal.deploy.runtime import OnnxBackend, TorchBackend
 from shoal.env.core import PursuitEnv
+from shoal.make import make_env, make_env_for
 from shoal.policies.learned import load_policy
 
 
@@ -101,3 +102,22 @@ def test_export_command_and_its_errors(runs, tmp_path, capsys):
     (tmp_path / "policy.json").write_text('{"format": "other"}')
     with pytest.raises(ExportError, match="not a shoal-policy manifest"):
         read_manifest(tmp_path)
+
+
+def test_make_env_for_builds_the_env_a_run_was_trained_for(runs):
+    """A continuous-action run refuses a discrete env with a message that names the fix;
+    make_env_for gives each run its own env, where it plays."""
+    cont = load_policy(runs["continuous"][0])
+    grid_env = make_env("p2", num_envs=2, actions="discrete")
+    with pytest.raises(ValueError, match=r"set actions=continuous .*make_env_for"):
+        cont.policy_for(grid_env.team("pursuer"))
+    assert not make_env_for(cont).discrete
+    run = runs["discrete"][0]
+    team = load_policy(run)
+    env = make_env_for(run, num_envs=3)
+    assert env.discrete and env.cfg.max_steps == 15  # the run's scenario_overrides
+    obs, _ = env.reset(seed=0)
+    act = team.policy_for(env.team("pursuer"))(obs["pursuer"])
+    env.step({"pursuer": act})
+    bigger = make_env_for(team, num_envs=1, n_pursuers=4)
+    assert bigger.n_pursuers == 4 and bigger.discrete

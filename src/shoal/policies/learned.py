@@ -75,7 +75,7 @@ def fit_actor_to_team(record: dict[str, Any], weights: dict, team: Team, source:
         raise ValueError(
             f"{source}: the policy plays {enc} actions ({kw['n_actions']}); this scenario "
             f"needs {'discrete' if team.discrete else 'continuous'} ({team.n_actions}): "
-            "set actions= to match"
+            f"set actions={enc} to match (shoal.make.make_env_for(RUN) builds the run's env)"
         )
     changes: dict[str, Any] = {}
     if record["kind"] in RESIZABLE and team.obs_kind == "local":
