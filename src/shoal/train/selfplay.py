@@ -306,14 +306,17 @@ def curve_summary(curve: Sequence[dict[str, Any]], budget_steps: int | None) -> 
     return {"capture_at_steps": at, "first_steps_below": below}
 
 
-def plot_exploit_curves(curves: dict[str, Sequence[dict[str, Any]]], path: Path, team: str) -> Path:
-    """exploit_curve.png: capture rate against the attacker's env steps, one line per attack."""
+def plot_exploit_curves(
+    curves: dict[str, Sequence[dict[str, Any]]], path: Path, team: str, title: str | None = None
+) -> Path:
+    """exploit_curve.png: capture rate against the attacker's env steps, one line per attack
+    (``title`` replaces the default "exploitability of TEAM")."""
     rows = {k: [{**p, "env_steps_m": p["env_steps"] / 1e6} for p in v] for k, v in curves.items()}
     return plot_learning_curve(
         rows,
         path,
         x="env_steps_m",
-        title=f"exploitability of {Path(team).name}: capture vs the attacker's budget",
+        title=title or f"exploitability of {Path(team).name}: capture vs the attacker's budget",
         xlabel="best response's training (million env steps)",
     )
 
