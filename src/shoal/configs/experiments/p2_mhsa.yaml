@@ -1,17 +1,20 @@
 # The flagship: MARL-MHSA on P2 (3 pursuers, data-driven model with noise), discrete actions,
 # trained with P2's protocol: against adversarially trained evaders (drawn per episode per env
 # slot from a pool with scripted ones). The learned pool members are shipped
-# (policies/data/adversarial*.pt, docs/robustness.md gives each one's command): four
+# (policies/data/adversarial*.pt, docs/robustness.md gives each one's command): five
 # generations of best responses, adversarial..adversarial_2 against teams trained on
 # {flee, sampling}, adversarial_3..adversarial_5 against teams trained on the first
 # generation, adversarial_6..adversarial_9 against teams trained on the first two,
-# adversarial_10..adversarial_13 against this flagship's previous release (three
-# generations). Each generation lifted the capture rate against the team's own fresh best
-# responses (worst of two, seeds 0 / 1 / 2): two generations 18.8 / 17.6 / 21.6 %, three
-# 48.4 / 25.0 / 69.2 % (89.6 / 27.8 / 59.2 % retrained on the fourth's machine), four (7000
-# episodes) 97.2 / 97.2 / 91.0 %. Learned teams overfit the evaders they
-# met, so every shipped one is in the pool, and unseen evaders are measured by
-# `shoal exploit` and against benchmarks/heldout_evaders/.
+# adversarial_10..adversarial_13 against the three-generation flagship, and
+# adversarial_14, adversarial_15: 1.6M-step best responses (four times the earlier attacks'
+# budget) to four-generation teams. A team's robustness is a curve over the attacker's
+# budget (`shoal exploit`: capture against a fresh best response at 0.4M / 0.8M / 1.6M env
+# steps). Four generations: 97-99 % at 0.4M for the 400k-step figures of their release, but
+# 20-33 % at 1.6M; five generations (seed 2, never tuned on), worst of two MARL-MHSA
+# attackers: 94 % at 0.4M, 74 % at 0.8M, 44.2 % at 1.6M, 42.4 % at 3.2M (one attacker);
+# a MAPPO attacker 86.8 % at 1.6M (docs/robustness.md, "Exploitability as a curve").
+# Learned teams overfit the evaders they met, so every shipped one is in the pool, and unseen
+# evaders are measured by `shoal exploit` and against benchmarks/heldout_evaders/.
 name: p2_mhsa
 seed: 0
 scenario: p2
@@ -23,7 +26,8 @@ scenario: p2
 scenario_overrides: {actions: discrete, boundary_weight: 0.1}
 evader: [adversarial, adversarial_1, adversarial_2, adversarial_3, adversarial_4, adversarial_5,
          adversarial_6, adversarial_7, adversarial_8, adversarial_9, adversarial_10,
-         adversarial_11, adversarial_12, adversarial_13, sampling, flee]
+         adversarial_11, adversarial_12, adversarial_13, adversarial_14, adversarial_15,
+         sampling, flee]
 algo:
   name: mhsa
   # gamma 0.99 (P2 gives no value): a 100-step horizon spans an episode (120 steps of 0.5 s);
@@ -60,4 +64,5 @@ eval:
   episodes: 200
   evaders: [flee, sampling, adversarial, adversarial_1, adversarial_2, adversarial_3,
             adversarial_4, adversarial_5, adversarial_6, adversarial_7, adversarial_8,
-            adversarial_9, adversarial_10, adversarial_11, adversarial_12, adversarial_13]
+            adversarial_9, adversarial_10, adversarial_11, adversarial_12, adversarial_13,
+            adversarial_14, adversarial_15]
