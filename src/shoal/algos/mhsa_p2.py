@@ -40,18 +40,13 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shoal.algos.base import (
-    Capabilities,
-    EnvStep,
-    attach_networks,
-    learner_state,
-    load_learner_state,
-)
-from shoal.algos.buffers import Batch, Replay, ReplaySettings
+from shoal.algos.base import Capabilities
+from shoal.algos.buffers import Batch, ReplaySettings
+from shoal.algos.mhsa import MARLMHSA
 from shoal.algos.nets import one_hot_or_value, soft_update
 from shoal.config import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, UNIT, Range
 from shoal.env.core import Team
-from shoal.policies.actors import Actor, ObsEncoder, mlp
+from shoal.policies.actors import ObsEncoder, mlp
 
 
 def p2_attention(
@@ -116,8 +111,12 @@ class P2AttentionCritic(nn.Module):
         return self.readout(out.reshape(B, N, h)).squeeze(-1)
 
 
-class MARLMHSAP2:
-    """MARL-MHSA as written in P2, for one team (parameters shared across its agents)."""
+class MARLMHSAP2(MARLMHSA):
+    """MARL-MHSA as written in P2, for one team (parameters shared across its agents).
+
+    Acting, storing, the update schedule and checkpoints are the flagship learner's
+    (:class:`~shoal.algos.mhsa.MARLMHSA`); the critic, its target and the actor update are
+    P2's."""
 
     name = "mhsa-p2"
     capabilities = Capabilities(
@@ -157,36 +156,8 @@ class MARLMHSAP2:
                     f"hidden ({self.hidden}) must be divisible by heads ({self.heads})"
                 )
 
-    def __init__(self, team: Team, cfg: Config, seed: int = 0, num_envs: int = 1) -> None:
-        self.spec = team
-        self.cfg = cfg
-        torch.manual_seed(seed)  # parameter initialisation only
-        actor = Actor(
-            team.obs_kind, team.obs_dim, team.n_slots, cfg.hidden, team.n_actions, team.discrete
-        )
-        critic = P2AttentionCritic(team, cfg.hidden, cfg.heads, cfg.attn_reg)
-        attach_networks(self, actor, critic, cfg.lr_actor, cfg.lr_critic, seed)
-        self.replay = Replay(cfg, team, seed)
-
-    @torch.no_grad()
-    def act(
-        self, obs: torch.Tensor, state: torch.Tensor | None = None, explore: bool = True
-    ) -> torch.Tensor:
-        """obs [E, n, D] -> actions [E, n] (discrete) or [E, n, A] in [-1, 1]; random while
-        the replay warms up (``explore``), the most likely action without ``explore``."""
-        if not explore:
-            return self.actor.mode(obs)
-        if self.replay.warming_up:
-            return self.replay.random_actions(obs)
-        return self.actor.sample(obs, self.gen)[0]
-
-    def process_env_step(self, step: EnvStep) -> None:
-        """Store the step in the replay buffer (time-outs bootstrap, see :class:`Replay`)."""
-        self.replay.store(step)
-
-    def update(self) -> dict[str, float]:
-        """The gradient updates due after the last step ({} while warming up)."""
-        return self.replay.update(self.learn)
+    def _make_critic(self) -> nn.Module:
+        return P2AttentionCritic(self.spec, self.cfg.hidden, self.cfg.heads, self.cfg.attn_reg)
 
     def critic_target(self, batch: Batch) -> torch.Tensor:
         """y [B, N] = c r + gamma (1 - done) Q'(o', a'), a' ~ pi' (no entropy term)."""
@@ -225,12 +196,3 @@ class MARLMHSAP2:
             "q_mean": q.mean().item(),
             "entropy": -logp.mean().item(),
         }
-
-    def state_dict(self) -> dict:
-        """Networks, optimisers, RNG, update count and the replay data."""
-        return {**learner_state(self), "replay": self.replay.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        """Inverse of :meth:`state_dict`."""
-        load_learner_state(self, state)
-        self.replay.load_state_dict(state["replay"])
