@@ -19,7 +19,7 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev,deploy]"
 	touch $@
 
-# The main job: train the default MARL-MHSA team (all 7000 episodes, about 11 min on 2 quiet cores), evaluate, render.
+# The main job: train the default MARL-MHSA team (all 7000 episodes, about 12 min on 2 quiet cores), evaluate, render.
 demo: setup
 	rm -rf $(OUT)  # the demo's own folder: each demo is a fresh run
 	OMP_NUM_THREADS=$(THREADS) $(VENV)/bin/shoal train p2_mhsa train.threads=$(THREADS) --out $(OUT)
