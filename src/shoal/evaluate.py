@@ -208,12 +208,10 @@ class TeamMeasures:
         self.energy += torch.where(live, (f.cpu() ** 2).sum(-1) * self.dt, 0.0)
         psi = info["pose"][:, : self.P, 2].detach().cpu().double()
         omega = wrap_angle(psi - self.prev_psi) / self.dt  # [E, P] rad/s
-        if self.prev_omega is not None:
-            ok = live & self.started
+        if self.prev_omega is not None:  # a live slot was live one step earlier too
             d = (omega - self.prev_omega).abs().sum(-1)
-            self.jerk += torch.where(ok, d, 0.0)
-            self.jerk_n += torch.where(ok, self.P, 0)
-        self.started = live.clone()
+            self.jerk += torch.where(live, d, 0.0)
+            self.jerk_n += torch.where(live, self.P, 0)
         self.prev_omega = omega
         self.prev_psi = self.env.pose[:, : self.P, 2].detach().cpu().double().clone()
 

@@ -146,7 +146,10 @@ class Actor(nn.Module):
 
     def mode(self, obs: torch.Tensor) -> torch.Tensor:
         """The most likely action: argmax index [...] or tanh(mean) [..., A]."""
-        out = self(obs)
+        return self.mode_from_output(self(obs))
+
+    def mode_from_output(self, out: torch.Tensor) -> torch.Tensor:
+        """:meth:`mode` on an already computed forward output [..., A] or [..., 2A]."""
         if self.discrete:
             return out.argmax(-1)
         return torch.tanh(out.chunk(2, -1)[0])

@@ -85,15 +85,9 @@ class StackedActors:
     def __call__(self, obs: torch.Tensor, stacked: bool = False) -> torch.Tensor:
         """obs [E, n, D] -> actions of every actor [K, E, ...]; with ``stacked``, obs
         [K, E, n, D] gives actor k the rows obs[k]."""
-        if stacked:
-            out = torch.vmap(self._mode, in_dims=(0, 0, 0))(self.params, self.buffers, obs)
-            if self.base.discrete:
-                return out.argmax(-1)
-            return torch.tanh(out.chunk(2, -1)[0])
-        out = torch.vmap(self._mode, in_dims=(0, 0, None))(self.params, self.buffers, obs)
-        if self.base.discrete:
-            return out.argmax(-1)
-        return torch.tanh(out.chunk(2, -1)[0])
+        in_dims = (0, 0, 0 if stacked else None)
+        out = torch.vmap(self._mode, in_dims=in_dims)(self.params, self.buffers, obs)
+        return self.base.mode_from_output(out)
 
 
 def _stack_key(member: Any) -> str | None:
