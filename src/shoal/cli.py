@@ -62,6 +62,7 @@ from shoal.train.selfplay import (
     SelfPlayPlan,
     crossplay,
     exploit_seeds,
+    team_scenario,
     selfplay,
 )
 from shoal.viz import animate_episode, plot_crossplay, plot_trajectory
@@ -564,7 +565,9 @@ def cmd_selfplay(args: argparse.Namespace) -> int:
 def cmd_exploit(args: argparse.Namespace) -> int:
     """Exploitability: a fresh best-response evader against a frozen team, then its capture
     rate against that evader."""
-    out = Path(args.out) if args.out else Path("runs") / f"exploit-{Path(args.team).name}"
+    members = [m for m in args.team.split(",") if m] if "," in args.team else [args.team]
+    label = "+".join(Path(m).name for m in members)
+    out = Path(args.out) if args.out else Path("runs") / f"exploit-{label}"
     try:
         _writable_target(out, "--out", is_dir=True)
         if args.json:
@@ -573,11 +576,15 @@ def cmd_exploit(args: argparse.Namespace) -> int:
             _check_positive("--budget-episodes", args.budget_episodes)
         _check_positive("--budget-steps", args.budget_steps)
         _check_positive("--episodes", args.episodes)
-        if not Path(args.team).is_dir() and args.team not in pursuer_names():
-            raise BadInput(
-                f"team {args.team!r}: not a run folder nor a scripted team "
-                f"({', '.join(pursuer_names())})"
-            )
+        if not members or len(set(members)) != len(members):
+            raise BadInput(f"team {args.team!r}: name each ensemble member once")
+        for m in members:
+            if not Path(m).is_dir() and m not in pursuer_names():
+                raise BadInput(
+                    f"team {m!r}: not a run folder nor a scripted team "
+                    f"({', '.join(pursuer_names())})"
+                )
+        team_scenario(members)  # an ensemble's run folders share one scenario
         try:
             attacker = load_experiment(args.attacker, {"train.opponent_run": "voronoi"})
         except ConfigError as exc:
@@ -588,7 +595,7 @@ def cmd_exploit(args: argparse.Namespace) -> int:
                 "response needs an evader config (train.team: evader)"
             )
         res = exploit_seeds(
-            args.team,
+            members if len(members) > 1 else members[0],
             out,
             args.seed,
             evader_config=args.attacker,
@@ -1150,7 +1157,11 @@ def build_parser() -> argparse.ArgumentParser:
         "exploit",
         help="exploitability: capture rate against a best-response evader trained from scratch",
     )
-    p.add_argument("team", help="a pursuer run folder or a scripted team (voronoi, pronav, ...)")
+    p.add_argument(
+        "team",
+        help="a pursuer run folder or a scripted team (voronoi, pronav, ...); several, "
+        "comma-separated, make a team ensemble (one member drawn per episode)",
+    )
     p.add_argument("overrides", nargs="*", metavar="key=value", help="scenario fields")
     p.add_argument(
         "--budget-steps",

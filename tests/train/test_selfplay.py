@@ -6,9 +6,10 @@ import json
 
 import pytest
 import torch
+import yaml
 
 from shoal.cli import main
-from shoal.config import load_experiment
+from shoal.config import load_experiment, to_dict
 from shoal.train.runner import Runner
 from shoal.train.selfplay import (
     SelfPlayPlan,
@@ -18,6 +19,7 @@ from shoal.train.selfplay import (
     exploit_curve,
     exploit_seeds,
     selfplay,
+    team_scenario,
 )
 
 TINY = {
@@ -147,13 +149,54 @@ def test_exploit_over_seeds_reports_the_worst(tmp_path):
         exploit_seeds("pure-pursuit", tmp_path / "ex3", [1, 1], **kw)
 
 
+def test_exploit_against_a_team_ensemble(tmp_path):
+    # two scripted teams, one drawn per episode per env: the attacker trains against both
+    res = exploit(
+        ["pure-pursuit", "voronoi"],
+        tmp_path / "ens",
+        budget_episodes=16,
+        seed=1,
+        episodes=10,
+        overrides={"max_steps": 12},
+    )
+    assert res["team"] == "pure-pursuit,voronoi" and res["members"] == ["pure-pursuit", "voronoi"]
+    cfg = load_experiment(tmp_path / "ens" / "evader" / "config.yaml")
+    assert cfg.train.opponent_run == ["pure-pursuit", "voronoi"]
+    assert 0.0 <= res["success_rate"] <= 1.0 and res["episodes"] == 10
+    # a one-member list is the plain team
+    one = exploit(["pure-pursuit"], tmp_path / "one", budget_episodes=16, seed=1, episodes=10)
+    assert one["team"] == "pure-pursuit" and one["members"] == ["pure-pursuit"]
+
+
+def test_team_scenario_of_run_folders(tmp_path):
+    def run_folder(name, overrides):
+        run = tmp_path / name
+        run.mkdir()
+        cfg = load_experiment("p2_mhsa", {"scenario_overrides": overrides})
+        (run / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg)))
+        return str(run)
+
+    a = run_folder("a", {"actions": "discrete", "n_pursuers": 3})
+    b = run_folder("b", {"actions": "discrete", "n_pursuers": 3})
+    c = run_folder("c", {"actions": "discrete", "n_pursuers": 4})
+    assert team_scenario(a) == {**load_experiment("p2_mhsa").scenario_overrides, "n_pursuers": 3}
+    assert team_scenario([a, "voronoi", b]) == team_scenario(a)
+    assert team_scenario(["voronoi", "pronav"]) == {}
+    with pytest.raises(ValueError, match="must share one scenario"):
+        team_scenario([a, c])
+
+
 def test_exploit_command_line_errors(tmp_path, capsys):
     assert main(["exploit", "nope", "--out", str(tmp_path / "x")]) == 2
     assert "not a run folder nor a scripted team" in capsys.readouterr().err
     assert main(["exploit", "voronoi", "--budget-episodes", "0", "--out", str(tmp_path)]) == 2
     assert main(["exploit", "voronoi", "--seed", "3", "3", "--out", str(tmp_path)]) == 2
     assert "distinct seeds" in capsys.readouterr().err
-    assert not (tmp_path / "evader").exists()
+    assert main(["exploit", "voronoi,nope", "--out", str(tmp_path / "x")]) == 2
+    assert "'nope': not a run folder" in capsys.readouterr().err
+    assert main(["exploit", "voronoi,voronoi", "--out", str(tmp_path / "x")]) == 2
+    assert "name each ensemble member once" in capsys.readouterr().err
+    assert not (tmp_path / "evader").exists() and not (tmp_path / "x").exists()
 
 
 def test_selfplay_command_checks_the_pool_before_training(tmp_path, capsys):

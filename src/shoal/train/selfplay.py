@@ -191,8 +191,38 @@ def _write_crossplay(
     return res["capture_rate"]
 
 
+def team_scenario(team: str | Sequence[str]) -> dict[str, Any]:
+    """The scenario overrides a team (a run folder or a scripted name) or a team ensemble
+    (several of them, one drawn per episode) plays on: the run folders' own
+    ``scenario_overrides``, which must agree; {} for scripted teams only.
+
+    Raises ValueError when two run folders of an ensemble were trained on other scenarios.
+    """
+    members = [team] if isinstance(team, str | Path) else list(team)
+    found: dict[str, Any] | None = None
+    first = ""
+    for m in members:
+        run = Path(m)
+        if not run.is_dir():
+            continue
+        base = json.loads(json.dumps(to_dict(load_run_config(run))))["scenario_overrides"]
+        if found is None:
+            found, first = base, str(run)
+        elif base != found:
+            raise ValueError(
+                f"team ensemble: {run} was trained with scenario {base}, {first} with {found}; "
+                "an ensemble's members must share one scenario"
+            )
+    return dict(found or {})
+
+
+def team_label(team: str | Sequence[str]) -> str:
+    """A team or an ensemble as one string: its members joined by commas."""
+    return str(team) if isinstance(team, str | Path) else ",".join(str(m) for m in team)
+
+
 def exploit(
-    team: str,
+    team: str | Sequence[str],
     out: Path,
     budget_steps: int | None = EXPLOIT_BUDGET_STEPS,
     seed: int = 0,
@@ -203,18 +233,19 @@ def exploit(
     budget_episodes: int | None = None,
 ) -> dict[str, Any]:
     """Train a best-response evader from scratch against the frozen ``team`` (a pursuer run
-    folder or a scripted team name) for ``budget_steps`` env steps and/or ``budget_episodes``
-    training episodes (whichever ends first; no time limit), then measure the team's capture
-    rate against it over ``episodes`` episodes.
+    folder or a scripted team name, or a team ensemble: a list of them, one member drawn per
+    episode per env with equal weights) for ``budget_steps`` env steps and/or
+    ``budget_episodes`` training episodes (whichever ends first; no time limit), then measure
+    the team's capture rate against it over ``episodes`` episodes.
 
-    For a run folder the task is the run's own scenario; a scripted team plays the evader
-    config's scenario with ``overrides``.
+    For run folders the task is the runs' own scenario (:func:`team_scenario`); scripted teams
+    play the evader config's scenario with ``overrides``.
     """
-    scenario: dict[str, Any] = dict(overrides or {})
-    run = Path(team)
-    if run.is_dir():
-        base = json.loads(json.dumps(to_dict(load_run_config(run))))
-        scenario = {**base["scenario_overrides"], **scenario}
+    if not isinstance(team, str | Path):
+        team = [str(m) for m in team]
+        if len(team) == 1:
+            team = team[0]
+    scenario = {**team_scenario(team), **dict(overrides or {})}
     cfg = load_experiment(
         evader_config,
         {
@@ -229,10 +260,11 @@ def exploit(
     )
     t0 = time.perf_counter()
     report = run_phase(cfg, out / "evader", progress)
-    res = report["pursuers"][str(team)]
+    (res,) = report["pursuers"].values()  # the one opponent: the team (or ensemble)
     curve = exploit_curve(out / "evader", res, report.get("train_env_steps"))
     summary = {
-        "team": team,
+        "team": team_label(team),
+        "members": [team] if isinstance(team, str) else team,
         "success_rate": res["success_rate"],
         "success_rate_ci": res["success_rate_ci"],
         "mean_success_steps": res["mean_success_steps"],
@@ -247,7 +279,7 @@ def exploit(
         **curve_summary(curve, budget_steps),
         "curve": curve,
     }
-    plot_exploit_curves({f"seed {seed}": curve}, out / "exploit_curve.png", str(team))
+    plot_exploit_curves({f"seed {seed}": curve}, out / "exploit_curve.png", team_label(team))
     write_json(out / "exploit.json", summary)
     return summary
 
@@ -321,7 +353,7 @@ def plot_exploit_curves(
     )
 
 
-def exploit_seeds(team: str, out: Path, seeds: Sequence[int], **kwargs: Any) -> dict[str, Any]:
+def exploit_seeds(team: str | Sequence[str], out: Path, seeds: Sequence[int], **kwargs: Any) -> dict[str, Any]:
     """:func:`exploit` once per best-response seed, each in ``out/seed<S>``; the result is the
     worst seed's (lowest capture rate: the team's exploitability), with every seed's summary
     under ``per_seed`` and their mean capture rate. Written to ``out/exploit.json``. A single
@@ -354,7 +386,9 @@ def exploit_seeds(team: str, out: Path, seeds: Sequence[int], **kwargs: Any) -> 
         "wall_s": round(sum(r["wall_s"] for r in runs), 1),
     }
     plot_exploit_curves(
-        {f"seed {r['seed']}": r["curve"] for r in runs}, out / "exploit_curve.png", str(team)
+        {f"seed {r['seed']}": r["curve"] for r in runs},
+        out / "exploit_curve.png",
+        team_label(team),
     )
     write_json(out / "exploit.json", summary)
     return summary
