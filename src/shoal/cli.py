@@ -62,8 +62,8 @@ from shoal.train.selfplay import (
     SelfPlayPlan,
     crossplay,
     exploit_seeds,
-    team_scenario,
     selfplay,
+    team_scenario,
 )
 from shoal.viz import animate_episode, plot_crossplay, plot_trajectory
 

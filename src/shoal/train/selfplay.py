@@ -353,7 +353,9 @@ def plot_exploit_curves(
     )
 
 
-def exploit_seeds(team: str | Sequence[str], out: Path, seeds: Sequence[int], **kwargs: Any) -> dict[str, Any]:
+def exploit_seeds(
+    team: str | Sequence[str], out: Path, seeds: Sequence[int], **kwargs: Any
+) -> dict[str, Any]:
     """:func:`exploit` once per best-response seed, each in ``out/seed<S>``; the result is the
     worst seed's (lowest capture rate: the team's exploitability), with every seed's summary
     under ``per_seed`` and their mean capture rate. Written to ``out/exploit.json``. A single
