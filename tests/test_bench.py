@@ -20,6 +20,7 @@ from shoal.bench import (
     cell_dir,
     plan,
     run_bench,
+    table_evaders,
 )
 from shoal.cli import main
 from shoal.config import load_experiment, load_scenario
@@ -94,6 +95,37 @@ def test_p2_table_plan_follows_p2s_protocol():
             cfg = load_experiment(c.config, c.overrides)
             assert cfg.train.total_episodes == episodes, c.key
             assert cfg.train.time_limit_s is None, c.key
+
+
+def test_full_table_meets_every_shipped_and_held_out_evader(tmp_path):
+    shipped = load_experiment("p2_mhsa").eval.evaders
+    full = table_evaders("p2-table", FULL)
+    assert full[:3] == P2_EVADERS and set(full) == set(P2_EVADERS) | set(shipped)
+    assert table_evaders("p2-table", QUICK) == P2_EVADERS  # minutes: P2's three only
+    assert table_evaders("scaling", FULL) == P2_EVADERS
+    folder = tmp_path / "heldout"
+    folder.mkdir()
+    with pytest.raises(BenchError, match="not a folder of evader actor files"):
+        table_evaders("p2-table", FULL, folder)
+    for name in ("b.pt", "a.pt", "notes.txt"):
+        (folder / name).write_bytes(b"")
+    got = table_evaders("p2-table", QUICK, folder)
+    assert got == (*P2_EVADERS, str(folder / "a.pt"), str(folder / "b.pt"))
+    cells = plan("p2-table", 1, QUICK, methods=["MAPPO", "voronoi"], heldout=folder)
+    assert all(c.evaders == got for c in cells)
+    assert load_experiment(cells[0].config, cells[0].overrides).eval.evaders == list(got)
+
+
+def test_every_evader_table_has_a_row_per_evader_and_the_worst(tmp_path):
+    rates = {"adversarial": 0.9, "sampling": 1.0, "flee": 1.0, "x/held.pt": 0.4}
+    recs = [
+        _record("MARL-MHSA", s, "p2_mhsa", {**rates, "x/held.pt": 0.4 + 0.1 * s}) for s in range(3)
+    ]
+    write_outputs(tmp_path, "p2-table", QUICK, recs)
+    report = (tmp_path / "report.md").read_text()
+    assert "| held-out held | 50.0 [" in report
+    # each seed's worst evader is the held-out one: 40, 50, 60 %
+    assert "| **the worst of them (per seed)** | 50.0 [" in report
 
 
 def test_scaling_and_p1_plans():

@@ -246,15 +246,42 @@ def _scripted_cell(suite: str, team: str, seed: int, ref: Any, evaders: tuple[st
     )
 
 
+def table_evaders(suite: str, budget: Budget, heldout: str | Path | None = None) -> tuple[str, ...]:
+    """The evaders the cells of a p2 suite are evaluated against: P2's three (``adversarial``,
+    ``sampling``, ``flee``) first; for the p2-table at the full budget also the rest of the
+    flagship's own evaluation list (every shipped learned evader) and every actor file
+    (``*.pt``) in ``heldout``, evaders no team trained against.
+
+    Raises BenchError for a ``heldout`` folder that does not exist or holds no actor file.
+    """
+    evaders = list(P2_EVADERS)
+    if suite == "p2-table" and budget.name == "full":
+        evaders += [e for e in load_experiment(PROTOCOL_CONFIG).eval.evaders if e not in evaders]
+    if heldout is not None:
+        folder = Path(heldout)
+        files = sorted(folder.glob("*.pt")) if folder.is_dir() else []
+        if not files:
+            raise BenchError(f"--heldout {heldout}: not a folder of evader actor files (*.pt)")
+        evaders += [str(f) for f in files]
+    return tuple(evaders)
+
+
 def plan(
-    suite: str, seeds: int = 3, budget: Budget = FULL, methods: Iterable[str] | None = None
+    suite: str,
+    seeds: int = 3,
+    budget: Budget = FULL,
+    methods: Iterable[str] | None = None,
+    heldout: str | Path | None = None,
 ) -> list[Cell]:
-    """Every cell of ``suite`` for seeds 0..seeds-1 (validated: a bad name fails here)."""
+    """Every cell of ``suite`` for seeds 0..seeds-1 (validated: a bad name fails here);
+    ``heldout``: a folder of held-out evaders every cell is also evaluated against
+    (:func:`table_evaders`)."""
     if seeds < 1:
         raise BenchError(f"--seeds must be >= 1, got {seeds}")
     picked = _pick(suite, methods)
     cells: list[Cell] = []
     if suite in ("p2-table", "scaling"):
+        evaders = table_evaders(suite, budget, heldout)
         protocol = load_experiment(PROTOCOL_CONFIG)
         # every learned cell meets the same pool, drawn the same way, for the same reward and
         # (full budget) as many episodes as the flagship
@@ -275,11 +302,11 @@ def plan(
                         slug, config = P2_METHODS[label]
                         cells.append(
                             _learned_cell(
-                                suite, label, slug, config, seed, budget, P2_EVADERS, extra, n
+                                suite, label, slug, config, seed, budget, evaders, extra, n
                             )
                         )
                     else:
-                        cells.append(_scripted_cell(suite, label, seed, ref, P2_EVADERS))
+                        cells.append(_scripted_cell(suite, label, seed, ref, evaders))
     else:
         evaders = tuple(EVADERS)
         ref = load_experiment(P1_REFERENCE_CONFIG, budget.overrides.get("p1", {}))
@@ -479,6 +506,7 @@ def run_bench(
     jobs: int = 1,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    heldout: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run (or continue) ``suite`` into ``out`` and write its outputs; returns a summary
     {"ran": [keys], "skipped": [keys], "outputs": {name: path}}. BenchError if some cells
@@ -491,7 +519,7 @@ def run_bench(
     if jobs < 1:
         raise BenchError(f"--jobs must be >= 1, got {jobs}")
     root = Path(out).resolve()
-    cells = plan(suite, seeds, budget, methods)
+    cells = plan(suite, seeds, budget, methods, heldout)
     records: dict[str, dict[str, Any]] = {}
     for c in cells:
         saved = _saved_record(root, c)
@@ -547,6 +575,7 @@ __all__ = [
     "BUDGETS",
     "FULL",
     "P2_EVADERS",
+    "table_evaders",
     "PROTOCOL_CONFIG",
     "QUICK",
     "SUITES",

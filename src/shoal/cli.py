@@ -658,6 +658,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             address=args.address,
             methods=methods,
             jobs=args.jobs,
+            heldout=args.heldout,
         )
     except Interrupted as exc:
         print(f"interrupted in {exc}; continue with the same command (it resumes)")
@@ -1208,6 +1209,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", help="Ray cluster to join (e.g. HEAD:6379 or auto)")
     p.add_argument("--methods", help="only these rows, comma-separated (e.g. MARL-MHSA,MAPPO)")
     p.add_argument("--jobs", type=int, default=1, help="local: cells at a time (default 1)")
+    p.add_argument(
+        "--heldout",
+        help="a folder of held-out evader actor files (*.pt) every p2 cell is also evaluated "
+        "against (e.g. benchmarks/heldout_evaders)",
+    )
     p.add_argument("--out", required=True, help="bench folder (rerun to resume)")
     p.set_defaults(func=cmd_bench)
     _add_deploy_parsers(sub)

@@ -246,11 +246,8 @@ def report_p2(
         "",
         "## Success % against every evader",
         "",
-        "| method | " + " | ".join(evaders) + " |",
-        "|---|" + "---|" * len(evaders),
     ]
-    for (method, _), rs in groups.items():
-        lines.append(f"| {method} | " + " | ".join(_success(rs, e) for e in evaders) + " |")
+    lines += _every_evader_table(groups, evaders)
     lines += [
         "",
         "## P2's claim: MARL-MHSA above every baseline against the adversarial evader",
@@ -259,6 +256,32 @@ def report_p2(
     lines += [_claim(groups), ""]
     lines += _curve_lines(curves)
     return "\n".join(lines) + "\n"
+
+
+def evader_label(evader: str) -> str:
+    """An evader as a table heading: its name, or ``held-out <stem>`` for an actor file."""
+    return f"held-out {Path(evader).stem}" if evader.endswith(".pt") else evader
+
+
+def _every_evader_table(
+    groups: dict[tuple[str, int], list[dict[str, Any]]], evaders: list[str]
+) -> list[str]:
+    """Success % of every method against every evader (mean [t-interval] over seeds), one
+    row per evader and a last row with each seed's worst evader (mean over seeds)."""
+    methods = [m for m, _ in groups]
+    lines = [
+        "| evader | " + " | ".join(methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]
+    for e in evaders:
+        cells = [_success(rs, e) for rs in groups.values()]
+        lines.append(f"| {evader_label(e)} | " + " | ".join(cells) + " |")
+    worst = [
+        _fmt([min(r["evaders"][e]["success_rate"] for e in evaders) for r in rs], 100.0, clip=True)
+        for rs in groups.values()
+    ]
+    lines.append("| **the worst of them (per seed)** | " + " | ".join(worst) + " |")
+    return lines
 
 
 def _claim(groups: dict[tuple[str, int], list[dict[str, Any]]]) -> str:
