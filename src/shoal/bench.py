@@ -1,4 +1,4 @@
-"""``shoal bench``: the papers' comparisons as method x seed matrices, local or on Ray (SPEC 5, 7).
+"""``shoal bench``: the papers' comparisons as method x seed matrices, local or on Ray.
 
 Suites
 ------

@@ -1,4 +1,4 @@
-"""The calibration table (SPEC 2): every scripted team against every scripted evader.
+"""The calibration table (docs/calibration.md): every scripted team against every scripted evader.
 
 :func:`run_calibration` plays the cells; ``shoal calibrate`` writes the markdown built here into
 docs/calibration.md, replacing only the regenerated scenario's section.
@@ -50,7 +50,7 @@ def _cell(r: EvalResult) -> str:
 
 
 def _targets(results: dict, rows: list[CalibrationRow], evaders: list[str]) -> list[str]:
-    """SPEC 2's calibration targets against ``sampling``, checked on the measured table."""
+    """docs/calibration.md's targets against ``sampling``, checked on the measured table."""
     if "sampling" not in evaders:
         return []
     team = rows[0].n_pursuers
@@ -133,7 +133,7 @@ def calibration_section(
         lines.append(f"| {row.label} | {cells} |")
     targets = _targets(results, rows, evaders)
     if targets:
-        lines += ["", "Calibration targets (SPEC 2, against `sampling`):", "", *targets]
+        lines += ["", "Calibration targets (against `sampling`):", "", *targets]
     return "\n".join(lines) + "\n"
 
 

@@ -374,12 +374,12 @@ class CurriculumConfig(Record):
 
 @dataclass(frozen=True)
 class ScenarioConfig(Record):
-    """A pursuit scenario (SPEC 2). Units: m, s, rad; ``*_factor`` are multipliers.
+    """A pursuit scenario (docs/environment.md). Units: m, s, rad; ``*_factor`` are multipliers.
 
     The field defaults are the default scenario, p2: the one source of its figures
     (configs/p2.yaml names it and adds its curriculum; other scenarios list what differs).
     ``pursuer_*`` / ``evader_*`` build each team's :class:`shoal.robot.spec.Agility`; P1's
-    turning-radius figures are carried by ``*_dd_min`` (SPEC 1.2a). Every float is finite;
+    turning-radius figures are carried by ``*_dd_min`` (docs/robot.md). Every float is finite;
     ``RANGES`` gives the allowed values of the numbers.
     """
 
@@ -435,7 +435,8 @@ class ScenarioConfig(Record):
     evader_yaw_factor: float = 1.33
     evader_omega_max: float = 1.2
     evader_dd_min: float = 0.20
-    # rewards (SPEC 2): p1 uses capture_bonus 100, alpha 0.1, beta 10; p2 capture 10, alpha 0.15
+    # rewards (docs/environment.md, "Rewards"): p1 uses capture_bonus 100, alpha 0.1, beta 10;
+    # p2 capture 10, alpha 0.15
     capture_bonus: float = 10.0
     capture_bonus_shared: bool = False
     alpha: float = 0.15

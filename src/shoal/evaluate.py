@@ -1,9 +1,9 @@
-"""Episodes, metrics and intervals (SPEC 5), shared by simulate, eval, train and bench.
+"""Episodes, metrics and intervals (docs/learning.md), shared by simulate, eval, train and bench.
 
 Each of the requested episodes runs in its own env slot of one batch, so every slot plays
 exactly one episode from its reset: no bias toward short episodes. Either team can be the one
 evaluated; the env (from the factory) plays the other. The figures are always the capture
-statistics (SPEC 5): ``success_rate`` is the pursuers' capture rate, so an evader wants it low.
+statistics: ``success_rate`` is the pursuers' capture rate, so an evader wants it low.
 
 Beside capture rate and time, the two other measures P1 reports for a pursuit team, read
 here as (docs/learning.md, "Evaluation measures"):

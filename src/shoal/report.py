@@ -1,4 +1,4 @@
-"""Benchmark tables (SPEC 5): statistics over seeds, results.csv, report.md, curves, marl-eval.
+"""Benchmark tables: statistics over seeds, results.csv, report.md, curves, marl-eval.
 
 Reads the records that :mod:`shoal.bench` collects, one per cell (a JSON-able dict:
 ``cell`` - the cell's fields: suite, method, seed, n_pursuers, evaders, config (None for a
@@ -241,7 +241,7 @@ def report_p2(
         "",
         "The P2 columns are P2's own numbers, **from P2's simulator** (its comparison table), "
         "not from this one: references, not results of this project. P2 has no MADDPG or "
-        "scripted rows. Episodes to convergence: SPEC 5's definition on the periodic "
+        "scripted rows. Episodes to convergence as docs/bench.md defines it, on the periodic "
         "evaluations against the training pool.",
         "",
         "## Success % against every evader",

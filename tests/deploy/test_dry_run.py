@@ -11,7 +11,7 @@ import pytest
 from shoal.cli import main
 from shoal.deploy.dry_run import dry_run
 
-BOUND_S = 0.5  # SPEC 6: every robot has a stop within 0.5 s of a fault the runtime can see
+BOUND_S = 0.5  # every robot has a stop within 0.5 s of a fault the runtime can see (docs/deploy.md)
 ROBOT_WATCHDOG_S = 0.75  # the virtual robots' own watchdog: 1.5 dt (link-loss)
 SLACK_S = 0.25  # scheduling jitter of two loops on a loaded 2-core machine, x speedup
 

@@ -1,4 +1,4 @@
-"""The batched pursuit environment (SPEC 2): spaces, spawn, episode end, rewards, curriculum.
+"""PursuitEnv (docs/environment.md): spaces, spawn, episode end, rewards, curriculum.
 
 Poses are placed by hand where a number is asserted: set ``env.pose`` and rebuild the current
 observations with ``env._obs = env._observe()``. ``sigma_v=0, sigma_omega=0`` makes the

@@ -1,4 +1,4 @@
-"""The fast observation builders against a plain batch-first reference of SPEC 2's formulas."""
+"""The fast observation builders against a plain batch-first reference (docs/environment.md)."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""The PettingZoo adapter (SPEC 2): official API/seed tests plus the adapter's own contract."""
+"""The PettingZoo adapter (docs/environment.md): official API/seed tests plus its own contract."""
 
 from __future__ import annotations
 

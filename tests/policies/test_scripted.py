@@ -1,8 +1,9 @@
-"""Scripted opponents and teams (SPEC 3): they solve what they should, and speak every model.
+"""Scripted opponents and teams: they solve what they should, and speak every model.
 
 The data-driven model builds its tracker table once per env (seconds), so the p2 envs that
 drive tracker-steered policies are built once per module and reused: run_episodes reseeds and
 resets every slot of the env it is given, so a reused env plays exactly like a fresh one.
+What each policy does: docs/environment.md, "Scripted opponents".
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""CPG (SPEC 1.1): frequency, amplitude, offset, smoothness, phase lag, and the ODE itself."""
+"""CPG (docs/robot.md): frequency, amplitude, offset, smoothness, phase lag, and the ODE itself."""
 
 import math
 
@@ -73,7 +73,7 @@ def test_neighbouring_joints_keep_phase_lag():
 
 
 def test_rk4_matches_the_odes_integrated_by_scipy():
-    """Integrate the SPEC 1.1 equations independently (scipy, tight tolerance) and compare."""
+    """Integrate docs/robot.md's CPG equations independently (scipy, tight tolerance); compare."""
     p = CPGParams()
     J = p.n_joints
     freq, offset = 1.0, 0.3

@@ -1,4 +1,4 @@
-"""The dynamics fit (SPEC 1.2b) and `shoal fit-dynamics`."""
+"""The dynamics fit (docs/robot.md) and `shoal fit-dynamics`."""
 
 import json
 

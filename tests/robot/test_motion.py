@@ -1,4 +1,4 @@
-"""Motion models (SPEC 1.2a/b): limits, encodings, noise, batching, the shared protocol."""
+"""Motion models (docs/robot.md): limits, encodings, noise, batching, the shared protocol."""
 
 import math
 from types import SimpleNamespace
@@ -19,7 +19,7 @@ from shoal.robot.motion import (
 )
 from shoal.robot.spec import Agility, Limits
 
-# P1's figures (SPEC 1.2a), independent of any scenario's defaults
+# P1's figures (docs/robot.md), independent of any scenario's defaults
 PURSUER = Agility(omega_max=0.9, dd_min=0.15)
 EVADER = Agility(omega_max=1.2, dd_min=0.20, yaw_factor=1.33)
 LIMITS = Limits.from_agilities([PURSUER, PURSUER, EVADER])

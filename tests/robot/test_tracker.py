@@ -1,4 +1,4 @@
-"""Backstepping tracker and the inverse of F_s (SPEC 1.2c)."""
+"""Backstepping tracker and the inverse of F_s (docs/robot.md)."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""shoal.viz (SPEC 5): trajectory PNGs, episode GIFs with CPG-driven fish, learning curves."""
+"""shoal.viz: trajectory PNGs, episode GIFs with CPG-driven fish, learning curves."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Deployment: the real pool (SPEC 6).
+"""Deployment: the real pool (docs/deploy.md).
 
 ``wire`` holds the versioned wire formats (pure encode/decode, no sockets), ``link`` the UDP
 and serial transports that carry them. See docs/wire.md for the byte layouts.

@@ -1,4 +1,4 @@
-"""The dry run (SPEC 6): ``shoal dry-run --policy RUN [--fault KIND] --json OUT``.
+"""The dry run (docs/deploy.md): ``shoal dry-run --policy RUN [--fault KIND] --json OUT``.
 
 The check a team runs before putting robots in the water: the virtual robots
 (:mod:`shoal.deploy.virtual_robot`) and the runtime (:mod:`shoal.deploy.runtime`) start as

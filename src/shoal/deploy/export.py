@@ -1,4 +1,4 @@
-"""ONNX export of a trained team's actor (SPEC 6): ``shoal export RUN --out DIR``.
+"""ONNX export of a trained team's actor (docs/deploy.md): ``shoal export RUN --out DIR``.
 
 An export folder holds everything the runtime needs, and nothing that needs a learner:
 

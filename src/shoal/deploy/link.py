@@ -1,4 +1,4 @@
-"""Transports for the wire formats (SPEC 6): UDP for poses and e-stop, serial for commands.
+"""Transports for the wire formats (docs/wire.md): UDP for poses and e-stop, serial for commands.
 
 * :class:`UdpListener` (and :class:`UdpPoseListener`, :class:`UdpEStopListener`): a
   non-blocking UDP socket bound to 127.0.0.1 unless told otherwise; ``poll()`` drains what
@@ -46,7 +46,7 @@ from shoal.deploy.wire import (
     pose_decoder,
 )
 
-DEFAULT_HOST = "127.0.0.1"  # SPEC 6: listeners bind to loopback unless told otherwise
+DEFAULT_HOST = "127.0.0.1"  # listeners bind to loopback unless told otherwise (docs/deploy.md)
 MAX_DATAGRAM = 65536  # bytes: larger than any UDP payload, so nothing is cut short unseen
 DEFAULT_BAUD = 115200  # bits/s
 _EPS = 1e-9  # tokens: rounding in (now - then) * rate on large clock values must not cost a frame

@@ -1,4 +1,4 @@
-"""The deployment runtime (SPEC 6): ``shoal deploy --policy DIR --config deploy.yaml``.
+"""The deployment runtime (docs/deploy.md): ``shoal deploy --policy DIR --config deploy.yaml``.
 
 One loop, at the decision rate 1/dt::
 

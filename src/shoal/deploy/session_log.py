@@ -1,4 +1,4 @@
-"""Session logs (SPEC 6): every deploy, virtual-robot and dry-run session writes one.
+"""Session logs (docs/deploy.md): every deploy, virtual-robot and dry-run session writes one.
 
 A log is JSON lines, one record per line, each with ``kind`` and ``t`` (session seconds:
 scaled time when the session ran with a speedup):

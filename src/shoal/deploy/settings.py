@@ -1,4 +1,4 @@
-"""The deployment runtime's settings: a typed record read from ``deploy.yaml`` (SPEC 6).
+"""The deployment runtime's settings: a typed record read from ``deploy.yaml`` (docs/deploy.md).
 
 Like every config of the project (:mod:`shoal.config`): plain YAML read with the safe loader,
 unknown keys fail naming the allowed ones, numbers are checked once against their ranges, and

@@ -1,4 +1,4 @@
-"""Virtual robots (SPEC 6): the data-driven model behind the runtime's own wire formats.
+"""Virtual robots (docs/deploy.md): the data-driven model behind the runtime's own wire formats.
 
 ``shoal virtual-robot --robots N --serial PORT --poses udp://127.0.0.1:PORT`` simulates the
 pool: N robotic sharks moved by :class:`shoal.robot.motion.DataDrivenModel` (F_s, the robots'

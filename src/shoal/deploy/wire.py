@@ -1,4 +1,4 @@
-"""Versioned wire formats of the deployment runtime (SPEC 6); byte layouts in docs/wire.md.
+"""Versioned wire formats of the deployment runtime; byte layouts in docs/wire.md.
 
 Three formats, all little-endian, each starting with a type byte and a version byte and
 ending with a CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor) of

@@ -1,4 +1,4 @@
-"""The batched pursuit environment (SPEC 2): one core, batch-first tensors [envs, agents, ...].
+"""The batched pursuit environment: one core, batch-first tensors [envs, agents, ...].
 
 PursuitEnv
 ==========
@@ -6,7 +6,8 @@ PursuitEnv
 A team of P robotic-shark pursuers tries to bring one of them within the capture radius of a
 more agile evader in a walled 5 m x 4 m pool centred at the origin. All E environments step
 together as torch tensors; a single environment is a batch of one. Agents are ordered
-pursuers first (indices 0..P-1), then the evader (index P).
+pursuers first (indices 0..P-1), then the evader (index P). docs/environment.md is the
+user's version of this card.
 
 Action space (per robot, each team the same)
 --------------------------------------------
@@ -33,11 +34,11 @@ Observation space
 
 ``state()`` -> [E, 4N] (x, y, cos psi, sin psi of every robot) for centralized critics.
 
-Rewards [E, N] (SPEC 2)
------------------------
+Rewards [E, N]
+--------------
 * ``p1``: +100 to every pursuer on capture, -0.1 d_ie, -10 if the move would leave the pool.
 * ``p2``: +10 if d_ie <= R_c, -0.15 d_ie, minus the boundary term r_sub(|p_i|) (0 below
-  1.5 m, 2(|p|-1.5) to 2 m, min(e^(2|p|-4), 10) beyond; subtracted, see SPEC 2).
+  1.5 m, 2(|p|-1.5) to 2 m, min(e^(2|p|-4), 10) beyond; subtracted, see docs/environment.md).
 * evader: the inverse (capture penalty, distance bonus to the nearest pursuer, its boundary).
 
 Episode end

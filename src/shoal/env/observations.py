@@ -1,4 +1,4 @@
-"""Observation builders (SPEC 2), shared by training, evaluation and deployment.
+"""Observation builders (docs/environment.md), shared by training, evaluation and deployment.
 
 Both kinds are computed from poses [E, N, 3] (pursuers first, then the evader) in one batched
 pass; nothing loops over envs or agents.
@@ -107,7 +107,7 @@ class GlobalLayout:
 # where torch's elementwise kernels run vectorized whatever the number of agents; the
 # batch-first results come from one transposing copy at the end. Broadcasts over the tiny
 # trailing dims of [E, N, N, 2] (the obvious formulation, kept in
-# tests/test_observations.py's reference) run many times slower per element on CPU.
+# tests/env/test_observations.py's reference) run many times slower per element on CPU.
 #
 # local_observations also keeps its scratch tensors, with every view it needs, in a small
 # per-thread, per-shape cache (``_LocalPlan``): a call is then ~35 kernel launches writing

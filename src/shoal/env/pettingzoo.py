@@ -1,7 +1,8 @@
-"""PettingZoo ``ParallelEnv`` adapter over one :class:`~shoal.env.core.PursuitEnv` (SPEC 2).
+"""PettingZoo ``ParallelEnv`` adapter over one :class:`~shoal.env.core.PursuitEnv`.
 
 The adapter wraps a core env with ``num_envs=1`` and translates between PettingZoo's per-agent
-dicts of numpy values and the core's batch-first torch tensors [1, agents, ...].
+dicts of numpy values and the core's batch-first torch tensors [1, agents, ...]. User
+documentation: docs/environment.md, "PettingZoo adapter".
 
 Agents
 ------

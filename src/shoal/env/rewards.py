@@ -1,4 +1,7 @@
-"""Reward presets (SPEC 2), batched: per-robot rewards [E, N] from distances and positions."""
+"""Reward presets, batched: per-robot rewards [E, N] from distances and positions.
+
+The presets, their constants and units: docs/environment.md, "Rewards".
+"""
 
 from __future__ import annotations
 
@@ -16,7 +19,7 @@ def boundary_term(pos: torch.Tensor, soft: float = 1.5, hard: float = 2.0) -> to
     """P2's r_sub from |p| (m), [...]: 0 below soft, 2(|p|-soft) up to hard, min(e^(2|p|-4), 10).
 
     The formula grows as a robot leaves the operational area, so the rewards subtract it
-    (SPEC 2 takes r = r_main + r_att - r_sub).
+    (r = r_main + r_att - r_sub; docs/environment.md, "Rewards").
     """
     r = _radius(pos)
     r2 = r * 2.0  # 2 (r - a) == 2 r - 2 a exactly (scaling by 2 commutes with rounding)

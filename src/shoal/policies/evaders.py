@@ -1,4 +1,4 @@
-"""Scripted evaders (SPEC 3): stationary, random, flee, sampling.
+"""Scripted evaders (docs/environment.md): stationary, random, flee, sampling.
 
 Each factory returns a callable: evader observations [E, 1, D] -> actions ([E, 1, 2] or [E, 1]).
 """

@@ -1,4 +1,4 @@
-"""Scripted pursuer teams (SPEC 3, P1's non-learning baselines).
+"""Scripted pursuer teams (P1's non-learning baselines; docs/environment.md).
 
 random, pure-pursuit, pronav (constant bearing), voronoi (move to the midpoint of the shared
 edge of the evader's bounded Voronoi cell), encircle (slots around the evader assigned by

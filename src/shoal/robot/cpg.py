@@ -1,4 +1,4 @@
-"""Central pattern generator (SPEC 1.1): a chain of amplitude-controlled phase oscillators.
+"""Central pattern generator (docs/robot.md): a chain of amplitude-controlled phase oscillators.
 
 For joint i of a J-joint tail (Ijspeert's form)::
 
@@ -27,7 +27,7 @@ from shoal.robot.spec import PROTOTYPE
 
 @dataclass(frozen=True)
 class CPGParams:
-    """Constants of the oscillator network (SPEC 1.1 defaults)."""
+    """Constants of the oscillator network (the defaults docs/robot.md gives)."""
 
     n_joints: int = PROTOTYPE.n_joints
     a_r: float = 20.0  # 1/s, amplitude convergence rate

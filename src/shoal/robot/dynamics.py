@@ -1,4 +1,4 @@
-"""The data-driven dynamics F_s (SPEC 1.2b): (f Hz, b deg) -> (v m/s, omega rad/s).
+"""The data-driven dynamics F_s (docs/robot.md): (f Hz, b deg) -> (v m/s, omega rad/s).
 
 :class:`DynamicsNet` is a small MLP with a leading model dimension M, so that many networks
 (the leave-one-out refits of :mod:`shoal.robot.fit`) train as one batched computation;

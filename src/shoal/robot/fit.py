@@ -1,4 +1,4 @@
-"""Fit the data-driven dynamics F_s: (f, b) -> (v, omega) to motion trials (SPEC 1.2b).
+"""Fit the data-driven dynamics F_s: (f, b) -> (v, omega) to motion trials (docs/robot.md).
 
 The fit and its leave-one-out check run as one batched computation: model 0 sees every
 point, model g (g = 1..G) sees all but the g-th distinct command (f, b), all trained together

@@ -1,4 +1,4 @@
-"""Motion models (SPEC 1.2): a command -> a change of pose over one decision step dt.
+"""Motion models (docs/robot.md): a command -> a change of pose over one decision step dt.
 
 Each model is one batched function over poses [..., N, 3] = (x m, y m, psi rad), with the
 per-robot limits of :class:`shoal.robot.spec.Limits` broadcast over the last batch dim N.
@@ -160,7 +160,7 @@ class ModelChoice:
 
 @dataclass
 class TailBeatModel:
-    """P1's tail-beat kinematics (SPEC 1.2a), one step = one decision period dt.
+    """P1's tail-beat kinematics (docs/robot.md), one step = one decision period dt.
 
     Native action (dpsi rad, dd m) with |dpsi| <= min(pi/4, omega_max*dt) and
     dd in [dd_min, v_max*dt*speed_factor] (the team's speed factor scales the top speed)::
@@ -273,7 +273,7 @@ _INVERSE_CACHES: dict[int, dict] = {}  # id(ForwardModel) -> its grids and inver
 
 @dataclass
 class DataDrivenModel:
-    """P2's data-driven CPG model (SPEC 1.2b): F_s(f, b) -> (v, omega), unicycle over dt.
+    """P2's data-driven CPG model (docs/robot.md): F_s(f, b) -> (v, omega), unicycle over dt.
 
     v and omega are scaled by the robot's speed and yaw factors, then perturbed by Gaussian
     noise (sigma_v m/s, sigma_omega rad/s) drawn from the caller's generator, and the pose

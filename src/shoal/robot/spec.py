@@ -41,7 +41,7 @@ class Agility:
     """Per-team motion limits; a scenario's ``pursuer_*`` / ``evader_*`` fields build them.
 
     P1 also rates each team with a turning radius and ties it to the minimum step; here
-    ``dd_min`` (with ``omega_max``) carries that figure, there is no separate field (SPEC 1.2a).
+    ``dd_min`` (with ``omega_max``) carries that figure, there is no separate field (docs/robot.md).
 
     Attributes:
         omega_max: yaw-rate bound of the tail-beat kinematics, rad/s.

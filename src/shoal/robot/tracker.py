@@ -1,4 +1,4 @@
-"""Backstepping (Kanayama) tracker (SPEC 1.2c): target pose or waypoint -> (v, omega) -> action.
+"""Backstepping (Kanayama) tracker (docs/robot.md): target pose or waypoint -> (v, omega) -> action.
 
 A robot at (x, y, psi) sees a reference pose (x_r, y_r, psi_r) moving at (v_r m/s,
 omega_r rad/s) with the robot-frame errors::

@@ -1,10 +1,11 @@
-"""Curriculum (SPEC 2): named stages over capture radius, evader agility and spawn distance.
+"""Curriculum: named stages over capture radius, evader agility and spawn distance.
 
 Stages are data in the scenario config (``curriculum.stages``, easy to hard). The scenario's
 own values are the full task, which is the stage after the last listed one. :class:`Curriculum`
 tracks the rolling success rate and advances the stage past a threshold or on a schedule;
 :func:`apply_stage` sets a stage on a running environment through its public
-:meth:`~shoal.env.core.PursuitEnv.set_task`.
+:meth:`~shoal.env.core.PursuitEnv.set_task`. User documentation: docs/environment.md,
+"Curriculum".
 """
 
 from __future__ import annotations

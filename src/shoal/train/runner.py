@@ -164,9 +164,9 @@ def _lookup(tree: Any, dotted: str) -> Any:
 
 
 def episodes_to_convergence(rows: list[dict[str, float]], tol: float = 0.05) -> int | None:
-    """SPEC 5: with S_final the mean success of the last three evaluations, the smallest
-    training-episode count E such that every evaluation at or after E has success >=
-    S_final - tol. None without evaluations."""
+    """Episodes to convergence (docs/bench.md): with S_final the mean success of the last
+    three evaluations, the smallest training-episode count E such that every evaluation at or
+    after E has success >= S_final - tol. None without evaluations."""
     rows = [r for r in rows if "success_rate" in r]
     if not rows:
         return None

@@ -1,4 +1,4 @@
-"""Population self-play and exploitability (SPEC 4, 5): robust pursuers, measured honestly.
+"""Population self-play and exploitability (docs/robustness.md): robust pursuers, measured honestly.
 
 ``selfplay`` is fictitious self-play in the simplest PSRO form: round k trains the pursuers
 against the current evader pool (the initial pool plus every earlier round's best-response

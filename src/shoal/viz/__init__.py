@@ -1,4 +1,4 @@
-"""Pictures of episodes and training runs (SPEC 5): trajectories, animations, learning curves.
+"""Pictures of episodes and training runs: trajectories, animations, learning curves.
 
 * :func:`plot_trajectory` (``trajectory.py``) - P1-style figure of one episode: the 5 m x 4 m
   pool, P2's operational area (|p| = 2 m, dashed), every robot's path with arrows along its
