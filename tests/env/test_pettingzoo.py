@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import sys
 import warnings
 
@@ -367,6 +368,43 @@ def test_supersuit_vector_env_reports_the_capture():
     assert venv.num_envs == 2 * 3 and term.all() and not trunc.any()
     captured_on_first_step(infos)
     assert all("terminal_observation" in i and "spawn_pose" in i for i in infos)
+
+
+def test_copies_of_a_seeded_env_draw_distinct_reproducible_streams():
+    def copies():
+        env = parallel_env("p2", seed=0)
+        return env, [copy.deepcopy(env) for _ in range(3)]
+
+    env, made = copies()
+    firsts = [first_obs(e) for e in (env, *made)]
+    assert len({f.tobytes() for f in firsts}) == 4  # the original and three distinct copies
+    np.testing.assert_array_equal(firsts[0], first_obs(parallel_env("p2"), seed=0))
+    _, again = copies()  # the same copies on every run
+    for f, e in zip(firsts[1:], again, strict=True):
+        np.testing.assert_array_equal(f, first_obs(e))
+    # a copy of a copy takes a child of the copy's sequence, not a sibling's seed
+    grand = copy.deepcopy(again[0])
+    assert first_obs(grand).tobytes() not in {f.tobytes() for f in firsts}
+    # an explicit seed still decides everything
+    np.testing.assert_array_equal(first_obs(made[1], seed=7), first_obs(made[2], seed=7))
+
+
+def test_supersuit_copies_start_apart_and_a_seeded_vector_env_repeats():
+    ss = pytest.importorskip("supersuit")
+
+    def vector_env():
+        base = ss.pettingzoo_env_to_vec_env_v1(parallel_env("p2", seed=0))
+        return ss.concat_vec_envs_v1(base, 4, num_cpus=0, base_class="gymnasium")
+
+    venv = vector_env()
+    obs, _ = venv.reset()
+    per_copy = obs.reshape(4, 3, -1)  # [copy, pursuer, D]
+    assert len({c.tobytes() for c in per_copy}) == 4
+    np.testing.assert_array_equal(vector_env().reset()[0], obs)  # reproducible unseeded
+    a, _ = venv.reset(seed=11)
+    b, _ = venv.reset(seed=11)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(vector_env().reset(seed=11)[0], a)
 
 
 # -- rendering ----------------------------------------------------------------------------------

@@ -45,6 +45,13 @@ PettingZoo do for ``seed=None``: two copies of the env, or two runs of a script,
 different episodes); later unseeded resets continue the random streams. ``last_seed`` is the
 seed of the latest seeded reset, drawn or given, to replay it.
 
+The constructor's seed starts a seed sequence (:class:`numpy.random.SeedSequence`), not one
+state: every copy of the env (pickled or deep-copied, as SuperSuit's ``concat_vec_envs_v1``
+and Gymnasium's vector envs make one per slot) takes the next child of its original's
+sequence, and its next unseeded reset is seeded from that child. So the k-th copy of
+``parallel_env(seed=0)`` plays its own episodes, the same ones on every run, and a vector
+env reset with ``seed=s`` (each slot then gets its own seed) repeats exactly.
+
 Rendering
 ---------
 ``render_mode="rgb_array"``: ``render()`` returns the current frame, RGB [H, W, 3] uint8 (the
@@ -104,6 +111,7 @@ class ShoalParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_fps": 1.0 / core.cfg.dt}
         self._seed = seed
+        self._seeds = np.random.SeedSequence(seed)  # copies draw their seeds from it
         self._first_reset = True
         self.last_seed: int | None = None
         self._renderer: FrameRenderer | None = None
@@ -200,6 +208,17 @@ class ShoalParallelEnv(ParallelEnv):
         return arr
 
     # -- API --------------------------------------------------------------------------------
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The state a copy is made of (pickle, ``copy.deepcopy``): this env's, except that
+        the copy's next unseeded reset is seeded from the next child of this env's seed
+        sequence, so copies made by a vectoriser draw distinct, reproducible streams."""
+        state = self.__dict__.copy()
+        child = self._seeds.spawn(1)[0]
+        state["_seeds"] = child
+        state["_seed"] = int(child.generate_state(1, np.uint32)[0])
+        state["_first_reset"] = True
+        return state
 
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
