@@ -15,6 +15,7 @@ from shoal.bench import (
     FULL,
     P2_EVADERS,
     QUICK,
+    QUICK_POOL,
     BenchError,
     Budget,
     cell_dir,
@@ -73,10 +74,9 @@ def test_p2_table_plan_follows_p2s_protocol():
         "MADDPG",
     }
     assert {c.team for c in cells if c.kind == "scripted"} == {"voronoi", "pronav"}
-    pool = load_experiment("p2_mhsa").evader  # the flagship config's pool, read, not copied
-    for c in learned:
+    for c in learned:  # the quick budget: a small fixed pool, to check the plumbing fast
         cfg = load_experiment(c.config, c.overrides)
-        assert cfg.evader == pool, c.key
+        assert cfg.evader == list(QUICK_POOL), c.key
         assert cfg.train.opponent_sampling == "pfsp", c.key  # drawn as the flagship draws
         assert cfg.train.pfsp_floor == load_experiment("p2_mhsa").train.pfsp_floor == 0.1
         assert cfg.eval.evaders == list(P2_EVADERS)
@@ -90,9 +90,11 @@ def test_p2_table_plan_follows_p2s_protocol():
     assert all(c.evaders == P2_EVADERS and c.n_pursuers == 3 for c in cells)
     # the full budget: every learned cell trains as many episodes as the flagship, untimed
     episodes = load_experiment("p2_mhsa").train.total_episodes
+    pool = load_experiment("p2_mhsa").evader  # the flagship config's pool, read, not copied
     for c in plan("p2-table", seeds=1, budget=FULL):
         if c.kind == "learned":
             cfg = load_experiment(c.config, c.overrides)
+            assert cfg.evader == pool, c.key
             assert cfg.train.total_episodes == episodes, c.key
             assert cfg.train.time_limit_s is None, c.key
 

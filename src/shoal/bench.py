@@ -73,6 +73,7 @@ P2_METHODS = {  # row label -> (folder slug, experiment config)
     "MADDPG": ("maddpg", "p2_maddpg"),
 }
 P2_SCRIPTED = ("voronoi", "pronav")
+QUICK_POOL = ("adversarial", "sampling", "flee")  # the quick budget's training pool
 SCALING_METHODS = ("MARL-MHSA", "AC", "MADDPG")
 SCALING_SIZES = (3, 5, 8)
 P1_METHODS = {"MADDPG": ("maddpg", "p1_maddpg"), "MAPPO": ("mappo", "p1_mappo")}
@@ -287,7 +288,9 @@ def plan(
         # (full budget) as many episodes as the flagship
         flagship_scenario = load_scenario(protocol.scenario, protocol.scenario_overrides)
         extra = {
-            "evader": protocol.evader,
+            # the quick budget checks the plumbing: a small fixed pool (one learned member
+            # and the two scripted ones), so a quick cell trains in tens of seconds
+            "evader": list(QUICK_POOL) if budget.name == "quick" else protocol.evader,
             "train.opponent_sampling": protocol.train.opponent_sampling,
             "train.pfsp_floor": protocol.train.pfsp_floor,
             "scenario_overrides.distance_term": flagship_scenario.distance_term,
@@ -575,6 +578,7 @@ __all__ = [
     "BUDGETS",
     "FULL",
     "P2_EVADERS",
+    "QUICK_POOL",
     "table_evaders",
     "PROTOCOL_CONFIG",
     "QUICK",

@@ -53,6 +53,10 @@ CASES = [
 def test_check_env_specs(trl, check_env_specs, scenario, kw, groups):
     env = trl.make_torchrl_env(scenario, num_envs=16, seed=0, max_steps=6, **kw)
     assert env.groups == groups and list(env.group_map) == groups
+    assert env.n_agents == sum(env.n_agents_of(g) for g in groups)
+    assert env.n_agents == sum(env.core.team(g).n_agents for g in groups)
+    with pytest.raises(KeyError, match="this env's groups"):
+        env.n_agents_of("nope")
     assert env.batch_size == torch.Size([16])
     check_env_specs(env, break_when_any_done="both")
     td = env.rollout(20, break_when_any_done=False)  # three auto-resets

@@ -12,7 +12,9 @@ One group per team the caller plays (the core's ``external_teams``, pursuers fir
 ``pursuer`` (agents ``pursuer_0 .. pursuer_{P-1}``) and, with ``evader="agent"``, ``evader``
 (agent ``evader_0``). A team that a scripted or learned policy plays (``evader="flee"``, the
 default; ``pursuers="voronoi"``) is part of the env and has no group. ``env.group_map`` maps
-group names to agent names (as TorchRL's multi-agent envs do).
+group names to agent names (as TorchRL's multi-agent envs do); ``env.n_agents`` is the number
+of agents the caller plays, over all groups (``VmasEnv.n_agents``, as TorchRL's multi-agent
+tutorials read it), and ``env.n_agents_of(group)`` one group's.
 
 Keys and specs (batch size [E]; n agents in the group, N robots in all)
 ---------------------------------------------------------------------
@@ -86,6 +88,7 @@ class ShoalTorchRLEnv(EnvBase):
         self.group_map = {
             g: [f"{g}_{i}" for i in range(core.team(g).n_agents)] for g in self.groups
         }
+        self.n_agents = sum(len(names) for names in self.group_map.values())
         self._next_seed = seed
         self._first_reset = True
         self.last_seed: int | None = None
@@ -94,6 +97,12 @@ class ShoalTorchRLEnv(EnvBase):
         self._make_specs()
 
     # -- specs ------------------------------------------------------------------------------
+
+    def n_agents_of(self, group: str) -> int:
+        """The number of agents in ``group`` (KeyError naming the groups for another name)."""
+        if group not in self.group_map:
+            raise KeyError(f"no group {group!r}; this env's groups: {', '.join(self.groups)}")
+        return len(self.group_map[group])
 
     def _make_specs(self) -> None:
         core, E, dev = self.core, self.core.num_envs, self.core.device
