@@ -32,6 +32,7 @@ import json
 import math
 import warnings
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +50,12 @@ from shoal.robot.dynamics import B_RANGE_DEG, F_RANGE_HZ
 from shoal.robot.spec import PROTOTYPE
 
 FORMAT = "shoal-policy"
-FORMAT_VERSION = 1
+# 2: policy.json states its conventions and the continuous command rule as numbers, checked
+# against the shipped JSON Schema (deploy/data/policy.schema.json) at export; version 1
+# folders (without them) still load
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+SCHEMA_FILE = Path(str(resources.files("shoal.deploy") / "data" / "policy.schema.json"))
 ONNX_FILE = "actor.onnx"
 TORCH_FILE = "actor.pt"
 MANIFEST_FILE = "policy.json"
@@ -171,7 +177,88 @@ def action_encoding(team: Team) -> dict[str, Any]:
         out.update(n=model.n_discrete, dtype="int64", shape=[])
     else:
         out.update(shape=[model.action_dim], dtype="float32", box=[-1.0, 1.0], out_of_box="clamped")
+        out["command_rule"] = command_rule(team)
     return out
+
+
+def command_rule(team: Team) -> dict[str, Any]:
+    """The continuous action -> command map as numbers: each of f_hz and b_rad is
+    ``offset + sum_k gain[k] * clip(a[k], -1, 1)`` (both motion models' maps are affine in the
+    clipped action), read off ``model.cpg_command`` and checked on random actions.
+
+    Raises ExportError if the model's map is not affine (a robot computer could not apply
+    it from these numbers).
+    """
+    model = team.model
+    A = model.action_dim
+    zero = torch.zeros(1, A)
+    f0, b0 = (v.item() for v in model.cpg_command(zero, team.limits))
+    gains_f, gains_b = [], []
+    for k in range(A):
+        e = torch.zeros(1, A)
+        e[0, k] = 1.0
+        fk, bk = (v.item() for v in model.cpg_command(e, team.limits))
+        gains_f.append(fk - f0)
+        gains_b.append(bk - b0)
+    probe = torch.rand(64, A, generator=torch.Generator().manual_seed(0)) * 2.4 - 1.2
+    f, b = model.cpg_command(probe, team.limits)
+    clipped = probe.clamp(-1.0, 1.0).double()
+    f_lin = f0 + clipped @ torch.tensor(gains_f, dtype=torch.float64)
+    b_lin = b0 + clipped @ torch.tensor(gains_b, dtype=torch.float64)
+    if not (torch.allclose(f, f_lin, atol=1e-6) and torch.allclose(b, b_lin, atol=1e-6)):
+        raise ExportError(f"{model.name}: its action -> command map is not affine")
+    return {
+        "form": "offset + sum_k gain[k] * clip(action[k], -1, 1)",
+        "f_hz": {"offset": f0, "gain": gains_f},
+        "b_rad": {"offset": b0, "gain": gains_b},
+    }
+
+
+def conventions(team: Team, scenario: ScenarioConfig) -> dict[str, Any]:
+    """Every convention a robot computer needs to build the observations and apply the
+    actions without shoal (docs/deploy.md, "A robot-side policy")."""
+    P = scenario.n_pursuers
+    return {
+        "world_frame": (
+            "the pool's frame: origin at the pool's centre, x along the pool's first side "
+            f"(pool_m[0] = {scenario.pool[0]} m long, x in [-{scenario.pool[0] / 2}, "
+            f"{scenario.pool[0] / 2}]), y along the second, counter-clockwise axes, metres"
+        ),
+        "heading": (
+            "psi in rad, counter-clockwise from +x, wrapped to [-pi, pi) (psi mod 2 pi - pi "
+            "after adding pi); observations read it through cos/sin except psi_rad of global "
+            "observations, which must be wrapped"
+        ),
+        "robot_frame": (
+            "x forward along the heading, y to the robot's left: a world offset (dx, dy) is "
+            "(cos psi dx + sin psi dy, -sin psi dx + cos psi dy) in the robot frame"
+        ),
+        "relative_heading": "rel_psi = psi_other - psi_self (positive: the other turned left)",
+        "bearing": "atan2(dy, dx) - psi_self, wrapped to [-pi, pi) (global observations)",
+        "distance": "sqrt(dx^2 + dy^2), metres",
+        "agent_order": (
+            f"pursuer_0 .. pursuer_{P - 1}, then evader_0: a pose array is [N, 3] "
+            "(x_m, y_m, psi_rad) in this order, N = n_pursuers + 1; the ONNX input holds "
+            "every agent of the team in its order"
+        ),
+        "slots": (
+            "agent i's teammate slots are the other agents of its team in increasing index, "
+            "skipping i; a slot is seen when its distance <= sensing_range_m (inclusive), an "
+            "unseen slot's five features are 0 and its mask entry 0"
+        ),
+        "target": (
+            "a pursuer's target is the evader (with mask_evader: seen when within "
+            "sensing_range_m, else the whole target block is 0); the evader's target is the "
+            "nearest pursuer (the lowest index on ties) and its slots are every pursuer, "
+            "always seen"
+        ),
+        "global_others": (
+            "global observations list the other robots in agent order, skipping the agent "
+            "itself: distances first, then bearings"
+        ),
+        "units": "metres, seconds, radians; f in Hz; b in rad on the wire (b_deg for reading)",
+        "dtype": "float32 observations, one row per agent: [n, obs_dim] per decision",
+    }
 
 
 def motion_and_limits(team: Team, scenario: ScenarioConfig) -> dict[str, Any]:
@@ -353,6 +440,7 @@ def export_run(
             "note": "the actors read raw observations; no learner trains a normaliser, so the "
             "graph holds none (one added to an actor would be traced inside the graph)",
         },
+        "conventions": conventions(team, scenario),
         "observation": observation_layout(team, scenario),
         "action": action_encoding(team),
         **motion_and_limits(team, scenario),
@@ -363,6 +451,7 @@ def export_run(
         "scenario": to_dict(scenario),
         "parity": check,
     }
+    check_manifest(manifest)
     text = json.dumps(manifest, indent=2) + "\n"
     atomic_write(out_dir / MANIFEST_FILE, lambda p: p.write_text(text))
     bad = max(check["max_abs_action"], check["max_abs_raw"]) > PARITY_TOLERANCE
@@ -372,6 +461,24 @@ def export_run(
 
 
 # -- reading an export --------------------------------------------------------------------------
+
+
+def policy_schema() -> dict[str, Any]:
+    """The JSON Schema of policy.json (version :data:`FORMAT_VERSION`), shipped with shoal."""
+    return json.loads(SCHEMA_FILE.read_text())
+
+
+def check_manifest(manifest: dict[str, Any]) -> None:
+    """Validate a manifest against :func:`policy_schema`; ExportError naming the first
+    violation (its path in the document and the rule it breaks)."""
+    import jsonschema  # noqa: PLC0415 - the deploy extra, as onnx
+
+    validator = jsonschema.Draft202012Validator(policy_schema())
+    errors = sorted(validator.iter_errors(manifest), key=lambda e: list(e.absolute_path))
+    if errors:
+        first = errors[0]
+        where = "/".join(str(p) for p in first.absolute_path) or "(top level)"
+        raise ExportError(f"policy.json breaks its schema at {where}: {first.message}")
 
 
 def read_manifest(export_dir: str | Path) -> dict[str, Any]:
@@ -385,9 +492,10 @@ def read_manifest(export_dir: str | Path) -> dict[str, Any]:
         raise ExportError(f"{path}: unreadable ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise ExportError(f"{path}: not a {FORMAT} manifest")
-    if manifest.get("version") != FORMAT_VERSION:
+    if manifest.get("version") not in READABLE_VERSIONS:
         raise ExportError(
-            f"{path}: format version {manifest.get('version')}, this shoal reads {FORMAT_VERSION}"
+            f"{path}: format version {manifest.get('version')}, this shoal reads "
+            f"{', '.join(map(str, READABLE_VERSIONS))}"
         )
     return manifest
 
@@ -412,12 +520,16 @@ __all__ = [
     "ExportResult",
     "PARITY_TOLERANCE",
     "action_encoding",
+    "check_manifest",
+    "command_rule",
+    "conventions",
     "export_run",
     "load_exported_actor",
     "manifest_scenario",
     "observation_layout",
     "onnx_session",
     "parity",
+    "policy_schema",
     "read_manifest",
     "sample_observations",
 ]
