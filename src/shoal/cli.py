@@ -40,7 +40,12 @@ from shoal.deploy.commands import (
     run_virtual_robots,
 )
 from shoal.deploy.export import ExportError, export_run, manifest_scenario, read_manifest
-from shoal.deploy.session_log import read_session_log, trajectory_from_log, trials_from_logs
+from shoal.deploy.session_log import (
+    LOG_FORMATS,
+    read_session_log,
+    trajectory_from_log,
+    trials_from_logs,
+)
 from shoal.deploy.settings import load_deploy_config
 from shoal.evaluate import EvalResult, env_factory, run_episodes, team_policy
 from shoal.make import evader_names, make_env, pursuer_names
@@ -734,7 +739,7 @@ def _new_log(path: Path, option: str) -> None:
 
 def _fresh_workdir(work: Path) -> None:
     """BadInput if the dry-run folder ``work`` holds an earlier dry run's logs."""
-    if work.is_dir() and any(work.glob("*.jsonl")):
+    if work.is_dir() and (any(work.glob("*.jsonl")) or any(work.glob("*.mcap"))):
         raise BadInput(
             f"--workdir {work}: holds an earlier dry run's session logs, which would be "
             "overwritten; give a new or empty folder"
@@ -841,6 +846,7 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
             opponent=args.evader,
             max_steps=args.max_steps,
             workdir=args.workdir,
+            log_format=args.log_format,
         )
     except (BadInput, CheckpointError, ConfigError, ExportError, RuntimeError, ValueError) as exc:
         return _fail(_one_line(exc))
@@ -1011,11 +1017,17 @@ def _add_deploy_parsers(sub: Any) -> None:
     p.add_argument("--evader", default="flee", help="scripted opponent (default flee)")
     p.add_argument("--max-steps", type=int, help="episode length (default the scenario's)")
     p.add_argument("--workdir", help="folder of the logs (default a new temporary folder)")
+    p.add_argument(
+        "--log-format",
+        default="jsonl",
+        choices=LOG_FORMATS,
+        help="session logs as JSON lines (default) or MCAP (Foxglove, ROS tools)",
+    )
     p.set_defaults(func=cmd_dry_run)
 
     p = sub.add_parser("replay", help="draw a session log: trajectory.png and episode.gif")
-    p.add_argument("log", help="session log (JSON lines)")
-    p.add_argument("--out", help="output folder (default: the log's name without .jsonl)")
+    p.add_argument("log", help="session log (JSON lines, or MCAP for a .mcap file)")
+    p.add_argument("--out", help="output folder (default: the log's name without its suffix)")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")
     p.set_defaults(func=cmd_replay)
 

@@ -4,6 +4,7 @@ log of logged commands and pose-differenced velocities recovers the model."""
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import os
 import time
@@ -46,6 +47,55 @@ def test_a_dry_run_log_replays(runs, tmp_path, capsys):
     (tmp_path / "bad.jsonl").write_text("not json\n")
     assert main(["replay", str(tmp_path / "bad.jsonl")]) == 2
     assert "not a shoal session log" in capsys.readouterr().err
+
+
+def test_a_dry_run_writes_mcap_that_the_mcap_reader_opens(runs, tmp_path, capsys):
+    from mcap.reader import make_reader
+
+    rep = dry_run(
+        runs["discrete"][1].out_dir,
+        max_steps=6,
+        in_process=True,
+        workdir=tmp_path,
+        fault="e-stop",
+        fault_step=3,
+        log_format="mcap",
+    )
+    log = rep["runs"][0]["session_log"]
+    assert log.endswith(".mcap")
+    with open(log, "rb") as fh:  # the mcap package's own reader: channels, schemas, messages
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        topics = {c.topic for c in summary.channels.values()}
+        assert {"/shoal/header", "/shoal/pose", "/shoal/frame", "/shoal/decision"} <= topics
+        assert "/shoal/event" in topics  # the safety channel: the e-stop's events
+        assert all(s.encoding == "jsonschema" for s in summary.schemas.values())
+        events = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/shoal/event"])]
+    assert any(e["what"] == "estop" for e in events)
+    # shoal reads it back as it reads JSON lines: same kinds, replayable
+    session = read_session_log(log)
+    assert session.footer is not None and len(session.of("decision")) >= 3
+    traj = trajectory_from_log(session)
+    assert traj.poses.shape[1] == 4
+    assert main(["replay", log, "--out", str(tmp_path / "pics"), "--no-gif"]) == 0
+    assert (tmp_path / "pics" / "trajectory.png").stat().st_size > 0
+
+
+def test_an_mcap_log_cut_short_reads_up_to_its_last_whole_message(tmp_path):
+    path = tmp_path / "s.mcap"
+    with SessionLog(path, {"role": "deploy"}) as log:
+        for k in range(50):
+            log.write("pose", 0.5 * k, seq=k, t_s=0.5 * k, robots=[[1, 0.0, 0.0, 0.0, 1.0]])
+    data = path.read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) // 2])
+    cut = read_session_log(tmp_path / "cut.mcap")
+    assert 10 < len(cut.of("pose")) < 50 and cut.footer is None
+    assert [r["seq"] for r in cut.of("pose")] == list(range(len(cut.of("pose"))))
+    with pytest.raises(SessionLogExists):
+        SessionLog(path, {"role": "deploy"})
+    (tmp_path / "junk.mcap").write_bytes(b"\x89MCAP0\r\n" + b"junk" * 10)
+    with pytest.raises(DataError, match="not a shoal session log"):
+        read_session_log(tmp_path / "junk.mcap")
 
 
 @pytest.fixture(scope="module")

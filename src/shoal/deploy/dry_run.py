@@ -40,7 +40,7 @@ from shoal.checkpoint import write_json
 from shoal.deploy import virtual_robot as vr
 from shoal.deploy.export import MANIFEST_FILE, export_run, manifest_scenario, read_manifest
 from shoal.deploy.runtime import Runtime
-from shoal.deploy.session_log import read_session_log
+from shoal.deploy.session_log import LOG_FORMATS, read_session_log
 from shoal.deploy.settings import load_deploy_config
 from shoal.deploy.virtual_robot import FAULTS
 from shoal.evaluate import wilson_interval
@@ -159,6 +159,7 @@ def run_episode(
     max_steps: int | None,
     timeout_s: float,
     in_process: bool = False,
+    log_format: str = "jsonl",
 ) -> dict[str, Any]:
     """One episode: the two processes (or threads, ``in_process``), the fault, the figures."""
     manifest = read_manifest(export_dir)
@@ -167,8 +168,9 @@ def run_episode(
     robots = {k + 1: k for k in range(n)}
     pose_port, estop_port = free_udp_port(), free_udp_port()
     tag = f"ep{episode:03d}"
-    world_json, world_log = workdir / f"{tag}_robots.json", workdir / f"{tag}_robots.jsonl"
-    session_log = workdir / f"{tag}_session.jsonl"
+    world_json = workdir / f"{tag}_robots.json"
+    world_log = workdir / f"{tag}_robots.{log_format}"
+    session_log = workdir / f"{tag}_session.{log_format}"
     deploy_yaml = workdir / f"{tag}_deploy.yaml"
     world_json.unlink(missing_ok=True)
     steps = max_steps or scenario.max_steps
@@ -289,6 +291,7 @@ def dry_run(
     workdir: str | Path | None = None,
     timeout_s: float = 300.0,
     in_process: bool = False,
+    log_format: str = "jsonl",
 ) -> dict[str, Any]:
     """Play ``episodes`` dry-run episodes of ``policy`` (a run or an export folder) with
     ``fault`` injected in each; the report (see the module docstring). ``in_process`` runs
@@ -296,6 +299,8 @@ def dry_run(
     pty, same code; the tests use it to skip two interpreter start-ups per episode)."""
     if fault not in FAULTS:
         raise ValueError(f"fault {fault!r}: choose one of {', '.join(FAULTS)}")
+    if log_format not in LOG_FORMATS:
+        raise ValueError(f"log format {log_format!r}: choose one of {', '.join(LOG_FORMATS)}")
     work = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="shoal-dry-"))
     work.mkdir(parents=True, exist_ok=True)
     export_dir = prepare_policy(policy, work)
@@ -313,6 +318,7 @@ def dry_run(
             max_steps=max_steps,
             timeout_s=timeout_s,
             in_process=in_process,
+            log_format=log_format,
         )  # fmt: skip
         for k in range(episodes)
     ]

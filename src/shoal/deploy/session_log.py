@@ -19,6 +19,15 @@ scaled time when the session ran with a speedup):
 The file is written line by line (line-buffered), so a crash loses at most the line being
 written, and a log cut short still reads (a broken last line is skipped).
 
+A path ending in ``.mcap`` writes the same records as an MCAP file (the ``mcap`` package,
+the ``deploy`` extra), the robotics log container that Foxglove and the ROS tools open: one
+channel per kind (``/shoal/header``, ``/shoal/pose``, ``/shoal/frame``, ``/shoal/dropped``,
+``/shoal/decision``, ``/shoal/event``, ``/shoal/footer``), each record one JSON message with
+a JSON Schema (:data:`MCAP_SCHEMAS`), log time = the session's start (wall clock) + ``t``.
+Messages go to the file unchunked and flushed one by one, so a crash loses at most the one
+being written; :func:`read_session_log` reads either file, and an MCAP file cut short up to
+its last whole message.
+
 :func:`trajectory_from_log` turns a log into a :class:`SessionTrajectory` that the project's
 pictures draw (``shoal replay``); :func:`trials_from_logs` turns logged commands and the
 velocities differenced from the logged poses into :class:`shoal.robot.fit.Trials`, the
@@ -30,6 +39,7 @@ from __future__ import annotations
 import json
 import math
 import statistics
+import struct
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -45,6 +55,25 @@ from shoal.robot.motion import DataDrivenModel
 
 FORMAT = "shoal-session"
 VERSION = 1
+LOG_FORMATS = ("jsonl", "mcap")  # the file suffixes a session log can be written as
+MCAP_TOPIC = "/shoal/{kind}"
+_NUMBER = {"type": "number"}
+_ROWS = {"type": "array", "items": {"type": "array", "items": _NUMBER}}
+MCAP_SCHEMAS: dict[str, dict[str, Any]] = {  # kind -> the JSON Schema of its messages
+    "header": {"required": ["format", "version", "role"]},
+    "pose": {"required": ["seq", "t_s", "robots"], "properties": {"robots": _ROWS}},
+    "frame": {
+        "required": ["id", "seq", "f", "b", "flags"],
+        "properties": {"f": _NUMBER, "b": _NUMBER},
+    },
+    "dropped": {"required": []},
+    "decision": {
+        "required": ["step", "poses", "commands"],
+        "properties": {"poses": _ROWS, "commands": _ROWS},
+    },
+    "event": {"required": ["what"], "properties": {"what": {"type": "string"}}},
+    "footer": {"required": []},
+}
 
 
 class SessionLogExists(FileExistsError):
@@ -60,26 +89,64 @@ class SessionLog:
     def __init__(self, path: str | Path, header: dict[str, Any]) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.mcap = self.path.suffix == ".mcap"
         try:
-            self._fh: IO[str] | None = self.path.open("x", buffering=1)  # one line, one flush
+            if self.mcap:
+                self._fh: IO[Any] | None = self.path.open("xb")
+            else:
+                self._fh = self.path.open("x", buffering=1)  # one line, one flush
         except FileExistsError:
             raise SessionLogExists(
                 f"session log {self.path} exists; session logs are never overwritten: "
                 "give a new path"
             ) from None
         self.records = 0
-        self.write("header", 0.0, format=FORMAT, version=VERSION, created=time.time(), **header)
+        self.created = time.time()
+        self._writer: Any = None
+        self._channels: dict[str, int] = {}
+        if self.mcap:
+            from mcap.writer import Writer  # noqa: PLC0415 - the deploy extra
+
+            self._writer = Writer(self._fh, use_chunking=False, compression=_no_compression())
+            self._writer.start(profile="", library=f"shoal {FORMAT} {VERSION}")
+        self.write("header", 0.0, format=FORMAT, version=VERSION, created=self.created, **header)
 
     def write(self, kind: str, t: float, **fields: Any) -> None:
         """Append one record (``kind``, ``t`` session seconds, the fields); no-op once closed."""
         if self._fh is None:
             return
-        self._fh.write(json.dumps({"kind": kind, "t": round(t, 6), **fields}) + "\n")
+        record = {"kind": kind, "t": round(t, 6), **fields}
+        if self._writer is None:
+            self._fh.write(json.dumps(record) + "\n")
+        else:
+            stamp = int((self.created + t) * 1e9)
+            data = json.dumps(record).encode()
+            self._writer.add_message(self._channel(kind), stamp, data, stamp, self.records)
+            self._fh.flush()
         self.records += 1
 
+    def _channel(self, kind: str) -> int:
+        if kind not in self._channels:
+            body = MCAP_SCHEMAS.get(kind, {"required": []})
+            schema = {
+                "title": f"{FORMAT} {kind}",
+                "type": "object",
+                **body,
+                "required": ["kind", "t", *body["required"]],
+                "properties": {"kind": {"const": kind}, "t": _NUMBER, **body.get("properties", {})},
+            }
+            sid = self._writer.register_schema(
+                f"shoal.{kind}", "jsonschema", json.dumps(schema).encode()
+            )
+            topic = MCAP_TOPIC.format(kind=kind)
+            self._channels[kind] = self._writer.register_channel(topic, "json", sid)
+        return self._channels[kind]
+
     def close(self) -> None:
-        """Close the file (further writes are ignored)."""
+        """Close the file (further writes are ignored); an MCAP file gets its summary."""
         if self._fh is not None:
+            if self._writer is not None:
+                self._writer.finish()
             self._fh.close()
             self._fh = None
 
@@ -113,15 +180,7 @@ def read_session_log(path: str | Path) -> Session:
     if not path.is_file():
         raise DataError(f"{path}: file not found")
     records: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"{path}: cannot read ({exc})") from None
-    for line in lines:
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
+    for rec in _mcap_records(path) if path.suffix == ".mcap" else _jsonl_records(path):
         if isinstance(rec, dict) and isinstance(rec.get("kind"), str):
             records[rec["kind"]].append(rec)
     headers = records.get("header", [])
@@ -131,6 +190,55 @@ def read_session_log(path: str | Path) -> Session:
         raise DataError(f"{path}: session log version {headers[0].get('version')}, reads {VERSION}")
     footers = records.get("footer", [])
     return Session(path, headers[0], footers[-1] if footers else None, dict(records))
+
+
+def _no_compression() -> Any:
+    from mcap.writer import CompressionType  # noqa: PLC0415 - the deploy extra
+
+    return CompressionType.NONE
+
+
+def _jsonl_records(path: Path) -> list[Any]:
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: cannot read ({exc})") from None
+    out = []
+    for line in lines:
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def _mcap_records(path: Path) -> list[Any]:
+    """The JSON messages of an MCAP session log, in file order, up to the last whole one."""
+    from mcap.exceptions import McapError  # noqa: PLC0415 - the deploy extra
+    from mcap.records import Channel, Message  # noqa: PLC0415
+    from mcap.stream_reader import StreamReader  # noqa: PLC0415
+
+    out: list[Any] = []
+    channels: dict[int, str] = {}
+    try:
+        with path.open("rb") as fh:
+            for record in StreamReader(fh, skip_magic=False).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Message) and channels.get(record.channel_id, "").startswith(
+                    "/shoal/"
+                ):
+                    try:
+                        out.append(json.loads(record.data))
+                    except (json.JSONDecodeError, UnicodeDecodeError):
+                        continue
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read ({exc})") from None
+    except (McapError, EOFError, ValueError, struct.error):
+        pass  # a file cut short: everything up to its last whole message
+    if not out:
+        raise DataError(f"{path}: not a shoal session log (no {FORMAT} header)")
+    return out
 
 
 # -- replay ----------------------------------------------------------------------------------
