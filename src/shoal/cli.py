@@ -40,6 +40,7 @@ from shoal.deploy.commands import (
     run_virtual_robots,
 )
 from shoal.deploy.export import ExportError, export_run, manifest_scenario, read_manifest
+from shoal.deploy.live import parse_live
 from shoal.deploy.session_log import (
     LOG_FORMATS,
     read_session_log,
@@ -834,6 +835,11 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
         _check_range("--speedup", args.speedup, 0.1, 100)
         _check_range("--fault-step", args.fault_step, 0)
         _check_range("--max-steps", args.max_steps, 1)
+        if args.live is not None:
+            try:
+                parse_live(args.live)
+            except ValueError as exc:
+                raise BadInput(f"--live: {exc}") from None
         if args.workdir:
             _fresh_workdir(Path(args.workdir))
         report = run_dry_run(
@@ -847,6 +853,7 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
             workdir=args.workdir,
             log_format=args.log_format,
+            live=args.live,
         )
     except (BadInput, CheckpointError, ConfigError, ExportError, RuntimeError, ValueError) as exc:
         return _fail(_one_line(exc))
@@ -1022,6 +1029,10 @@ def _add_deploy_parsers(sub: Any) -> None:
         default="jsonl",
         choices=LOG_FORMATS,
         help="session logs as JSON lines (default) or MCAP (Foxglove, ROS tools)",
+    )
+    p.add_argument(
+        "--live",
+        help="serve a live view for Foxglove on PORT or HOST:PORT (host 127.0.0.1 by default)",
     )
     p.set_defaults(func=cmd_dry_run)
 

@@ -160,6 +160,7 @@ def run_episode(
     timeout_s: float,
     in_process: bool = False,
     log_format: str = "jsonl",
+    live: str | None = None,
 ) -> dict[str, Any]:
     """One episode: the two processes (or threads, ``in_process``), the fault, the figures."""
     manifest = read_manifest(export_dir)
@@ -182,6 +183,7 @@ def run_episode(
         "speedup": speedup,
         "status": False,
         "log": str(session_log),
+        "live": live,
     }
     # a safety bound only: the harness ends the runtime when the robots are done
     duration = (steps + 40) * scenario.dt + 60.0 * speedup
@@ -292,6 +294,7 @@ def dry_run(
     timeout_s: float = 300.0,
     in_process: bool = False,
     log_format: str = "jsonl",
+    live: str | None = None,
 ) -> dict[str, Any]:
     """Play ``episodes`` dry-run episodes of ``policy`` (a run or an export folder) with
     ``fault`` injected in each; the report (see the module docstring). ``in_process`` runs
@@ -319,6 +322,7 @@ def dry_run(
             timeout_s=timeout_s,
             in_process=in_process,
             log_format=log_format,
+            live=live,
         )  # fmt: skip
         for k in range(episodes)
     ]

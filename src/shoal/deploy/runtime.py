@@ -48,6 +48,7 @@ import torch
 from shoal.config import ScenarioConfig, to_dict
 from shoal.deploy.export import load_exported_actor, manifest_scenario, onnx_session, read_manifest
 from shoal.deploy.link import SerialCommandLink, UdpEStopListener, UdpPoseListener
+from shoal.deploy.live import LiveView, parse_live
 from shoal.deploy.session_log import SessionLog
 from shoal.deploy.settings import DeployConfig
 from shoal.deploy.wire import Flags, PosePacket
@@ -281,7 +282,17 @@ class Runtime:
         self.events: Counter[str] = Counter()
         self.pose_packets = 0
         path = log_path or cfg.log or Path("sessions") / time.strftime("deploy-%Y%m%d-%H%M%S.jsonl")
-        self.log = SessionLog(path, self._header())
+        self.live: LiveView | None = None
+        if cfg.live is not None:
+            pool = tuple(cfg.pool) if cfg.pool is not None else tuple(self.scenario.pool)
+            self.live = LiveView(*parse_live(cfg.live), pool=pool)
+        try:
+            mirror = self.live.publish if self.live is not None else None
+            self.log = SessionLog(path, self._header(), mirror=mirror)
+        except BaseException:
+            if self.live is not None:
+                self.live.close()
+            raise
 
     # -- time and logging ----------------------------------------------------------------------
 
@@ -608,6 +619,8 @@ class Runtime:
                 summary = self.summary()
                 self.log.write("footer", self.now(), **summary)
                 self.log.close()
+                if self.live is not None:
+                    self.live.close()
                 self.link.close()
                 self.poses.close()
                 if self.estop_rx is not None:

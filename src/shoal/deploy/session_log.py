@@ -42,6 +42,7 @@ import statistics
 import struct
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -86,8 +87,12 @@ class SessionLog:
     The file is created exclusively (``O_EXCL``): a session log is a pool trial's record, so
     an existing file is never replaced (:class:`SessionLogExists`)."""
 
-    def __init__(self, path: str | Path, header: dict[str, Any]) -> None:
+    def __init__(
+        self, path: str | Path, header: dict[str, Any], mirror: Callable | None = None
+    ) -> None:
         self.path = Path(path)
+        # mirror(kind, t, record, stamp_ns) sees every record as written (the live view)
+        self.mirror = mirror
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.mcap = self.path.suffix == ".mcap"
         try:
@@ -116,25 +121,23 @@ class SessionLog:
         if self._fh is None:
             return
         record = {"kind": kind, "t": round(t, 6), **fields}
+        stamp = int((self.created + t) * 1e9)
         if self._writer is None:
             self._fh.write(json.dumps(record) + "\n")
         else:
-            stamp = int((self.created + t) * 1e9)
             data = json.dumps(record).encode()
             self._writer.add_message(self._channel(kind), stamp, data, stamp, self.records)
             self._fh.flush()
         self.records += 1
+        if self.mirror is not None:
+            try:
+                self.mirror(kind, t, record, stamp)
+            except Exception:  # noqa: BLE001 - a live view never stops the session or its log
+                self.mirror = None
 
     def _channel(self, kind: str) -> int:
         if kind not in self._channels:
-            body = MCAP_SCHEMAS.get(kind, {"required": []})
-            schema = {
-                "title": f"{FORMAT} {kind}",
-                "type": "object",
-                **body,
-                "required": ["kind", "t", *body["required"]],
-                "properties": {"kind": {"const": kind}, "t": _NUMBER, **body.get("properties", {})},
-            }
+            schema = record_schema(kind)
             sid = self._writer.register_schema(
                 f"shoal.{kind}", "jsonschema", json.dumps(schema).encode()
             )
@@ -190,6 +193,18 @@ def read_session_log(path: str | Path) -> Session:
         raise DataError(f"{path}: session log version {headers[0].get('version')}, reads {VERSION}")
     footers = records.get("footer", [])
     return Session(path, headers[0], footers[-1] if footers else None, dict(records))
+
+
+def record_schema(kind: str) -> dict[str, Any]:
+    """The JSON Schema of one record kind (MCAP channels, the live view)."""
+    body = MCAP_SCHEMAS.get(kind, {"required": []})
+    return {
+        "title": f"{FORMAT} {kind}",
+        "type": "object",
+        **body,
+        "required": ["kind", "t", *body["required"]],
+        "properties": {"kind": {"const": kind}, "t": _NUMBER, **body.get("properties", {})},
+    }
 
 
 def _no_compression() -> Any:

@@ -70,7 +70,10 @@ class DeployConfig(Record):
         robots only): every duration above is in scaled seconds, i.e. divided by speedup on
         the wall clock, and so are the link's rates multiplied.
     status: draw the live status lines (only ever on a terminal).
-    log: the session log (JSON lines; None: ``sessions/deploy-<time>.jsonl``).
+    log: the session log (JSON lines, or MCAP for a ``.mcap`` path; None:
+        ``sessions/deploy-<time>.jsonl``).
+    live: a live view of the session for Foxglove (``PORT`` or ``HOST:PORT``, the host
+        127.0.0.1 unless given; None: off), :mod:`shoal.deploy.live`.
     """
 
     robots: dict[int, int] = field(default_factory=dict)
@@ -102,6 +105,7 @@ class DeployConfig(Record):
     speedup: float = 1.0
     status: bool = True
     log: str | None = None
+    live: str | None = None
 
     RANGES: ClassVar[dict[str, Range]] = {
         "pose_port": PORT,
@@ -142,6 +146,10 @@ class DeployConfig(Record):
             )
         if not self.serial:
             raise ValueError("serial: the radio's serial port is required (a path or URL)")
+        if self.live is not None:
+            from shoal.deploy.live import parse_live  # noqa: PLC0415 - imports no extra
+
+            parse_live(self.live)
         lo, hi = self.f_range_hz
         if not lo < hi:
             raise ValueError(f"f_range_hz: expected (low, high) with low < high, got {lo, hi}")
