@@ -50,7 +50,7 @@ def test_a_dry_run_log_replays(runs, tmp_path, capsys):
 
 
 def test_a_dry_run_writes_mcap_that_the_mcap_reader_opens(runs, tmp_path, capsys):
-    from mcap.reader import make_reader
+    from mcap.reader import make_reader  # noqa: PLC0415 - the deploy extra
 
     rep = dry_run(
         runs["discrete"][1].out_dir,
