@@ -34,6 +34,7 @@ from shoal.config import (
     load_scenario,
     parse_overrides,
 )
+from shoal.env.observations import local_observations
 from shoal.env.pettingzoo import parallel_env
 from shoal.make import make_env
 from shoal.policies.learned import load_policy
@@ -248,6 +249,17 @@ CLI_CASES = [
     C("dry-run --policy {run} --max-steps 0", "--max-steps 0", id="dry-max-steps-0"),
     C("dry-run --policy {run} --speedup nan", "--speedup nan", id="dry-speedup-nan"),
     C("dry-run --policy {run} --fault-step -2", "--fault-step -2", id="dry-fault-step"),
+    # -- checked before any work: names, evaluation opponents, configs of the wrong team
+    C("train p2_mhsa name=../../x", "name: '../../x' is not a plain name", id="name-dotdot"),
+    C("train p2_mhsa name=" + "n" * 300, "is not a plain name", id="name-300-chars"),
+    C("train p2_mhsa eval.evaders=[nope]", "eval.evaders: 'nope': unknown evader", id="eval-nope"),
+    C(
+        "selfplay p2_mhsa --evader-config p2_mhsa --out {ws}/sp",
+        "--evader-config p2_mhsa: trains the pursuer team",
+        id="selfplay-evader-config-of-pursuers",
+    ),
+    C("dry-run --policy {run} --live 70000", "--live: live='70000'", id="dry-live-port"),
+    C("exploit voronoi,nope --out {ws}/ex", "'nope': not a run folder", id="exploit-ensemble"),
     # -- the command line itself
     C("train p2_mhsa --bogus", "unrecognized arguments: --bogus", id="unknown-option"),
     C("nope", "invalid choice: 'nope'", id="unknown-command"),
@@ -540,7 +552,71 @@ API_CASES = [
         id="api-resume-mismatched-checkpoint",
     ),
     C(_two_runners, RunFolderBusy, "another training is using this run folder", id="api-lock"),
+    C(
+        lambda c: make_env("p2", evader={"flee": True}),
+        ValueError,
+        "the weight of 'flee' is a bool",
+        id="api-pool-bool-weight",
+    ),
+    C(
+        lambda c: load_policy(c.run).act({"evader_0": np.zeros(22, np.float32)}),
+        ValueError,
+        "this policy plays the pursuer team; the observations hold only evader_0",
+        id="api-act-other-team",
+    ),
+    C(
+        lambda c: load_policy(c.run).act(
+            {f"pursuer_{k}": np.full(_obs_dim(c), np.nan, np.float32) for k in range(3)}
+        ),
+        ValueError,
+        "observation of pursuer_0: not finite",
+        id="api-act-nan",
+    ),
+    C(
+        lambda c: local_observations(torch.zeros(2, 4, 3, requires_grad=True), 3, 2.5),
+        ValueError,
+        "poses that require grad",
+        id="api-observations-requires-grad",
+    ),
 ]
+
+
+def _obs_dim(ws) -> int:
+    return load_policy(ws.run).team["obs_dim"]
+
+
+def test_an_env_after_refused_and_detached_calls_steps_as_a_fresh_one():
+    def play(env):
+        env.reset(seed=3)
+        return env.step({"pursuer": torch.zeros(2, 3, 2)})[0]["pursuer"]
+
+    want = play(make_env("p2", num_envs=2))
+    env = make_env("p2", num_envs=2)
+    env.reset(seed=0)
+    # actions that require grad are data: detached, the step runs
+    env.step({"pursuer": torch.zeros(2, 3, 2, requires_grad=True)})
+    with pytest.raises(ValueError, match="poses that require grad"):
+        local_observations(torch.zeros(2, 4, 3, requires_grad=True), 3, 2.5)
+    with pytest.raises(ValueError, match="is not finite"):
+        env.step({"pursuer": torch.full((2, 3, 2), float("nan"))})
+    # nothing shared (observation caches, generators) was left broken
+    torch.testing.assert_close(play(make_env("p2", num_envs=2)), want)
+    torch.testing.assert_close(play(env), want)
+
+
+def test_a_resume_checks_its_metrics_file_before_training(ws, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(ws.run, run)
+    (run / "metrics.csv").write_bytes(b"garbage\x00\xff,,\n1,2\n")
+    before = snapshot(run)
+    assert main(["train", "--resume", str(run)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "metrics.csv: not a metrics file" in err[0]
+    (run / "metrics.csv").write_text("episodes,env_steps\n8,64\nx,y\n16,128\n")
+    assert main(["train", "--resume", str(run)]) == 2
+    assert "line 3 is not a row of numbers" in capsys.readouterr().err
+    (run / "metrics.csv").write_bytes(before["metrics.csv"])
+    assert snapshot(run) == before  # nothing written by the refused resumes
 
 
 @pytest.mark.parametrize("call, error, needle", API_CASES)

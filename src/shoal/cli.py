@@ -543,7 +543,17 @@ def cmd_selfplay(args: argparse.Namespace) -> int:
         # validate both configs and the pool (every member resolves) before any training
         cfg = load_experiment(args.config, {**overrides, "evader": pool})
         make_env(cfg.scenario, evader=pool, **cfg.scenario_overrides)
-        load_experiment(args.evader_config, {"train.opponent_run": "voronoi"})
+        if cfg.train.team != "pursuer":
+            raise BadInput(
+                f"--config {args.config}: trains the {cfg.train.team} team; self-play's first "
+                "config trains the pursuers (train.team: pursuer)"
+            )
+        attacker = load_experiment(args.evader_config, {"train.opponent_run": "voronoi"})
+        if attacker.train.team != "evader":
+            raise BadInput(
+                f"--evader-config {args.evader_config}: trains the {attacker.train.team} team; "
+                "self-play's best responses need an evader config (train.team: evader)"
+            )
         plan = SelfPlayPlan(
             pursuer_config=str(args.config),
             evader_config=str(args.evader_config),

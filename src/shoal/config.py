@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field, fields, is_dataclass
@@ -587,6 +588,19 @@ class ExperimentConfig(Record):
     algo: AlgoSection = field(default_factory=AlgoSection)
     train: TrainSection = field(default_factory=TrainSection)
     eval: EvalSection = field(default_factory=EvalSection)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        # the name becomes a run folder's name (runs/<name>-s<seed>-<time>): one plain name
+        if not isinstance(self.name, str) or not RUN_NAME.fullmatch(self.name):
+            raise ValueError(
+                f"name: {str(self.name)[:60]!r} is not a plain name: 1-100 letters, digits, "
+                "'.', '_', '+' or '-', starting with a letter or digit (no '/' or '..')"
+            )
+
+
+# an experiment's name: a folder name that stays inside runs/ on every file system
+RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]{0,99}")
 
 
 def _experiment_data(path: str | Path | None, seen: tuple[str, ...] = ()) -> tuple[dict, str]:

@@ -42,6 +42,35 @@ class RunLogger:
             self.tb.close()
 
 
+def check_metrics(run_dir: str | Path) -> None:
+    """ValueError naming metrics.csv unless it reads as this project's metrics: UTF-8 CSV
+    whose header has ``episodes`` and whose rows are numbers (a last row cut short by a kill
+    is allowed: a resume drops it). Nothing is changed. Called before a resume appends."""
+    path = Path(run_dir) / "metrics.csv"
+    if not path.exists():
+        return
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"{path}: not a metrics file ({exc}); move it away to resume") from None
+    if not rows or "episodes" not in rows[0]:
+        raise ValueError(
+            f"{path}: no metrics header (no 'episodes' column); move it away to resume"
+        )
+    width = len(rows[0])
+    for k, row in enumerate(rows[1:], start=2):
+        last = k == len(rows)
+        try:
+            ok = len(row) == width and all(v == "" or isinstance(float(v), float) for v in row)
+        except ValueError:
+            ok = False
+        if not ok and not last:
+            raise ValueError(
+                f"{path}: line {k} is not a row of numbers; move the file away to resume"
+            )
+
+
 def read_metrics(run_dir: str | Path) -> list[dict[str, float]]:
     """metrics.csv rows as floats (empty cells dropped)."""
     path = Path(run_dir) / "metrics.csv"

@@ -103,6 +103,12 @@ def resolve_mixture(
             raise ValueError(f"{team.name} pool: {name!r} holds its place; it cannot be pooled")
         members.append(policy)
         names.append(str(name))
+    bools = [name for name, w in items if isinstance(w, bool)]
+    if bools:
+        raise ValueError(
+            f"{team.name} pool: the weight of {bools[0]!r} is a bool; weights are numbers "
+            "(e.g. {flee: 1.0})"
+        )
     try:
         weights = [float(w) for _, w in items]
     except (TypeError, ValueError):

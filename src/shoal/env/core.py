@@ -426,12 +426,16 @@ class PursuitEnv:
         return global_state(self.pose)
 
     def _team_actions(self, team: str, a: Any) -> torch.Tensor:
-        """Validate one team's actions: [E, n] grid indices or [E, n, A] finite floats."""
+        """Validate one team's actions: [E, n] grid indices or [E, n, A] finite floats.
+
+        Actions are data: a tensor that requires grad is detached (no gradient flows through
+        the env's physics)."""
         n = self.n_pursuers if team == "pursuer" else 1
         try:
             a = torch.as_tensor(a, device=self.device)
         except (TypeError, ValueError, RuntimeError) as exc:
             raise ValueError(f"{team} actions: not a tensor of numbers ({exc})") from None
+        a = a.detach()
         want = (self.num_envs, n) + (() if self.discrete else (self.model.action_dim,))
         if team == "evader" and tuple(a.shape) != want and a.numel() == int(np.prod(want)):
             a = a.reshape(want)  # [E], [E, A] or [E, 1, ...] for the single evader

@@ -158,6 +158,14 @@ def _global_pairs(n_agents: int, device: torch.device) -> tuple[torch.Tensor, to
     return _INDEX_CACHE[key]
 
 
+def _no_grad(pose: torch.Tensor) -> None:
+    if pose.requires_grad:
+        raise ValueError(
+            "poses that require grad: the observation builders are not differentiable; pass "
+            "pose.detach()"
+        )
+
+
 def _distance(dx: torch.Tensor, dy: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """sqrt(dx^2 + dy^2) into ``out``, as ``norm`` of [dx, dy] (hypot is ~10x slower)."""
     torch.mul(dx, dx, out=out)
@@ -252,7 +260,11 @@ def _local_plan(
 def local_observations(
     pose: torch.Tensor, n_pursuers: int, sensing_range: float, mask_evader: bool = False
 ) -> dict[str, torch.Tensor]:
-    """Local observations for both teams: {"pursuer": [E, P, Dp], "evader": [E, 1, De]}."""
+    """Local observations for both teams: {"pursuer": [E, P, Dp], "evader": [E, 1, De]}.
+
+    The builder writes into cached scratch tensors, so ``pose`` must not require grad
+    (ValueError: detach it first; the cache is left untouched)."""
+    _no_grad(pose)
     E, N, _ = pose.shape
     if N != n_pursuers + 1:
         raise ValueError(f"poses of {N} robots for {n_pursuers} pursuers and one evader")
@@ -297,6 +309,7 @@ def local_observations(
 
 def global_observations(pose: torch.Tensor, n_pursuers: int) -> dict[str, torch.Tensor]:
     """P1's global observations: {"pursuer": [E, P, 3+2M], "evader": [E, 1, 3+2M]}, M = N-1."""
+    _no_grad(pose)
     E, N, _ = pose.shape
     M = N - 1
     src, dst = _global_pairs(N, pose.device)

@@ -133,7 +133,9 @@ class TrainedTeam:
 
     @torch.no_grad()
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray | int]:
-        """{agent: observation [D]} -> {agent: action} for this team's agents present."""
+        """{agent: observation [D]} -> {agent: action} for this team's agents present ({} for
+        no observations). ValueError for observations of the other team only, of another
+        length, or not finite."""
         prefix = f"{self.team_name}_"
         names = [k for k in observations if k.startswith(prefix)]
         try:
@@ -144,12 +146,21 @@ class TrainedTeam:
                 f"observation key {bad!r}: expected {prefix}<index>, e.g. {prefix}0"
             ) from None
         if not names:
+            if observations:
+                raise ValueError(
+                    f"this policy plays the {self.team_name} team; the observations hold "
+                    f"only {', '.join(sorted(observations))} (no {prefix}<index> agent)"
+                )
             return {}
         obs = torch.as_tensor(np.stack([observations[k] for k in names]), dtype=torch.float32)
         if obs.shape[-1] != self.team["obs_dim"]:
             raise ValueError(
                 f"observations of length {obs.shape[-1]}; this policy reads {self.team['obs_dim']}"
             )
+        finite = torch.isfinite(obs).all(-1)
+        if not bool(finite.all()):
+            bad = names[int((~finite).nonzero()[0, 0])]
+            raise ValueError(f"observation of {bad}: not finite (NaN or inf)")
         out = self.actor.mode(obs)  # every agent's actor runs on its own observation
         if self.team["discrete"]:
             return {k: int(a) for k, a in zip(names, out.tolist(), strict=True)}

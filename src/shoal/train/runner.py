@@ -44,8 +44,8 @@ from shoal.checkpoint import (
 from shoal.config import ConfigError, ExperimentConfig, from_dict, load_scenario, load_yaml, to_dict
 from shoal.env.core import PursuitEnv
 from shoal.evaluate import EvalResult, run_episodes
-from shoal.logs import RunLogger, read_metrics
-from shoal.make import PolicySpec, attach
+from shoal.logs import RunLogger, check_metrics, read_metrics
+from shoal.make import PolicySpec, attach, resolve_policy
 from shoal.policies.actors import actor_record
 from shoal.policies.learned import LearnedPolicy, load_policy, policy_checkpoint
 from shoal.policies.mixture import MixturePolicy
@@ -218,6 +218,19 @@ class Runner:
         self.stop_status: str | None = None  # how the last run() ended (payload: "counters")
         self._eval_envs: dict[tuple[str, int], PursuitEnv] = {}
         self._lock = RunLock(self.run_dir)
+        self.check_final_opponents()
+
+    def check_final_opponents(self) -> None:
+        """ValueError naming the first opponent of the final evaluation (``eval.evaders``)
+        that does not resolve, before any training. Loading them leaves every random stream
+        as it was."""
+        team = self.env.team(self.team.opponent)
+        with torch.random.fork_rng(devices=[]):
+            for spec in final_opponents(self):
+                try:
+                    resolve_policy(spec, team, torch.Generator().manual_seed(0))
+                except (ValueError, FileNotFoundError, CheckpointError) as exc:
+                    raise ValueError(f"eval.evaders: {spec!r}: {exc}") from None
 
     # -- the run folder -------------------------------------------------------------------
 
@@ -597,6 +610,10 @@ def resume_runner(run_dir: str | Path, progress: bool = True) -> Runner:
     except Exception as exc:
         raise CheckpointError(f"{path}: checkpoint config unreadable ({exc})") from exc
     _check_same_run(run_dir, blob, str(path))
+    try:
+        check_metrics(run_dir)  # the file the run appends to, before any work
+    except ValueError as exc:
+        raise CheckpointError(str(exc)) from None
     runner = Runner(cfg, run_dir, progress=progress)
     runner.restore(blob, str(path))
     return runner
