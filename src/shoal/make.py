@@ -5,7 +5,8 @@ A policy spec is one of:
 * a scripted name (evaders: ``stationary``, ``random``, ``flee``, ``sampling``; pursuer
   teams: ``random``, ``pure-pursuit``, ``pronav``, ``voronoi``, ``encircle``);
 * a shipped learned evader: ``adversarial`` and the others in ``policies/data``
-  (:func:`~shoal.policies.learned.shipped_evaders`);
+  (:func:`~shoal.policies.learned.shipped_evaders`); a shipped pretrained pursuer team:
+  ``p2_mhsa`` (:func:`~shoal.policies.learned.shipped_teams`);
 * a training run folder (its ``checkpoints/last.pt``) or an exported actor file (``.pt``);
 * any callable from the team's observations [E, n, D] to its actions;
 * a pool of them, ``{spec: weight, ...}`` or ``[spec, ...]`` (equal weights): one member is
@@ -31,6 +32,7 @@ from shoal.policies.learned import (
     load_adversarial,
     load_policy,
     shipped_evaders,
+    shipped_teams,
 )
 from shoal.policies.mixture import MixturePolicy
 from shoal.policies.pursuers import PURSUERS, make_pursuers
@@ -48,6 +50,12 @@ def evader_names() -> list[str]:
 def pursuer_names() -> list[str]:
     """Every scripted pursuer team name."""
     return list(PURSUERS)
+
+
+def team_names() -> list[str]:
+    """Every pursuer team name :func:`resolve_policy` knows: the scripted teams and the
+    pretrained ones shipped with the package (besides paths and callables)."""
+    return [*PURSUERS, *shipped_teams()]
 
 
 def resolve_policy(
@@ -72,11 +80,13 @@ def resolve_policy(
     if team.name == "evader" and text in shipped_evaders():
         return load_adversarial(team, text), False
     path = Path(text)
+    if team.name == "pursuer" and text in shipped_teams() and not path.exists():
+        return load_policy(text).policy_for(team), False
     if path.is_dir():
         return load_policy(path).policy_for(team), False
     if path.is_file():
         return load_actor_file(path, team), False
-    names = evader_names() if team.name == "evader" else pursuer_names()
+    names = evader_names() if team.name == "evader" else team_names()
     raise ValueError(
         f"unknown {team.name} {'' if team.name == 'evader' else 'team '}{text!r}; choose one "
         f"of {', '.join(names)}, a run folder or an exported actor file"
@@ -174,4 +184,5 @@ __all__ = [
     "make_env",
     "pursuer_names",
     "resolve_policy",
+    "team_names",
 ]

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from shoal.checkpoint import CheckpointError, inside_package, load_checkpoint, save_checkpoint
-from shoal.config import ConfigError, ExperimentConfig, from_dict, load_experiment
+from shoal.config import ConfigError, ExperimentConfig, from_dict, load_experiment, to_dict
 from shoal.env.core import Team
 from shoal.policies.actors import RESIZABLE, Actor, build_actor
 
@@ -29,6 +29,16 @@ def shipped_evaders() -> dict[str, Path]:
     """The learned evaders shipped with the package, by name (``adversarial``, ...): every
     ``policies/data/<name>.pt`` (docs/robustness.md says how each was made)."""
     return {p.stem: p for p in sorted(DATA_DIR.glob("*.pt"))}
+
+
+TEAMS_DIR = DATA_DIR / "teams"
+
+
+def shipped_teams() -> dict[str, Path]:
+    """The pretrained pursuer teams shipped with the package, by name (``p2_mhsa``: the
+    flagship recipe, seed 0): every ``policies/data/teams/<name>.pt``, a team file
+    (:func:`export_team`) that :func:`load_policy` reads wherever a run folder is named."""
+    return {p.stem: p for p in sorted(TEAMS_DIR.glob("*.pt"))}
 
 
 class LearnedPolicy:
@@ -190,9 +200,13 @@ def load_policy(run_dir: str | Path, checkpoint: str | None = None) -> TrainedTe
     """The trained team of a run folder (its checkpoints/<checkpoint>; by default the run's
     policy, :func:`policy_checkpoint`) or a checkpoint file.
 
-    Raises CheckpointError for a missing, corrupt or foreign file.
+    A shipped team's name (:func:`shipped_teams`, e.g. ``p2_mhsa``) loads that team when no
+    file or folder of that name exists. Raises CheckpointError for a missing, corrupt or
+    foreign file.
     """
     run_dir = Path(run_dir)
+    if not run_dir.exists() and str(run_dir) in shipped_teams():
+        run_dir = shipped_teams()[str(run_dir)]
     if checkpoint is None and run_dir.is_dir():
         checkpoint = policy_checkpoint(run_dir)
     path = run_dir / "checkpoints" / str(checkpoint) if run_dir.is_dir() else run_dir
@@ -228,6 +242,30 @@ def export_actor(run_dir: str | Path, out: str | Path) -> Path:
             "team": team.team,
             "source_run": str(run_dir),
             "algo": team.cfg.algo.name,
+        },
+    )
+    return out
+
+
+def export_team(run_dir: str | Path, out: str | Path, figures: dict | None = None) -> Path:
+    """Write a run's policy as a team file: what :func:`load_policy` needs (its config, the
+    actor's record and weights, the team) and nothing of its learner (no replay, no critic),
+    plus ``figures`` (e.g. its eval.json) and the source run. Refuses to write inside the
+    installed package."""
+    out = Path(out)
+    if inside_package(out):
+        raise ValueError(f"{out}: refusing to overwrite a file shipped with shoal; write elsewhere")
+    team = load_policy(run_dir)
+    save_checkpoint(
+        out,
+        {
+            "kind": "team",
+            "config": to_dict(team.cfg),
+            "actor_record": team.record,
+            "algo": {"actor": team.weights},
+            "team": team.team,
+            "source_run": str(run_dir),
+            "figures": figures or {},
         },
     )
     return out
@@ -279,10 +317,12 @@ __all__ = [
     "LearnedPolicy",
     "TrainedTeam",
     "export_actor",
+    "export_team",
     "fit_actor_to_team",
     "load_actor_file",
     "load_adversarial",
     "load_policy",
     "policy_checkpoint",
     "shipped_evaders",
+    "shipped_teams",
 ]
