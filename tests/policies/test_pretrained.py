@@ -8,7 +8,7 @@ import pytest
 from shoal.checkpoint import load_checkpoint
 from shoal.cli import main
 from shoal.evaluate import env_factory, run_episodes, team_policy
-from shoal.make import make_env, make_env_for, resolve_policy, team_names
+from shoal.make import make_env_for, resolve_policy, team_names
 from shoal.policies.learned import load_policy, shipped_teams
 
 
