@@ -7,7 +7,7 @@ OUT ?= runs/demo
 # result; a job beside the demo makes the second thread a loss: `make demo THREADS=1` then)
 THREADS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 2 ] && n=2; echo $$n)
 
-.PHONY: setup demo test lint format bench mutate clean
+.PHONY: setup demo test lint format bench mutate fuzz clean
 
 setup: $(VENV)/.installed
 
@@ -35,6 +35,10 @@ lint: setup
 
 test: lint
 	OMP_NUM_THREADS=1 $(PY) -m pytest
+
+# The long profile of the generated bad-input suite (tests/test_fuzz_cli.py): 3000 examples.
+fuzz: setup
+	SHOAL_FUZZ=long OMP_NUM_THREADS=1 $(PY) -m pytest -q tests/test_fuzz_cli.py
 
 format: setup
 	$(VENV)/bin/ruff format .

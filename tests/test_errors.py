@@ -129,7 +129,7 @@ CLI_CASES = [
     C("train p2_mhsa train.time_limit_s=-5", "train.time_limit_s: -5.0", id="time-limit-neg"),
     C("train p2_mhsa train.time_limit_s=.inf", "train.time_limit_s: inf", id="time-limit-inf"),
     C("train p2_mhsa train.num_envs=2.5", "train.num_envs: expected an integer, got 2.5", id="ne"),
-    C("train p2_mhsa train.batch_size=0", "unknown key train.'batch_size'", id="train-batch"),
+    C("train p2_mhsa train.batch_size=0", "unknown key 'train.batch_size'", id="train-batch"),
     C("train p2_mhsa algo.params.batch_size=0", "algo.params.batch_size: 0", id="batch-size-0"),
     C("train p2_mhsa algo.params.alpha=.nan", "algo.params.alpha: nan", id="algo-alpha-nan"),
     C("train p2_mhsa algo.params.gamma=2", "algo.params.gamma: 2.0", id="algo-gamma-2"),

@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-from shoal.bench import BACKENDS, BUDGETS, SUITES, BenchError, run_bench
+from shoal.bench import BACKENDS, BUDGETS, SUITES, BenchError, plan, run_bench
 from shoal.calibrate import replace_section, run_calibration
 from shoal.checkpoint import CheckpointError, atomic_write, inside_package, write_json
 from shoal.config import (
@@ -48,6 +48,7 @@ from shoal.deploy.session_log import (
     trials_from_logs,
 )
 from shoal.deploy.settings import load_deploy_config
+from shoal.env.core import check_device
 from shoal.evaluate import EvalResult, env_factory, run_episodes, team_policy
 from shoal.make import evader_names, make_env, pursuer_names
 from shoal.policies.learned import TrainedTeam, export_actor, load_policy
@@ -78,6 +79,42 @@ EXIT_BAD_INPUT = 2
 
 class BadInput(Exception):
     """A user error found while setting up a command (exit status 2, one-line message)."""
+
+
+INT_LIMIT = 2**53  # every integer option: 0 .. 2**53 (counts, budgets, seeds)
+NAME_MAX = 255  # one path component, in bytes (Linux, macOS)
+
+
+def _check_common(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """The checks every command shares, made before any of them runs (BadInput naming the
+    option): integer options in 0 .. INT_LIMIT, float options finite, no option given as an
+    empty string, every path component of a string option at most NAME_MAX bytes, and a
+    ``--device`` torch can use. Each command then checks its own ranges and names."""
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for action in sub.choices[args.command]._actions:
+        value = getattr(args, action.dest, None)
+        if value is None or not action.option_strings:
+            continue
+        opt = action.option_strings[0]
+        for v in value if isinstance(value, list) else [value]:
+            if isinstance(v, bool):
+                continue
+            if isinstance(v, int) and not 0 <= v <= INT_LIMIT:
+                raise BadInput(f"{opt} {v}: expected an integer in [0, {INT_LIMIT}]")
+            if isinstance(v, float) and not math.isfinite(v):
+                raise BadInput(f"{opt} {v}: expected a finite number")
+            if isinstance(v, str):
+                if not v.strip():
+                    raise BadInput(f"{opt}: empty value")
+                long = [c for c in v.split(os.sep) if len(c.encode()) > NAME_MAX]
+                if long:
+                    raise BadInput(f"{opt} {v[:40]}...: a name of {len(long[0])} characters")
+    device = getattr(args, "device", None)
+    if device is not None:
+        try:
+            check_device(device)
+        except ValueError as exc:
+            raise BadInput(f"--device: {_one_line(exc)}") from None
 
 
 def _one_line(exc: BaseException) -> str:
@@ -443,6 +480,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         _writable_target(out, "--out", is_dir=False)
         _check_positive("--episodes", args.episodes)
         overrides = _overrides(args.overrides)
+        load_scenario(args.scenario, overrides)  # the scenario and overrides, before any work
         heading = args.scenario + (f" ({_format_overrides(args.overrides)})" if overrides else "")
         words = ["shoal calibrate", f"--scenario {args.scenario}", f"--episodes {args.episodes}"]
         if args.seed:
@@ -605,6 +643,8 @@ def cmd_exploit(args: argparse.Namespace) -> int:
             attacker = load_experiment(args.attacker, {"train.opponent_run": "voronoi"})
         except ConfigError as exc:
             raise BadInput(f"--attacker: {_one_line(exc)}") from None
+        overrides = _overrides(args.overrides)
+        load_scenario(attacker.scenario, {**team_scenario(members), **overrides})
         if attacker.train.team != "evader":
             raise BadInput(
                 f"--attacker {args.attacker}: trains the {attacker.train.team} team; a best "
@@ -617,7 +657,7 @@ def cmd_exploit(args: argparse.Namespace) -> int:
             evader_config=args.attacker,
             budget_steps=args.budget_steps,
             episodes=args.episodes,
-            overrides=_overrides(args.overrides),
+            overrides=overrides,
             budget_episodes=args.budget_episodes,
         )
     except Interrupted as exc:
@@ -665,6 +705,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if args.address and args.backend != "ray":
             raise BadInput("--address joins a Ray cluster: use it with --backend ray")
         methods = _names(args.methods) if args.methods else None
+        plan(args.suite, args.seeds, BUDGETS[args.budget], methods, args.heldout)  # every cell
         res = run_bench(
             args.suite,
             out,
@@ -702,6 +743,13 @@ def cmd_export(args: argparse.Namespace) -> int:
         _writable_target(Path(args.out), "--out", is_dir=True)
         _deploy_extra()
         _load_run(args.run)  # a clear error for a folder that is not a run
+        if args.checkpoint is not None:
+            if Path(args.checkpoint).name != args.checkpoint:
+                raise BadInput(
+                    f"--checkpoint {args.checkpoint}: a file name in {args.run}/checkpoints "
+                    "(e.g. best.pt), not a path"
+                )
+            load_policy(args.run, args.checkpoint)  # it exists and holds a policy
         res = export_run(args.run, args.out, checkpoint=args.checkpoint)
     except (BadInput, CheckpointError, ConfigError, ExportError, ValueError) as exc:
         return _fail(_one_line(exc))
@@ -773,6 +821,11 @@ def cmd_virtual_robot(args: argparse.Namespace) -> int:
         n = scenario.n_pursuers + 1
         if args.robots != n:
             raise BadInput(f"--robots {args.robots}: the scenario has {n} robots")
+        other = "evader" if team == "pursuer" else "pursuers"
+        try:  # the other team's policy resolves on this scenario
+            make_env(scenario, **{other: args.opponent})
+        except (ValueError, CheckpointError) as exc:
+            raise BadInput(f"--opponent {args.opponent}: {_one_line(exc)}") from None
         try:
             ids = [int(x) for x in args.ids.split(",")] if args.ids else list(range(1, n + 1))
         except ValueError:
@@ -840,8 +893,19 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
         _check_positive("--episodes", args.episodes)
         if args.json:
             _writable_target(Path(args.json), "--json", is_dir=False)
-        if not (Path(args.policy) / "policy.json").is_file():
-            _load_run(args.policy)
+        if (Path(args.policy) / "policy.json").is_file():
+            manifest = read_manifest(args.policy)
+            scenario, team = manifest_scenario(manifest), manifest["team"]["name"]
+        else:
+            trained = _load_run(args.policy)
+            cfg = trained.cfg
+            scenario = load_scenario(cfg.scenario, cfg.scenario_overrides)
+            team = trained.team_name
+        other = "evader" if team == "pursuer" else "pursuers"
+        try:  # the scripted opponent resolves on the policy's scenario
+            make_env(scenario, **{other: args.evader})
+        except (ValueError, CheckpointError) as exc:
+            raise BadInput(f"--evader {args.evader}: {_one_line(exc)}") from None
         _check_range("--speedup", args.speedup, 0.1, 100)
         _check_range("--fault-step", args.fault_step, 0)
         _check_range("--max-steps", args.max_steps, 1)
@@ -851,6 +915,7 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
             except ValueError as exc:
                 raise BadInput(f"--live: {exc}") from None
         if args.workdir:
+            _writable_target(Path(args.workdir), "--workdir", is_dir=True)
             _fresh_workdir(Path(args.workdir))
         report = run_dry_run(
             args.policy,
@@ -915,6 +980,8 @@ def cmd_crossplay(args: argparse.Namespace) -> int:
         cfg = load_experiment(args.config, _overrides(args.overrides))
         for e in evaders:  # every name resolves before any episode is played
             env_factory(cfg.scenario, cfg.scenario_overrides, evader=e)
+        for p in pursuers:
+            env_factory(cfg.scenario, cfg.scenario_overrides, evader="flee", pursuers=p)
         res = crossplay(
             [(p, p) for p in pursuers], [(e, e) for e in evaders], cfg, args.episodes, args.seed
         )
@@ -999,7 +1066,12 @@ def _add_deploy_parsers(sub: Any) -> None:
     p.add_argument("--policy", help="export folder: its scenario and team (else --scenario)")
     p.add_argument("--scenario", default="p2", help="scenario without --policy (default p2)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="scenario fields")
-    p.add_argument("--team", default="pursuer", help="team the runtime commands (no --policy)")
+    p.add_argument(
+        "--team",
+        default="pursuer",
+        choices=("pursuer", "evader"),
+        help="team the runtime commands (no --policy)",
+    )
     p.add_argument("--opponent", default="flee", help="the other team's scripted policy")
     p.add_argument("--ids", help="robot ids in agent order, comma-separated (default 1..N)")
     p.add_argument("--seed", type=_seed, default=0)
@@ -1264,6 +1336,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(stray or extra)}")
     if extra:
         args.overrides = [*(args.overrides or []), *extra]
+    try:
+        _check_common(parser, args)
+    except BadInput as exc:
+        return _fail(str(exc))
     threads = getattr(args, "threads", None)
     if threads is not None and threads < 1:
         return _fail(f"--threads must be >= 1, got {threads}")
@@ -1275,6 +1351,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # a path the user named cannot be used: one line, no traceback
+        where = f"{exc.filename}: " if exc.filename else ""
+        return _fail(f"{where}{exc.strerror or _one_line(exc)}")
     finally:
         torch.set_num_threads(previous)  # main() is also called in-process (tests)
         if argv is None:

@@ -265,7 +265,12 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
             return value
         raise ConfigError(f"{source}: {key}: expected true or false, got {value!r}")
     if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or (isinstance(value, float) and not math.isfinite(value))
+            or int(value) != value
+        ):
             raise ConfigError(f"{source}: {key}: expected an integer, got {value!r}")
         return int(value)
     if tp is float:
@@ -288,7 +293,7 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "<config>", pref
     unknown = [k for k in data if k not in names]
     if unknown:
         raise ConfigError(
-            f"{source}: unknown key {prefix}{unknown[0]!r}; allowed keys: {', '.join(names)}"
+            f"{source}: unknown key {prefix + str(unknown[0])!r}; allowed keys: {', '.join(names)}"
         )
     kwargs = {k: _coerce(v, hints[k], f"{prefix}{k}", source) for k, v in data.items()}
     try:

@@ -167,7 +167,7 @@ class PursuitEnv:
         self.base_cfg = cfg
         self.cfg = cfg
         self.num_envs = num_envs
-        self.device = _check_device(device)
+        self.device = check_device(device)
         self.n_pursuers = cfg.n_pursuers
         self.n_agents = cfg.n_pursuers + 1
         self.model = build_model(cfg)
@@ -607,7 +607,7 @@ def _where(team: str, bad: torch.Tensor, a: torch.Tensor, what: str) -> str:
     return f"{team} actions: env slot {e}, agent {agent}: action {value} {what}"
 
 
-def _check_device(device: str | torch.device) -> torch.device:
+def check_device(device: str | torch.device) -> torch.device:
     """A usable torch device, or ValueError naming what this torch build offers."""
     try:
         dev = torch.device(device)
@@ -637,4 +637,4 @@ def make_env(
     return PursuitEnv(cfg, num_envs=num_envs, device=device)
 
 
-__all__ = ["TEAMS", "Policy", "PursuitEnv", "Team", "build_model", "make_env"]
+__all__ = ["TEAMS", "Policy", "PursuitEnv", "Team", "build_model", "check_device", "make_env"]
