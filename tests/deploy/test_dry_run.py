@@ -10,9 +10,10 @@ import pytest
 
 from shoal.cli import main
 from shoal.deploy.dry_run import dry_run
+from shoal.deploy.session_log import read_session_log
+from shoal.deploy.wire import ROBOT_WATCHDOG_S, Flags
 
-BOUND_S = 0.5  # every robot has a stop within 0.5 s of a fault the runtime can see (docs/deploy.md)
-ROBOT_WATCHDOG_S = 0.75  # the virtual robots' own watchdog: 1.5 dt (link-loss)
+BOUND_S = 0.5  # every robot stops within 0.5 s of any fault, link loss included (docs/deploy.md)
 SLACK_S = 0.25  # scheduling jitter of two loops on a loaded 2-core machine, x speedup
 
 
@@ -38,10 +39,9 @@ def test_every_affected_robot_stops_within_the_bound(runs, tmp_path, fault):
         pytest.skip("captured before the fault")
     expected = {"stale-pose": 1}.get(fault, 3)
     assert len(affected) == expected
-    bound = ROBOT_WATCHDOG_S if fault == "link-loss" else BOUND_S
     for r in affected:
         assert r["time_to_stop_s"] is not None, r
-        assert 0 <= r["time_to_stop_s"] <= bound + SLACK_S, r
+        assert 0 <= r["time_to_stop_s"] <= BOUND_S + SLACK_S, r
     if fault == "stale-pose":  # the others play on
         others = [r for r in rep["robots"] if r["commanded"] and not r["affected"]]
         assert all(r["stopped_by"] is None for r in others)
@@ -51,8 +51,23 @@ def test_every_affected_robot_stops_within_the_bound(runs, tmp_path, fault):
     if fault == "corrupt-frames":
         assert sum(run["poses"]["rejected"].values()) > 0
         assert sum(run["frames"]["rejected"].values()) > 0
-    if fault == "link-loss":
+    if fault == "link-loss":  # the robots' own watchdog, fed by keepalives until the link died
         assert {r["stopped_by"] for r in affected} == {"robot watchdog"}
+        assert all(r["time_to_stop_s"] <= ROBOT_WATCHDOG_S + SLACK_S for r in affected)
+
+
+def test_keepalives_feed_the_robot_watchdogs_between_decisions(runs, tmp_path):
+    rep = dry_run(runs["discrete"][1].out_dir, max_steps=8, in_process=True, workdir=tmp_path)
+    session = read_session_log(rep["runs"][0]["session_log"])
+    frames = session.of("frame")
+    keep = [f for f in frames if f["flags"] == int(Flags.KEEPALIVE)]
+    assert keep, "no keepalive between decisions"
+    for rid in {f["id"] for f in frames}:  # no robot goes a watchdog period without a frame
+        ts = [f["t"] for f in frames if f["id"] == rid]
+        gaps = [b - a for a, b in zip(ts, ts[1:], strict=False)]
+        assert max(gaps) < ROBOT_WATCHDOG_S + SLACK_S, (rid, max(gaps))
+    # and the robots never stopped for it on a healthy link
+    assert all(r["stopped_by"] is None for r in rep["robots"])
 
 
 def test_dry_run_command_with_two_processes(runs, tmp_path, capsys):

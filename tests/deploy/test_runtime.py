@@ -128,11 +128,17 @@ def test_commands_are_the_policy_on_the_env_observations(runs, rig):
     f, b = team.model.cpg_command(action, team.limits, discrete=True)
     assert [fr.f_hz for fr in frames] == pytest.approx(f.tolist(), abs=1e-6)
     assert [fr.b_rad for fr in frames] == pytest.approx(b.tolist(), abs=1e-6)
-    # the next decision comes dt later, not before
+    # the next decision comes dt later, not before; in between, only keepalives: the same
+    # command to each robot, flagged KEEPALIVE (how often: the dry run, on real clocks)
     rig.advance(0.48, pose)
-    assert rig.frames() == []
+    between = rig.frames()
+    assert between and all(fr.flags == Flags.KEEPALIVE for fr in between)
+    assert {fr.robot_id: (fr.f_hz, fr.b_rad) for fr in between} == {
+        fr.robot_id: (fr.f_hz, fr.b_rad) for fr in frames
+    }
     rig.advance(0.04, pose)
-    assert len(rig.frames()) == 3
+    decision = [fr for fr in rig.frames() if fr.flags != Flags.KEEPALIVE]
+    assert len(decision) == 3
 
 
 def test_stale_pose_stops_that_robot_only(rig):

@@ -110,7 +110,7 @@ def sweep_log(tmp_path_factory):
     ids = {1: 0, 2: 1, 3: 2, 4: 3}
     world = VirtualRobots(
         scenario, ids, listener.address, "pty", clock=clock, opponent="stationary",
-        log_path=tmp / "sweep.jsonl", seed=3,
+        log_path=tmp / "sweep.jsonl", seed=3, robot_timeout_s=10.0,  # one frame per step
     )  # fmt: skip
     # start near the centre (the spawn rule spreads robots over the whole 40 m pool)
     world.start = torch.tensor([[-3.0, 0.0, 0.0], [0.0, 3.0, 1.0], [3.0, 0.0, 2.0], [0, -3, 0]])

@@ -13,7 +13,7 @@ import torch
 from shoal.config import load_scenario
 from shoal.deploy.link import SerialCommandLink, UdpPoseListener
 from shoal.deploy.virtual_robot import Faults, VirtualRobots
-from shoal.deploy.wire import Flags
+from shoal.deploy.wire import ROBOT_WATCHDOG_S, Flags
 from shoal.robot.motion import DataDrivenModel, unicycle
 
 IDS = {1: 0, 2: 1, 3: 2, 4: 3}
@@ -27,13 +27,15 @@ class FakeClock:
         return self.t
 
 
-def make(tmp_path, faults=None, **over):
+def make(tmp_path, faults=None, watchdog=10.0, **over):
+    """A world, its clock, link and pose listener; ``watchdog``: the robots' own timeout (s;
+    long by default: most tests send one frame and watch the motion; None: the shipped one)."""
     scenario = load_scenario("p2", {"sigma_v": 0.0, "sigma_omega": 0.0, **over})
     clock = FakeClock()
     listener = UdpPoseListener(known_ids=set(IDS))
     world = VirtualRobots(
         scenario, IDS, listener.address, "pty", clock=clock, faults=faults or Faults(),
-        opponent="stationary", log_path=tmp_path / "robots.jsonl",
+        opponent="stationary", log_path=tmp_path / "robots.jsonl", robot_timeout_s=watchdog,
     )  # fmt: skip
     link = SerialCommandLink(world.serial_path, rate_hz=1000, burst=10, clock=clock)
     return scenario, clock, world, link, listener
@@ -88,12 +90,19 @@ def test_a_command_moves_the_robot_by_the_model(tmp_path):
 
 
 def test_the_robots_own_watchdog_halts_a_robot_that_stops_hearing(tmp_path):
-    scenario, clock, world, link, listener = make(tmp_path)
+    scenario, clock, world, link, listener = make(tmp_path, watchdog=None)
+    assert world.robot_timeout_s == ROBOT_WATCHDOG_S
     link.send(2, 1.2, 0.0)
     time.sleep(0.02)
-    run_for(world, clock, 0.5)
+    run_for(world, clock, 0.3)
     assert not bool(world.stopped[1])
-    run_for(world, clock, 0.3)  # 0.8 s > 1.5 dt without a frame
+    for _ in range(3):  # keepalives feed the watchdog and change nothing else
+        link.send(2, 1.2, 0.0, flags=Flags.KEEPALIVE)
+        time.sleep(0.02)
+        run_for(world, clock, 0.3)
+        assert not bool(world.stopped[1])
+    assert world.f[1] == pytest.approx(1.2)
+    run_for(world, clock, 0.1)  # 0.4 s > ROBOT_WATCHDOG_S without a frame
     assert bool(world.stopped[1])
     world.close()
     link.close()

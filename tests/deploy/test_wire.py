@@ -58,7 +58,7 @@ commands = st.builds(
     t_s=seconds,
     f_hz=st.floats(min_value=0.0, width=32, allow_infinity=False),
     b_rad=f32,
-    flags=st.sampled_from([Flags(v) for v in range(4)]),
+    flags=st.sampled_from([Flags(v) for v in range(8)]),
 )
 estops = st.builds(EStopPacket, seq=u32, engage=st.booleans(), t_s=seconds)
 
@@ -233,7 +233,7 @@ def test_encode_poses_refuses_what_cannot_be_sent(bad):
         {"t_s": math.nan},
         {"robot_id": 256},
         {"seq": 2**32},
-        {"flags": Flags(4)},
+        {"flags": Flags(8)},
         {"version": 2},
     ],
 )
@@ -270,7 +270,7 @@ COMMAND_CASES = {
     "bad_version": [command_bytes(version=9)],
     "bad_crc": [cobs.encode(struct.pack("<BBBBIdff", 0x43, 1, 1, 0, 0, 0, 0, 0) + b"\x12\x34")],
     "bad_stuffing": [b"\x05\x43\x01", b"\x03\x43\x00\x01\x00", b"\xff\x01"],
-    "bad_field": [command_bytes(flags=4), command_bytes(flags=0x80), command_bytes(f_hz=-1.0)],
+    "bad_field": [command_bytes(flags=8), command_bytes(flags=0x80), command_bytes(f_hz=-1.0)],
     "non_finite": [
         command_bytes(f_hz=math.nan),
         command_bytes(b_rad=math.inf),

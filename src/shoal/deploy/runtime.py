@@ -10,7 +10,9 @@ One loop, at the decision rate 1/dt::
       -> clamp to the CPG's box (and an optional slew limit) -> framed commands (serial)
 
 Between decisions the loop sleeps on the sockets until the next deadline (a decision, a
-pose turning stale, the feed timeout, a STOP repeat) and runs the watchdogs:
+pose turning stale, the feed timeout, a STOP repeat, a keepalive: the current command again,
+flagged KEEPALIVE, to each running robot that got no frame for ``keepalive_s``, so its own
+watchdog fires only when the radio is dead) and runs the watchdogs:
 
 * a robot whose last good pose is older than ``stale_pose_s`` (0.3 s) or whose pose is
   implausible (outside the pool, faster than the robot can swim; non-finite values never get
@@ -262,6 +264,7 @@ class Runtime:
             baudrate=cfg.baudrate,
             rate_hz=cfg.link_rate_hz * cfg.speedup,
             burst=cfg.link_burst,
+            clock=self._clock,  # the link's rate budget runs on the runtime's own clock
         )
         self.poses = poses or UdpPoseListener(cfg.pose_port, cfg.pose_host, known_ids=ids)
         self.estop_rx = estop
@@ -419,6 +422,16 @@ class Runtime:
                     t.stop_t = -math.inf  # stop at once
             if t.commanded and new != "ok" and now - t.stop_t >= self.cfg.stop_repeat_s:
                 self._stop(t, now)
+            elif (
+                t.commanded
+                and new == "ok"
+                and t.last_cmd is not None
+                and t.last_cmd[2] & (Flags.STOP | Flags.ESTOP) == 0
+                and now - t.last_cmd_t >= self.cfg.keepalive_s
+            ):
+                # the link's liveness: the current command again, so the robot's watchdog
+                # (ROBOT_WATCHDOG_S) only ever fires when the radio is dead
+                self._send(t, t.last_cmd[0], t.last_cmd[1], Flags.KEEPALIVE, now)
 
     def _stop(self, t: Track, now: float) -> None:
         """One STOP frame (ESTOP too while engaged); a dropped one is retried at the next
@@ -530,7 +543,7 @@ class Runtime:
 
     def next_deadline(self) -> float:
         """Session time of the next thing due: a decision, a pose turning stale, the feed
-        timeout, a STOP repeat."""
+        timeout, a STOP repeat, a keepalive."""
         now = self.now()
         due = [now + 0.25]
         if self.next_decision is not None:
@@ -542,6 +555,8 @@ class Runtime:
                 due.append(t.pose_t + self.cfg.stale_pose_s + 1e-4)
             if t.commanded and t.state != "ok":
                 due.append(t.stop_t + self.cfg.stop_repeat_s)
+            elif t.commanded and t.last_cmd_t is not None:
+                due.append(t.last_cmd_t + self.cfg.keepalive_s)
         return min(due)
 
     def wait(self) -> None:

@@ -31,6 +31,7 @@ from shoal.config import (
     load_yaml,
     nest,
 )
+from shoal.deploy.wire import KEEPALIVE_S, ROBOT_WATCHDOG_S
 from shoal.robot.dynamics import B_RANGE_DEG, F_RANGE_HZ
 
 PORT = Range(0, 65535)
@@ -59,6 +60,10 @@ class DeployConfig(Record):
         ``speed_window_s`` so tracker jitter over a few ms is not read as speed.
     stop_repeat_s: while a robot is stopped its STOP frame is repeated at this period (a lost
         frame costs one period, not a decision step).
+    keepalive_s: a running robot that got no frame for this long gets its current command
+        again, flagged KEEPALIVE (resets its watchdog, changes nothing else); below the
+        robots' own watchdog (``ROBOT_WATCHDOG_S``, 0.35 s), so a dead radio stops them
+        within it (docs/wire.md).
     link_rate_hz / link_burst: per-robot frame budget of the serial link (normal frames).
     f_range_hz / b_max_rad: the CPG's command box: every command is clamped into it.
     max_df_hz / max_db_rad: optional slew limits per decision step (None: off, so the
@@ -93,6 +98,7 @@ class DeployConfig(Record):
     speed_margin: float = 2.0
     speed_window_s: float = 0.05
     stop_repeat_s: float = 0.1
+    keepalive_s: float = KEEPALIVE_S
     link_rate_hz: float = 20.0
     link_burst: float = 2.0
     f_range_hz: tuple[float, float] = F_RANGE_HZ
@@ -120,6 +126,7 @@ class DeployConfig(Record):
         "speed_margin": Range(1.0),
         "speed_window_s": NON_NEGATIVE,
         "stop_repeat_s": POSITIVE,
+        "keepalive_s": POSITIVE,
         "link_rate_hz": POSITIVE,
         "link_burst": Range(1.0),
         "f_range_hz": NON_NEGATIVE,
@@ -146,6 +153,11 @@ class DeployConfig(Record):
             )
         if not self.serial:
             raise ValueError("serial: the radio's serial port is required (a path or URL)")
+        if self.keepalive_s >= ROBOT_WATCHDOG_S:
+            raise ValueError(
+                f"keepalive_s: {self.keepalive_s} must be below the robots' watchdog "
+                f"({ROBOT_WATCHDOG_S} s), or a healthy link would stop them"
+            )
         if self.live is not None:
             from shoal.deploy.live import parse_live  # noqa: PLC0415 - imports no extra
 

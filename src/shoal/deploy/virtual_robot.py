@@ -13,7 +13,8 @@ decision step, as in the env), integrated with the model's midpoint rule
 (:func:`shoal.robot.motion.unicycle`) over the time since; a command held for 1.2 steps
 without a new one renews (new noise), as the env's next step would. STOP/ESTOP frames, or
 no valid frame for ``robot_timeout_s`` (the robot's own watchdog), halt the robot where it
-is. Poses are clamped to the pool.
+is; a KEEPALIVE frame (the runtime's repeat of the current command) only feeds that
+watchdog (``ROBOT_WATCHDOG_S``, 0.35 s). Poses are clamped to the pool.
 
 Episode. The first normal command starts the episode. A step ("round") starts when the
 runtime's next decision arrives (or 1.2 dt after the last one if none comes): the capture is
@@ -53,7 +54,14 @@ from shoal.deploy.commands import FAULTS
 from shoal.deploy.link import SerialCommandReader, UdpSender
 from shoal.deploy.runtime import observe
 from shoal.deploy.session_log import SessionLog
-from shoal.deploy.wire import CommandFrame, PosePacket, RobotPose, encode_poses
+from shoal.deploy.wire import (
+    ROBOT_WATCHDOG_S,
+    CommandFrame,
+    Flags,
+    PosePacket,
+    RobotPose,
+    encode_poses,
+)
 from shoal.make import make_env
 from shoal.robot.motion import DataDrivenModel, unicycle
 
@@ -225,7 +233,7 @@ class VirtualRobots:
         self.last_frame_t: dict[int, float] = {}
         self.max_steps = max_steps or scenario.max_steps
         self.speedup = speedup
-        self.robot_timeout_s = robot_timeout_s if robot_timeout_s is not None else 1.5 * self.dt
+        self.robot_timeout_s = robot_timeout_s if robot_timeout_s is not None else ROBOT_WATCHDOG_S
         self.faults = faults
         self.plan = plan
         self.tracker_period = 1.0 / tracker_hz
@@ -381,6 +389,8 @@ class VirtualRobots:
             if not bool(self.stopped[k]):
                 self._halt(k, now, "ESTOP frame" if frame.flags & 2 else "STOP frame")
             return
+        if frame.flags & Flags.KEEPALIVE:
+            return  # the current command again: the watchdog is fed, nothing else changes
         if self.estop_clear_t is not None and self.resumed_t is None and now >= self.estop_clear_t:
             self.resumed_t = now
         if self.round_t is None or now - self.round_t >= 0.5 * self.dt:

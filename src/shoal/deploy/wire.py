@@ -89,9 +89,16 @@ class Flags(enum.IntFlag):
     NONE = 0
     STOP = 1  # this robot stops (stale or implausible pose, end of session)
     ESTOP = 2  # emergency stop engaged: every robot stops until frames arrive without it
+    KEEPALIVE = 4  # a repeat of the robot's current command: resets its watchdog, nothing else
 
 
-_KNOWN_FLAGS = int(Flags.STOP | Flags.ESTOP)
+_KNOWN_FLAGS = int(Flags.STOP | Flags.ESTOP | Flags.KEEPALIVE)
+# The link's liveness contract (docs/wire.md): the runtime sends every running robot a frame
+# at least every KEEPALIVE_S (its decision, or a KEEPALIVE repeat), and a robot that hears no
+# valid frame for ROBOT_WATCHDOG_S stops by itself, so a dead radio stops every robot within
+# ROBOT_WATCHDOG_S plus one frame period.
+KEEPALIVE_S = 0.08
+ROBOT_WATCHDOG_S = 0.35
 
 
 class WireError(ValueError):
