@@ -245,7 +245,7 @@ def test_outputs_columns_report_and_claim(tmp_path):
 def test_claim_not_testable_with_one_seed(tmp_path):
     recs = [r for r in _p2_records() if r["cell"]["seed"] == 0]
     write_outputs(tmp_path, "p2-table", QUICK, recs)
-    assert "Not testable with one seed" in (tmp_path / "report.md").read_text()
+    assert "MARL-MHSA: not testable with one seed" in (tmp_path / "report.md").read_text()
 
 
 def test_p1_report_gives_the_capture_time_reduction(tmp_path):

@@ -304,7 +304,7 @@ def _claim_for(groups: dict[tuple[str, int], list[dict[str, Any]]], method: str)
         return f"Not testable: the suite ran without {method} or without a learned baseline."
     _, lo, _ = t_interval(_values(ours, "adversarial", "success_rate"))
     if lo is None:
-        return "Not testable with one seed (no interval over seeds); run with --seeds 3."
+        return f"{method}: not testable with one seed (no interval over seeds); run with --seeds 3."
     beaten, not_beaten = [], []
     for m, rs in others.items():
         _, _, hi = t_interval(_values(rs, "adversarial", "success_rate"))
