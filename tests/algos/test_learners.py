@@ -9,6 +9,7 @@ import dataclasses
 import pytest
 import torch
 
+from shoal.algos import base
 from shoal.algos.base import ALGORITHMS, EnvStep, algorithm_class, env_step, make_learner
 from shoal.algos.buffers import Batch
 from shoal.config import ConfigError, load_experiment
@@ -264,3 +265,29 @@ def test_runner_resume_mid_rollout_or_replay_ends_bitwise_equal(tmp_path, name):
     a, b = full.learner.state_dict(), resumed.learner.state_dict()
     assert resumed.env_steps == full.env_steps and resumed.learner.updates == full.learner.updates
     assert all(torch.equal(a["actor"][k], b["actor"][k]) for k in a["actor"])
+
+
+def test_every_learner_meets_the_contract_and_a_broken_one_is_refused(monkeypatch):
+
+    team = make_env("p2", num_envs=2, actions="discrete").team("pursuer")
+    for name in base.ALGORITHMS:
+        assert isinstance(base.make_learner(name, team, {}, 0, 2), base.Learner), name
+    real = base.algorithm_class("mhsa")
+
+    class NoUpdate:  # everything but update()
+        Config = real.Config
+        capabilities = real.capabilities
+        name = "broken"
+
+        def __init__(self, team, cfg, seed, num_envs):
+            self.inner = real(team, cfg, seed, num_envs)
+            self.actor, self.updates = self.inner.actor, 0
+            self.act, self.process_env_step = self.inner.act, self.inner.process_env_step
+            self.state_dict, self.load_state_dict = (
+                self.inner.state_dict,
+                self.inner.load_state_dict,
+            )
+
+    monkeypatch.setattr(base, "algorithm_class", lambda name: NoUpdate)
+    with pytest.raises(TypeError, match="does not implement the Learner contract"):
+        base.make_learner("mhsa", team, {}, 0, 2)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import copy
 import importlib
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 
@@ -73,6 +73,35 @@ class EnvStep:
         obs = torch.where(done[:, None, None], self.final_obs, self.next_obs)
         state = torch.where(done[:, None], self.final_state, self.next_state)
         return obs, state
+
+
+@runtime_checkable
+class Learner(Protocol):
+    """The learner contract in code (the module docstring gives each method's meaning);
+    :func:`make_learner` returns one and checks it. A new learner is one file implementing
+    these plus its ``Config`` and ``capabilities``, and one line in :data:`ALGORITHMS`."""
+
+    name: str
+    capabilities: Capabilities
+    actor: torch.nn.Module
+    updates: int
+
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor | None = None, explore: bool = True
+    ) -> torch.Tensor:
+        """obs [E, n, D] (and the centralized state [E, S]) -> actions [E, n] or [E, n, A]."""
+
+    def process_env_step(self, step: EnvStep) -> None:
+        """Store one batched transition (replay or rollout)."""
+
+    def update(self) -> dict[str, float]:
+        """The learning due now; its losses ({} when none)."""
+
+    def state_dict(self) -> dict:
+        """Everything a resume needs: networks, optimisers, data, RNG, counters."""
+
+    def load_state_dict(self, state: dict) -> None:
+        """Inverse of :meth:`state_dict`."""
 
 
 def env_step(
@@ -193,7 +222,7 @@ def make_learner(
     seed: int,
     num_envs: int,
     source: str = "<algo>",
-) -> Any:
+) -> Learner:
     """Build learner ``name`` for ``team`` with its validated config (ConfigError on a bad
     name, bad params or a task the algorithm does not support)."""
     if name not in ALGORITHMS:
@@ -204,13 +233,19 @@ def make_learner(
     cls = algorithm_class(name)
     check_capabilities(name, cls.capabilities, team, source)
     config = from_dict(cls.Config, params or {}, source, prefix="algo.params.")
-    return cls(team, config, seed, num_envs)
+    learner = cls(team, config, seed, num_envs)
+    if not isinstance(learner, Learner):
+        missing = [m for m in ("act", "process_env_step", "update", "actor", "updates")
+                   if not hasattr(learner, m)]  # fmt: skip
+        raise TypeError(f"algorithm {name!r} does not implement the Learner contract: {missing}")
+    return learner
 
 
 __all__ = [
     "ALGORITHMS",
     "Capabilities",
     "EnvStep",
+    "Learner",
     "attach_networks",
     "check_capabilities",
     "env_step",
