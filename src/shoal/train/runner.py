@@ -19,6 +19,7 @@ see :mod:`shoal.make`).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import fcntl
 import math
@@ -112,10 +113,12 @@ class RunLock:
         self.fd = fd
 
     def release(self) -> None:
-        """Give the lock back (closing the file drops it)."""
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
+        """Give the lock back (closing the file drops it). The descriptor is forgotten before
+        it is closed, so a Ctrl-C landing in between cannot make ``__del__`` close it (or a
+        file that reused its number) a second time."""
+        fd, self.fd = self.fd, None
+        if fd is not None:
+            os.close(fd)
 
     @property
     def held(self) -> bool:
@@ -123,7 +126,8 @@ class RunLock:
         return self.fd is not None
 
     def __del__(self) -> None:
-        self.release()
+        with contextlib.suppress(OSError):  # at interpreter exit: nothing left to report to
+            self.release()
 
 
 def _first_difference(a: Any, b: Any, key: str = "") -> str | None:
