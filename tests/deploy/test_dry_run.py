@@ -22,8 +22,16 @@ SLACK_S = 0.25  # scheduling jitter of two loops on a loaded 2-core machine, x s
 )
 def test_every_affected_robot_stops_within_the_bound(runs, tmp_path, fault):
     export = runs["discrete"][1].out_dir
+    # x5 (not the default x10): the bounds are in session seconds, so the loops' scheduling
+    # jitter on a loaded 2-core machine counts half as much
     rep = dry_run(
-        export, fault=fault, max_steps=10, fault_step=3, in_process=True, workdir=tmp_path
+        export,
+        fault=fault,
+        max_steps=10,
+        fault_step=3,
+        in_process=True,
+        workdir=tmp_path,
+        speedup=5.0,
     )
     run = rep["runs"][0]
     assert run["stderr"] == {}

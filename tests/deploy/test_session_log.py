@@ -17,13 +17,16 @@ from shoal.config import load_scenario
 from shoal.deploy.dry_run import dry_run
 from shoal.deploy.link import SerialCommandLink, UdpPoseListener
 from shoal.deploy.session_log import (
+    KEEPALIVE_FLAG,
     SessionLog,
     SessionLogExists,
     read_session_log,
+    samples_from_log,
     trajectory_from_log,
     trials_from_logs,
 )
 from shoal.deploy.virtual_robot import VirtualRobots
+from shoal.deploy.wire import Flags
 from shoal.robot.dynamics import ForwardModel, default_forward_model
 from shoal.robot.fit import DataError, fit_dynamics
 from shoal.robot.motion import B_GRID_DEG, F_GRID_HZ
@@ -41,6 +44,12 @@ def test_a_dry_run_log_replays(runs, tmp_path, capsys):
     assert main(["replay", log, "--out", str(tmp_path / "pics")]) == 0
     assert (tmp_path / "pics" / "trajectory.png").stat().st_size > 0
     assert (tmp_path / "pics" / "episode.gif").stat().st_size > 0
+    # keepalives between decisions do not cut the command intervals the refit reads
+    session = read_session_log(log)
+    assert any(f["flags"] == KEEPALIVE_FLAG == int(Flags.KEEPALIVE) for f in session.of("frame"))
+    samples = samples_from_log(session)
+    assert len(samples.v) >= 3 * 3  # three robots, most decision intervals kept
+    assert samples.dropped.get("interval", 0) == 0
     # the robots' ground-truth log replays too
     truth = trajectory_from_log(read_session_log(rep["runs"][0]["robots_log"]))
     assert truth.poses.shape[1] == 4

@@ -102,7 +102,7 @@ def test_the_robots_own_watchdog_halts_a_robot_that_stops_hearing(tmp_path):
         run_for(world, clock, 0.3)
         assert not bool(world.stopped[1])
     assert world.f[1] == pytest.approx(1.2)
-    run_for(world, clock, 0.1)  # 0.4 s > ROBOT_WATCHDOG_S without a frame
+    run_for(world, clock, 0.2)  # 0.5 s > ROBOT_WATCHDOG_S without a frame
     assert bool(world.stopped[1])
     world.close()
     link.close()

@@ -264,6 +264,12 @@ def open_port(
     return port
 
 
+def radio_capacity_hz(baudrate: int) -> float:
+    """Command frames per second the link is budgeted: 80 % of what ``baudrate`` carries in
+    COMMAND_FRAME_SIZE-byte frames (8N1: 10 bits per byte)."""
+    return 0.8 * baudrate / 10 / COMMAND_FRAME_SIZE
+
+
 class SerialCommandLink:
     """The runtime's radio link: numbered command frames, bounded in rate.
 
@@ -296,7 +302,7 @@ class SerialCommandLink:
         self.rate_hz = rate_hz
         self.burst = burst
         if link_rate_hz is None:
-            link_rate_hz = 0.8 * baudrate / 10 / COMMAND_FRAME_SIZE  # 8N1: 10 bits per byte
+            link_rate_hz = radio_capacity_hz(baudrate)
         self._clock = clock
         self._link = TokenBucket(link_rate_hz, link_burst, clock())
         self._robots: dict[int, TokenBucket] = {}

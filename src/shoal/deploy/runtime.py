@@ -49,7 +49,12 @@ import torch
 
 from shoal.config import ScenarioConfig, to_dict
 from shoal.deploy.export import load_exported_actor, manifest_scenario, onnx_session, read_manifest
-from shoal.deploy.link import SerialCommandLink, UdpEStopListener, UdpPoseListener
+from shoal.deploy.link import (
+    SerialCommandLink,
+    UdpEStopListener,
+    UdpPoseListener,
+    radio_capacity_hz,
+)
 from shoal.deploy.live import LiveView, parse_live
 from shoal.deploy.session_log import SessionLog
 from shoal.deploy.settings import DeployConfig
@@ -264,6 +269,9 @@ class Runtime:
             baudrate=cfg.baudrate,
             rate_hz=cfg.link_rate_hz * cfg.speedup,
             burst=cfg.link_burst,
+            # the radio's capacity (80 % of what the baud rate carries) in session time, as
+            # every other rate: a sped-up dry run keeps the real link's headroom
+            link_rate_hz=radio_capacity_hz(cfg.baudrate) * cfg.speedup,
             clock=self._clock,  # the link's rate budget runs on the runtime's own clock
         )
         self.poses = poses or UdpPoseListener(cfg.pose_port, cfg.pose_host, known_ids=ids)

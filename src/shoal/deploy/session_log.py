@@ -56,6 +56,7 @@ from shoal.robot.motion import DataDrivenModel
 
 FORMAT = "shoal-session"
 VERSION = 1
+KEEPALIVE_FLAG = 4  # shoal.deploy.wire.Flags.KEEPALIVE (the wire layer sits above this one)
 LOG_FORMATS = ("jsonl", "mcap")  # the file suffixes a session log can be written as
 MCAP_TOPIC = "/shoal/{kind}"
 _NUMBER = {"type": "number"}
@@ -359,7 +360,8 @@ def samples_from_log(
 ) -> LogSamples:
     """One (f, b, v, omega) per command interval of every commanded robot.
 
-    An interval runs from a frame to the robot's next frame; it is kept when both frames are
+    An interval runs from a frame to the robot's next frame (KEEPALIVE repeats of the same
+    command do not end it); it is kept when both frames are
     normal commands (no STOP/ESTOP), it lasts dt within ``dt_tolerance`` (fraction), the
     logged poses cover both ends (a sample within 3 pose periods), and neither end is within
     ``wall_margin_m`` of the pool wall (where the pool clamps the motion). v is the
@@ -374,7 +376,8 @@ def samples_from_log(
     hw, hh = (0.5 * float(p) for p in h["pool"])
     frames: dict[int, list[dict]] = defaultdict(list)
     for rec in session.of("frame"):
-        frames[int(rec["id"])].append(rec)
+        if not int(rec["flags"]) & KEEPALIVE_FLAG:  # a repeat of the command: same interval
+            frames[int(rec["id"])].append(rec)
     tracks: dict[int, list[tuple[float, float, float, float]]] = defaultdict(list)
     for rec in session.of("pose"):
         for rid, x, y, psi, q in rec["robots"]:

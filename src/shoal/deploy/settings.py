@@ -62,7 +62,7 @@ class DeployConfig(Record):
         frame costs one period, not a decision step).
     keepalive_s: a running robot that got no frame for this long gets its current command
         again, flagged KEEPALIVE (resets its watchdog, changes nothing else); below the
-        robots' own watchdog (``ROBOT_WATCHDOG_S``, 0.35 s), so a dead radio stops them
+        robots' own watchdog (``ROBOT_WATCHDOG_S``, 0.4 s), so a dead radio stops them
         within it (docs/wire.md).
     link_rate_hz / link_burst: per-robot frame budget of the serial link (normal frames).
     f_range_hz / b_max_rad: the CPG's command box: every command is clamped into it.

@@ -14,7 +14,7 @@ decision step, as in the env), integrated with the model's midpoint rule
 without a new one renews (new noise), as the env's next step would. STOP/ESTOP frames, or
 no valid frame for ``robot_timeout_s`` (the robot's own watchdog), halt the robot where it
 is; a KEEPALIVE frame (the runtime's repeat of the current command) only feeds that
-watchdog (``ROBOT_WATCHDOG_S``, 0.35 s). Poses are clamped to the pool.
+watchdog (``ROBOT_WATCHDOG_S``, 0.4 s). Poses are clamped to the pool.
 
 Episode. The first normal command starts the episode. A step ("round") starts when the
 runtime's next decision arrives (or 1.2 dt after the last one if none comes): the capture is

@@ -97,8 +97,8 @@ _KNOWN_FLAGS = int(Flags.STOP | Flags.ESTOP | Flags.KEEPALIVE)
 # at least every KEEPALIVE_S (its decision, or a KEEPALIVE repeat), and a robot that hears no
 # valid frame for ROBOT_WATCHDOG_S stops by itself, so a dead radio stops every robot within
 # ROBOT_WATCHDOG_S plus one frame period.
-KEEPALIVE_S = 0.08
-ROBOT_WATCHDOG_S = 0.35
+KEEPALIVE_S = 0.2
+ROBOT_WATCHDOG_S = 0.4
 
 
 class WireError(ValueError):
