@@ -63,6 +63,9 @@ def test_selfplay_round_writes_its_record_and_resumes(tmp_path):
         assert (out / name).stat().st_size > 0, name
     evader_cfg = json.loads((out / "round0" / "evader" / "eval.json").read_text())
     assert evader_cfg["team"] == "evader"
+    # the evader run's survival time over its training (the pursuers' run has none)
+    assert (out / "round0" / "evader" / "survival_vs_episodes.png").stat().st_size > 0
+    assert not (out / "round0" / "pursuers" / "survival_vs_episodes.png").exists()
     # the pursuers of round 0 trained against the pool; a rerun does nothing and agrees
     again = selfplay(plan, out, progress=False, log=logs.append)
     assert again == res

@@ -599,6 +599,21 @@ def _finish(runner: Runner, episodes: int | None) -> dict:
             title=f"{cfg.name}: success vs wall-clock",
             xlabel="wall-clock (s)",
         )
+        survival = [
+            {"episodes": r["episodes"], "survival_s": r["mean_episode_steps"] * runner.scenario.dt}
+            for r in rows
+            if r.get("mean_episode_steps") is not None and r.get("episodes") is not None
+        ]
+        if runner.team.name == "evader" and survival:
+            # how long the evader lasts at each periodic evaluation (P1's survival time)
+            plot_learning_curve(
+                survival,
+                runner.run_dir / "survival_vs_episodes.png",
+                x="episodes",
+                y="survival_s",
+                title=f"{cfg.name}: the evader's survival time vs training episodes",
+                ylabel="mean episode length (s): capture or time-out",
+            )
     return results
 
 
