@@ -50,7 +50,7 @@ from shoal.deploy.session_log import (
 from shoal.deploy.settings import load_deploy_config
 from shoal.env.core import check_device
 from shoal.evaluate import EvalResult, env_factory, run_episodes, team_policy
-from shoal.make import evader_names, make_env, pursuer_names
+from shoal.make import evader_names, make_env, pursuer_names, team_names
 from shoal.policies.learned import TrainedTeam, export_actor, load_policy
 from shoal.robot.dynamics import DEFAULT_TABLE
 from shoal.robot.fit import DataError, fit_dynamics, load_trials, plot_fit, save_weights
@@ -633,10 +633,10 @@ def cmd_exploit(args: argparse.Namespace) -> int:
         if not members or len(set(members)) != len(members):
             raise BadInput(f"team {args.team!r}: name each ensemble member once")
         for m in members:
-            if not Path(m).is_dir() and m not in pursuer_names():
+            if not Path(m).is_dir() and m not in team_names():
                 raise BadInput(
-                    f"team {m!r}: not a run folder nor a scripted team "
-                    f"({', '.join(pursuer_names())})"
+                    f"team {m!r}: not a run folder nor a scripted or pretrained team "
+                    f"({', '.join(team_names())})"
                 )
         team_scenario(members)  # an ensemble's run folders share one scenario
         try:

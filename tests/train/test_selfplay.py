@@ -185,13 +185,15 @@ def test_team_scenario_of_run_folders(tmp_path):
     assert team_scenario(a) == {**load_experiment("p2_mhsa").scenario_overrides, "n_pursuers": 3}
     assert team_scenario([a, "voronoi", b]) == team_scenario(a)
     assert team_scenario(["voronoi", "pronav"]) == {}
+    # the shipped pretrained team: the scenario it was trained on
+    assert team_scenario("p2_mhsa")["actions"] == "discrete"
     with pytest.raises(ValueError, match="must share one scenario"):
         team_scenario([a, c])
 
 
 def test_exploit_command_line_errors(tmp_path, capsys):
     assert main(["exploit", "nope", "--out", str(tmp_path / "x")]) == 2
-    assert "not a run folder nor a scripted team" in capsys.readouterr().err
+    assert "not a run folder nor a scripted or pretrained team" in capsys.readouterr().err
     assert main(["exploit", "voronoi", "--budget-episodes", "0", "--out", str(tmp_path)]) == 2
     assert main(["exploit", "voronoi", "--seed", "3", "3", "--out", str(tmp_path)]) == 2
     assert "distinct seeds" in capsys.readouterr().err

@@ -34,7 +34,7 @@ from shoal.config import ExperimentConfig, load_experiment, to_dict
 from shoal.evaluate import env_factory, run_episodes, team_policy
 from shoal.logs import read_metrics
 from shoal.make import PolicySpec
-from shoal.policies.learned import export_actor
+from shoal.policies.learned import export_actor, load_policy, shipped_teams
 from shoal.train.runner import Runner, finish_run, resume_runner
 from shoal.viz import plot_crossplay, plot_learning_curve
 
@@ -192,9 +192,9 @@ def _write_crossplay(
 
 
 def team_scenario(team: str | Sequence[str]) -> dict[str, Any]:
-    """The scenario overrides a team (a run folder or a scripted name) or a team ensemble
-    (several of them, one drawn per episode) plays on: the run folders' own
-    ``scenario_overrides``, which must agree; {} for scripted teams only.
+    """The scenario overrides a team (a run folder, a pretrained team's name or a scripted
+    name) or a team ensemble (several of them, one drawn per episode) plays on: the trained
+    members' own ``scenario_overrides``, which must agree; {} for scripted teams only.
 
     Raises ValueError when two run folders of an ensemble were trained on other scenarios.
     """
@@ -203,9 +203,13 @@ def team_scenario(team: str | Sequence[str]) -> dict[str, Any]:
     first = ""
     for m in members:
         run = Path(m)
-        if not run.is_dir():
+        if run.is_dir():
+            cfg = load_run_config(run)
+        elif str(m) in shipped_teams():  # a pretrained team: the config it was trained with
+            cfg = load_policy(str(m)).cfg
+        else:
             continue
-        base = json.loads(json.dumps(to_dict(load_run_config(run))))["scenario_overrides"]
+        base = json.loads(json.dumps(to_dict(cfg)))["scenario_overrides"]
         if found is None:
             found, first = base, str(run)
         elif base != found:
