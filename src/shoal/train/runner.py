@@ -19,9 +19,9 @@ see :mod:`shoal.make`).
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import fcntl
+import io
 import math
 import os
 import signal
@@ -88,46 +88,44 @@ class RunLock:
 
     The OS drops the lock when the process ends, however it ends, so a killed run leaves no
     stale lock; the file itself stays (removing it would let two trainings lock two files).
+    The lock is held through a Python file object, so a RunLock dropped without ``release``
+    closes it in the file object's own (C-level) finaliser: no ``__del__`` of ours runs
+    Python code at exit, where a late Ctrl-C would print a traceback.
     """
 
     def __init__(self, run_dir: Path) -> None:
         self.path = run_dir / LOCK_NAME
-        self.fd: int | None = None
+        self.fh: io.FileIO | None = None
 
     def acquire(self) -> None:
         """Take the lock (creating the folder and the lock file); RunFolderBusy if taken."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        fh = io.FileIO(fd, "r+", closefd=True)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            owner = os.read(fd, 32).decode(errors="replace").strip()
-            os.close(fd)
+            owner = fh.read(32).decode(errors="replace").strip()
+            fh.close()
             raise RunFolderBusy(
                 f"{self.path.parent}: another training is using this run folder"
                 + (f" (pid {owner})" if owner.isdigit() else "")
                 + "; wait for it to end, or train into another --out"
             ) from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        self.fd = fd
+        fh.truncate(0)
+        fh.write(f"{os.getpid()}\n".encode())
+        self.fh = fh
 
     def release(self) -> None:
-        """Give the lock back (closing the file drops it). The descriptor is forgotten before
-        it is closed, so a Ctrl-C landing in between cannot make ``__del__`` close it (or a
-        file that reused its number) a second time."""
-        fd, self.fd = self.fd, None
-        if fd is not None:
-            os.close(fd)
+        """Give the lock back (closing the file drops it)."""
+        fh, self.fh = self.fh, None
+        if fh is not None:
+            fh.close()
 
     @property
     def held(self) -> bool:
         """True while this object holds the lock."""
-        return self.fd is not None
-
-    def __del__(self) -> None:
-        with contextlib.suppress(OSError):  # at interpreter exit: nothing left to report to
-            self.release()
+        return self.fh is not None
 
 
 def _first_difference(a: Any, b: Any, key: str = "") -> str | None:
