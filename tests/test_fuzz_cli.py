@@ -165,8 +165,6 @@ def bad_command(draw, ws: Path):
         argv = [*base[:k], opt, value, *base[k + 2 :]]
     else:
         argv = [*base, opt, value]
-    if action.nargs == "+" and opt == "--seed":
-        argv = [*argv]
     return command, argv, value, opt
 
 

@@ -60,15 +60,19 @@ def check_metrics(run_dir: str | Path) -> None:
         )
     width = len(rows[0])
     for k, row in enumerate(rows[1:], start=2):
-        last = k == len(rows)
-        try:
-            ok = len(row) == width and all(v == "" or isinstance(float(v), float) for v in row)
-        except ValueError:
-            ok = False
-        if not ok and not last:
-            raise ValueError(
-                f"{path}: line {k} is not a row of numbers; move the file away to resume"
-            )
+        if len(row) != width or not all(v == "" or _is_number(v) for v in row):
+            if k < len(rows):  # the last row may be cut short by a kill
+                raise ValueError(
+                    f"{path}: line {k} is not a row of numbers; move the file away to resume"
+                )
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def read_metrics(run_dir: str | Path) -> list[dict[str, float]]:
