@@ -533,6 +533,7 @@ class TrainSection(Record):
         "time_limit_s": POSITIVE,
         "threads": AT_LEAST_ONE,
         "pfsp_floor": POSITIVE,
+        "live_weight": POSITIVE,
     }
 
     total_episodes: int = 3000
@@ -565,6 +566,11 @@ class TrainSection(Record):
     # pfsp's floor: the priority of a member that never wins (a member that always wins has
     # 1 + floor); larger is closer to uniform
     pfsp_floor: float = 0.1
+    # co-training: an experiment (name or YAML) whose learner trains the opponent team inside
+    # the pool while this team trains (a live member of the pool, e.g. p2_evader; replay
+    # learners only; shoal.train.live), with base weight live_weight among the pool's
+    live_opponent: str | None = None
+    live_weight: float = 1.0
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import copy
 import importlib
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, Protocol, runtime_checkable
 
 import torch
@@ -73,6 +73,14 @@ class EnvStep:
         obs = torch.where(done[:, None, None], self.final_obs, self.next_obs)
         state = torch.where(done[:, None], self.final_state, self.next_state)
         return obs, state
+
+    def rows(self, idx: torch.Tensor) -> EnvStep:
+        """The same step for the envs ``idx`` only ([E'] long): every field indexed."""
+
+        def pick(t: torch.Tensor | None) -> torch.Tensor | None:
+            return None if t is None else t.index_select(0, idx.to(t.device))
+
+        return EnvStep(**{f.name: pick(getattr(self, f.name)) for f in fields(self)})
 
 
 @runtime_checkable

@@ -21,6 +21,7 @@ one call per step instead of fourteen.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -125,6 +126,7 @@ class MixturePolicy:
             raise ValueError(f"mixture weights must be finite, >= 0 and not all 0, got {weights}")
         self.members = list(members)
         self.names = list(names)
+        self.raw = w
         self.base = (w / w.sum()).float()
         self.probs = self.base.clone()
         self.generator = generator
@@ -135,6 +137,9 @@ class MixturePolicy:
         self.games = torch.zeros(len(self.members), dtype=torch.float64)
         self.assignment: torch.Tensor | None = None  # [E] long: each slot's member
         self.groups = self._group(self.members)
+        self._name()
+
+    def _name(self) -> None:
         self.__name__ = (
             "mixture("
             + ", ".join(
@@ -142,6 +147,24 @@ class MixturePolicy:
             )
             + ")"
         )
+
+    def add_member(self, policy: Policy, weight: float, name: str) -> int:
+        """Add a member that acts alone (never stacked: it may change while it plays, as a
+        live learner does) with base ``weight``; returns its index. Add members before the
+        env first resets, so that every slot's first draw knows them."""
+        if not (math.isfinite(weight) and weight > 0):
+            raise ValueError(f"mixture member {name!r}: weight must be > 0, got {weight}")
+        self.members.append(policy)
+        self.names.append(str(name))
+        self.raw = torch.cat([self.raw, torch.tensor([float(weight)], dtype=torch.float64)])
+        self.base = (self.raw / self.raw.sum()).float()
+        self.wins = torch.cat([self.wins, self.wins.new_zeros(1)])
+        self.games = torch.cat([self.games, self.games.new_zeros(1)])
+        p = self.base.double() * ((self.win_rates() + self.floor) if self.prioritized else 1.0)
+        self.probs = (p / p.sum()).float()
+        self.groups.append(([len(self.members) - 1], None))
+        self._name()
+        return len(self.members) - 1
 
     @staticmethod
     def _group(members: Sequence[Policy]) -> list[tuple[list[int], StackedActors | None]]:

@@ -51,6 +51,7 @@ from shoal.policies.actors import actor_record
 from shoal.policies.learned import LearnedPolicy, load_policy, policy_checkpoint
 from shoal.policies.mixture import MixturePolicy
 from shoal.train.curriculum import Curriculum, apply_stage
+from shoal.train.live import LIVE_FILE, LiveOpponent
 from shoal.viz import plot_learning_curve
 
 METRIC_FIELDS = [
@@ -198,6 +199,11 @@ class Runner:
         pool = self.env.policies.get(self.team.opponent)
         if t.opponent_sampling == "pfsp" and isinstance(pool, MixturePolicy):
             pool.prioritize(floor=t.pfsp_floor)  # (a single opponent: nothing to prioritize)
+        self.live: LiveOpponent | None = None  # co-training: a learning member of the pool
+        if t.live_opponent is not None:
+            self.live = LiveOpponent(
+                self.env, self.team.opponent, t.live_opponent, t.live_weight, cfg.seed
+            )
         self.curriculum = Curriculum(self.scenario, enabled=t.curriculum)
         apply_stage(self.env, self.curriculum.stage)
         self.env.reset(seed=cfg.seed)
@@ -308,6 +314,7 @@ class Runner:
             },
             "success_window": list(self.success_window),
             "torch_rng": torch.get_rng_state(),
+            **({} if self.live is None else {"live": self.live.state_dict()}),
         }
 
     def save(self, name: str = "last.pt") -> Path:
@@ -327,6 +334,8 @@ class Runner:
             self.learner.load_state_dict(blob["algo"])
             self.curriculum.load_state_dict(blob["curriculum"])
             self.env.load_state_dict(blob["env"])
+            if self.live is not None:
+                self.live.load_state_dict(blob["live"])
         except (KeyError, RuntimeError, ValueError) as exc:
             raise CheckpointError(f"{source}: does not fit this run ({exc})") from exc
         self.state = self.env.state()
@@ -391,9 +400,11 @@ class Runner:
 
     def step(self) -> torch.Tensor:
         """One batched env step and the learning due after it. Returns done [E]."""
-        env, team, learner = self.env, self.team, self.learner
+        env, team, learner, live = self.env, self.team, self.learner, self.live
         obs = env.observations()
         actions = learner.act(obs[team.name], self.state, explore=True)
+        if live is not None:
+            live.before_step()
         next_obs, rewards, term, trunc, info = env.step({team.name: actions})
         next_state = env.state()
         learner.process_env_step(
@@ -401,6 +412,8 @@ class Runner:
                 team, obs, self.state, actions, rewards, next_obs, next_state, term, trunc, info
             )
         )
+        if live is not None:
+            live.after_step(obs, self.state, rewards, next_obs, next_state, term, trunc, info)
         self.state = next_state
         losses = learner.update()
         if not all(math.isfinite(v) for v in losses.values()):
@@ -580,6 +593,9 @@ def _finish(runner: Runner, episodes: int | None) -> dict:
             table[str(opp)] = {"error": str(exc)}
             continue
         table[str(opp)] = res.summary()
+    if runner.live is not None:
+        runner.live.export(runner.run_dir / LIVE_FILE, str(runner.run_dir))
+        results["live_opponent"] = runner.live.summary()
     rows = read_metrics(runner.run_dir)
     results["episodes_to_convergence"] = episodes_to_convergence(rows)
     write_json(runner.run_dir / "eval.json", results)
