@@ -533,7 +533,7 @@ class TrainSection(Record):
         "time_limit_s": POSITIVE,
         "threads": AT_LEAST_ONE,
         "pfsp_floor": POSITIVE,
-        "live_weight": POSITIVE,
+        "live_share": Range(0.0, 1.0, lo_open=True, hi_open=True),  # a fraction, not 0 or 1
     }
 
     total_episodes: int = 3000
@@ -568,9 +568,11 @@ class TrainSection(Record):
     pfsp_floor: float = 0.1
     # co-training: an experiment (name or YAML) whose learner trains the opponent team inside
     # the pool while this team trains (a live member of the pool, e.g. p2_evader; replay
-    # learners only; shoal.train.live), with base weight live_weight among the pool's
+    # learners only; shoal.train.live), drawn for the fraction live_share of the episodes
+    # whatever the prioritized draws give the others (a starting learner loses nearly every
+    # game: by its win rate it would almost never be drawn, and never learn)
     live_opponent: str | None = None
-    live_weight: float = 1.0
+    live_share: float = 0.25
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ def live_cfg(recipe, **train):
             TINY,
             {
                 "evader": ["flee", "random"],
-                "train": {"live_opponent": recipe, "live_weight": 2.0, **train},
+                "train": {"live_opponent": recipe, "live_share": 0.4, **train},
                 "eval": {"episodes": 4, "evaders": ["flee"]},
             },
         ),
@@ -113,20 +113,23 @@ def test_live_opponent_refuses_what_it_cannot_play(tmp_path, recipe):
         Runner(live_cfg(str(onpolicy)), tmp_path / "c", progress=False)
     with pytest.raises(ConfigError, match="nope"):
         Runner(live_cfg(str(tmp_path / "nope.yaml")), tmp_path / "d", progress=False)
-    with pytest.raises(ConfigError, match="live_weight"):
-        live_cfg(recipe, live_weight=0)
+    with pytest.raises(ConfigError, match="live_share"):
+        live_cfg(recipe, live_share=0)
 
 
 def test_added_member_is_drawn_and_counted():
     env = make_env("p2", num_envs=64, evader=["flee", "random"], actions="discrete")
     pool = env.policies["evader"]
     pool.prioritize(floor=0.1)
-    k = pool.add_member(lambda obs: torch.zeros(obs.shape[0], 1, dtype=torch.long), 2.0, "x")
+    k = pool.add_member(lambda obs: torch.zeros(obs.shape[0], 1, dtype=torch.long), 0.5, "x")
     assert k == 2 and pool.names == ["flee", "random", "x"]
     assert torch.allclose(pool.base, torch.tensor([0.25, 0.25, 0.5]))
+    with pytest.raises(ValueError, match="would reach 1"):
+        pool.add_member(lambda obs: obs, 0.5, "y")
     env.reset(seed=0)
     counts = pool.counts()
     assert counts["x"] > counts["flee"] and sum(counts.values()) == 64
     before = pool.probs.clone()
     pool.episode_end(torch.ones(64, dtype=torch.bool), torch.zeros(64, dtype=torch.bool))
     assert pool.games[2] == counts["x"] and not torch.equal(pool.probs, before)
+    assert pool.probs[2] == 0.5 and torch.isclose(pool.probs.sum(), torch.tensor(1.0))

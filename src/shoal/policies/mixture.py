@@ -127,6 +127,7 @@ class MixturePolicy:
         self.members = list(members)
         self.names = list(names)
         self.raw = w
+        self.fixed: dict[int, float] = {}  # members drawn with a fixed probability (add_member)
         self.base = (w / w.sum()).float()
         self.probs = self.base.clone()
         self.generator = generator
@@ -148,23 +149,40 @@ class MixturePolicy:
             + ")"
         )
 
-    def add_member(self, policy: Policy, weight: float, name: str) -> int:
+    def add_member(self, policy: Policy, share: float, name: str) -> int:
         """Add a member that acts alone (never stacked: it may change while it plays, as a
-        live learner does) with base ``weight``; returns its index. Add members before the
-        env first resets, so that every slot's first draw knows them."""
-        if not (math.isfinite(weight) and weight > 0):
-            raise ValueError(f"mixture member {name!r}: weight must be > 0, got {weight}")
+        live learner does) and is drawn with the fixed probability ``share`` (0 < share < 1),
+        whatever the prioritized draws give the others (they share the rest in their
+        proportions); returns its index. Add members before the env first resets, so that
+        every slot's first draw knows them."""
+        if not (math.isfinite(share) and 0.0 < share < 1.0):
+            raise ValueError(f"mixture member {name!r}: share must lie in (0, 1), got {share}")
+        if sum(self.fixed.values()) + share >= 1.0:
+            raise ValueError(f"mixture member {name!r}: the fixed shares would reach 1")
         self.members.append(policy)
         self.names.append(str(name))
-        self.raw = torch.cat([self.raw, torch.tensor([float(weight)], dtype=torch.float64)])
-        self.base = (self.raw / self.raw.sum()).float()
+        k = len(self.members) - 1
+        self.fixed[k] = float(share)
+        self.raw = torch.cat([self.raw, torch.zeros(1, dtype=torch.float64)])
         self.wins = torch.cat([self.wins, self.wins.new_zeros(1)])
         self.games = torch.cat([self.games, self.games.new_zeros(1)])
-        p = self.base.double() * ((self.win_rates() + self.floor) if self.prioritized else 1.0)
-        self.probs = (p / p.sum()).float()
-        self.groups.append(([len(self.members) - 1], None))
+        self.base = self._with_fixed(self.raw)
+        p = self.raw * ((self.win_rates() + self.floor) if self.prioritized else 1.0)
+        self.probs = self._with_fixed(p)
+        self.groups.append(([k], None))
         self._name()
-        return len(self.members) - 1
+        return k
+
+    def _with_fixed(self, priorities: torch.Tensor) -> torch.Tensor:
+        """Draw probabilities [K] float32: the fixed members' shares, the rest in proportion
+        to ``priorities`` (float64; the fixed members' entries are ignored)."""
+        p = priorities.double().clone()
+        idx = torch.tensor(list(self.fixed), dtype=torch.long)
+        share = torch.tensor(list(self.fixed.values()), dtype=torch.float64)
+        p[idx] = 0.0
+        p = p / p.sum() * (1.0 - float(share.sum()))
+        p[idx] = share
+        return p.float()
 
     @staticmethod
     def _group(members: Sequence[Policy]) -> list[tuple[list[int], StackedActors | None]]:
@@ -217,7 +235,7 @@ class MixturePolicy:
         self.games.mul_(self.decay).add_(torch.bincount(k, minlength=K).double())
         self.wins.mul_(self.decay).add_(torch.bincount(k, weights=won[done].double(), minlength=K))
         p = self.base.double() * (self.win_rates() + self.floor)
-        self.probs = (p / p.sum()).float()
+        self.probs = self._with_fixed(p) if self.fixed else (p / p.sum()).float()
 
     def _draw(self, n: int) -> torch.Tensor:
         return torch.multinomial(self.probs, n, replacement=True, generator=self.generator)

@@ -6,8 +6,9 @@ trained afterwards against the frozen team then finds what none of them did. A l
 opponent is a pool member that keeps learning against the current team: every env slot
 drawn to it plays its learner's exploring actions, and after each batched step its learner
 stores the transitions of its own slots (``EnvStep.rows``) and runs the updates due. With
-prioritized draws (``train.opponent_sampling: pfsp``) it is met more often the more it wins,
-so the team is trained where it is weakest now, not only where earlier attackers found it.
+fixed share of the episodes (``train.live_share``): by prioritized draws alone a starting
+learner, which loses nearly every game, would almost never be drawn and so never learn (seen:
+with a pool weight instead of a share, it played 1.8 % of the slots and won 1 % of its games).
 
 Only replay learners can play it: the slots it plays change every episode, so it sees a
 varying number of envs per step (a rollout buffer needs all of them). Its learner, replay and
@@ -39,7 +40,8 @@ class LiveOpponent:
     """The live pool member of ``env``'s ``team`` (the learning team's opponent).
 
     ``recipe``: the experiment (name or YAML) whose ``algo`` section trains it, with
-    ``train.team`` equal to ``team``; ``weight``: its base weight in the pool.
+    ``train.team`` equal to ``team``; ``share``: the fraction of episodes (env slots drawn)
+    it plays, fixed whatever the prioritized draws give the other members.
     Call :meth:`before_step` before and :meth:`after_step` after every ``env.step``.
     """
 
@@ -48,7 +50,7 @@ class LiveOpponent:
         env: PursuitEnv,
         team: str,
         recipe: str,
-        weight: float,
+        share: float,
         seed: int,
         source: str = "train.live_opponent",
     ) -> None:
@@ -85,7 +87,7 @@ class LiveOpponent:
             )
         self.algo = cfg.algo.name
         self.pool = pool
-        self.index = pool.add_member(self, weight, LIVE_NAME)
+        self.index = pool.add_member(self, share, LIVE_NAME)
         self.env_steps = 0  # transitions it stored (one per env slot-step it played)
         self._assignment: torch.Tensor | None = None
         self._actions: torch.Tensor | None = None

@@ -202,7 +202,7 @@ class Runner:
         self.live: LiveOpponent | None = None  # co-training: a learning member of the pool
         if t.live_opponent is not None:
             self.live = LiveOpponent(
-                self.env, self.team.opponent, t.live_opponent, t.live_weight, cfg.seed
+                self.env, self.team.opponent, t.live_opponent, t.live_share, cfg.seed
             )
         self.curriculum = Curriculum(self.scenario, enabled=t.curriculum)
         apply_stage(self.env, self.curriculum.stage)
