@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import subprocess
 import sys
 import warnings
 
@@ -459,6 +460,18 @@ def test_render_modes_refused_clearly(monkeypatch):
     monkeypatch.delenv("DISPLAY")
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     assert drawing.display_available() == (sys.platform in ("darwin", "win32"))
+
+
+def test_the_adapters_load_no_drawing_code_until_a_frame_is_drawn():
+    code = (
+        "import sys, shoal.env.pettingzoo, shoal.env.vector; "
+        "env = shoal.env.pettingzoo.parallel_env('p2', render_mode='rgb_array', seed=0); "
+        "env.reset(); before = [m for m in sys.modules if m.startswith('shoal.viz')]; "
+        "env.render(); after = [m for m in sys.modules if m.startswith('shoal.viz')]; "
+        "print(before == [], 'shoal.viz.drawing' in after)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", "True"]
 
 
 # -- per-component observation bounds ---------------------------------------------------------

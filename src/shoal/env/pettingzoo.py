@@ -71,10 +71,10 @@ import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from shoal.display import display_available
 from shoal.env.bounds import observation_bounds, state_bounds
 from shoal.env.core import Policy, PursuitEnv
 from shoal.make import make_env
-from shoal.viz.drawing import FrameRenderer, Window, display_available
 
 __all__ = ["RENDER_MODES", "ShoalParallelEnv", "parallel_env"]
 
@@ -114,8 +114,8 @@ class ShoalParallelEnv(ParallelEnv):
         self._seeds = np.random.SeedSequence(seed)  # copies draw their seeds from it
         self._first_reset = True
         self.last_seed: int | None = None
-        self._renderer: FrameRenderer | None = None
-        self._window: Window | None = None
+        self._renderer: Any = None  # a shoal.viz.drawing.FrameRenderer once render() draws
+        self._window: Any = None  # its Window (render_mode="human")
         self._trail: list[np.ndarray] = []  # positions [N, 2] of the episode so far
         self._frame_pose = np.zeros((core.n_agents, 3), np.float32)  # what render() draws
         self._frame_steps = 0
@@ -324,6 +324,8 @@ class ShoalParallelEnv(ParallelEnv):
         (``human``), or None (no ``render_mode``). Before the first reset: None."""
         if self.render_mode is None or self._first_reset:
             return None
+        from shoal.viz.drawing import FrameRenderer, Window  # noqa: PLC0415 (drawing on demand)
+
         if self._renderer is None:
             c = self.core.cfg
             self._renderer = FrameRenderer(

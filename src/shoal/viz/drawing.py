@@ -31,8 +31,6 @@ pyplot, no global backend switch) except :class:`Window`. Units are SI: m, rad.
 from __future__ import annotations
 
 import math
-import os
-import sys
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -41,6 +39,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon, Rectangle
 
+from shoal.display import display_available  # re-exported: one home, shoal.display
 from shoal.robot.spec import PROTOTYPE
 
 __all__ = [
@@ -348,18 +347,6 @@ def render_frame(
     pose = to_numpy(pose)
     renderer = FrameRenderer(n_pursuers, pose.shape[0], pool, capture_radius, size=size)
     return renderer(pose, captured=captured)
-
-
-def display_available() -> bool:
-    """Whether a GUI window can be shown: a display on Linux (``DISPLAY`` or
-    ``WAYLAND_DISPLAY`` set), always on macOS and Windows, never with an off-screen matplotlib
-    backend forced through ``MPLBACKEND``."""
-    forced = os.environ.get("MPLBACKEND", "").lower()
-    if forced in ("agg", "pdf", "ps", "svg", "cairo", "template") or forced.startswith("module://"):
-        return False
-    if sys.platform in ("darwin", "win32"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 class Window:
