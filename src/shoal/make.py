@@ -23,8 +23,7 @@ from typing import Any
 import torch
 
 from shoal.config import ScenarioConfig
-from shoal.env.core import Policy, PursuitEnv, Team
-from shoal.env.core import make_env as make_core_env
+from shoal.env.core import Policy, PursuitEnv, Team, make_core_env
 from shoal.policies.evaders import EVADERS, HOLDS_POSITION, make_evader
 from shoal.policies.learned import (
     TrainedTeam,

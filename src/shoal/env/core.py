@@ -50,7 +50,7 @@ and state are in ``info["final_observation"]`` / ``info["final_state"]``.
 
 Arguments
 ---------
-``make_env(scenario="p2", num_envs=1, device="cpu", **overrides)``: scenario is a name in
+``make_core_env(scenario="p2", num_envs=1, device="cpu", **overrides)``: scenario is a name in
 configs/ (``p1``, ``p2``), a YAML path or a :class:`ScenarioConfig`; overrides are scenario
 fields (unknown keys fail, naming the allowed ones). Either team can be played by a policy held
 by the env (:meth:`PursuitEnv.set_policy`: any callable from that team's observations to its
@@ -622,7 +622,7 @@ def check_device(device: str | torch.device) -> torch.device:
     return dev
 
 
-def make_env(
+def make_core_env(
     scenario: str | ScenarioConfig = "p2",
     num_envs: int = 1,
     device: str | torch.device = "cpu",
@@ -637,4 +637,4 @@ def make_env(
     return PursuitEnv(cfg, num_envs=num_envs, device=device)
 
 
-__all__ = ["TEAMS", "Policy", "PursuitEnv", "Team", "build_model", "check_device", "make_env"]
+__all__ = ["TEAMS", "Policy", "PursuitEnv", "Team", "build_model", "check_device", "make_core_env"]

@@ -44,7 +44,7 @@ from shoal.checkpoint import (
 )
 from shoal.config import ConfigError, ExperimentConfig, from_dict, load_scenario, load_yaml, to_dict
 from shoal.env.core import PursuitEnv
-from shoal.evaluate import EvalResult, run_episodes
+from shoal.evaluate import MAX_BATCH, EvalResult, run_episodes
 from shoal.logs import RunLogger, check_metrics, read_metrics
 from shoal.make import PolicySpec, attach, resolve_policy
 from shoal.policies.actors import actor_record
@@ -358,7 +358,7 @@ class Runner:
     ) -> EvalResult:
         """The learner's deterministic policy (or ``actor``'s, e.g. a saved checkpoint's)
         against ``opponent`` on the full task."""
-        key = (str(opponent), min(episodes, 4096))
+        key = (str(opponent), min(episodes, MAX_BATCH))
 
         def factory(n: int) -> PursuitEnv:
             if (str(opponent), n) not in self._eval_envs:
