@@ -11,6 +11,7 @@ work starts and before anything is written.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import signal
@@ -27,8 +28,10 @@ from shoal.calibrate import replace_section, run_calibration
 from shoal.checkpoint import CheckpointError, atomic_write, inside_package, write_json
 from shoal.config import (
     ConfigError,
+    ScenarioConfig,
     load_experiment,
     load_scenario,
+    load_yaml,
     parse_overrides,
 )
 from shoal.deploy.commands import (
@@ -951,6 +954,95 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _vision() -> Any:
+    """shoal.deploy.vision with OpenCV, or BadInput naming the extra."""
+    from shoal.deploy import vision  # noqa: PLC0415 (OpenCV only for shoal track)
+
+    try:
+        vision.cv2_module()
+    except ImportError as exc:
+        raise BadInput(_one_line(exc)) from None
+    return vision
+
+
+def _read_layout(vision: Any, path: str | None, scenario: ScenarioConfig) -> Any:
+    if path is None:
+        return vision.MarkerLayout.default(scenario.n_pursuers + 1, tuple(scenario.pool))
+    try:
+        return vision.MarkerLayout.from_dict(load_yaml(Path(path), path), path)
+    except (ConfigError, ValueError, OSError) as exc:
+        raise BadInput(f"--layout {path}: {_one_line(exc)}") from None
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    """The overhead tracker: synthetic frames, calibration, tracking (docs/deploy.md)."""
+    try:
+        vision = _vision()
+        scenario = load_scenario(args.scenario, _overrides(args.overrides))
+        layout = _read_layout(vision, args.layout, scenario)
+        _check_range("--rate", args.rate, 0.0, 1000.0, lo_open=True)
+        if args.action == "synth":
+            _check_range("--seconds", args.seconds, 0.0, 3600.0, lo_open=True)
+            out = Path(args.out or "runs/track-synth")
+            _writable_target(out, "--out", is_dir=True)
+            if out.is_dir() and any(out.iterdir()):
+                raise BadInput(f"--out {out}: not empty; synthetic frames go to a new folder")
+            poses = vision.simulate_poses(
+                scenario, args.seed, args.pursuers, args.evader, args.rate or 20.0, args.seconds
+            )
+            summary = vision.write_synthetic(out, poses, args.rate or 20.0, layout, seed=args.seed)
+            print(
+                f"{summary['frames']} frames of {summary['robots']} robots at "
+                f"{summary['rate_hz']:g} Hz -> {out} (truth.csv, layout.yaml)"
+            )
+            return 0
+        if args.source is None:
+            raise BadInput(f"track {args.action}: --source is required")
+        if args.action == "calibrate":
+            out = Path(args.out or "calibration.json")
+            _writable_target(out, "--out", is_dir=False)
+            t_s, gray = next(vision.frames(args.source, args.rate))
+            cal = vision.calibrate(gray, layout)
+            write_json(out, {**cal.to_dict(), "layout": layout.to_dict(), "frame_t_s": t_s})
+            print(f"calibration: rms {cal.rms_m * 1000:.2f} mm at the markers -> {out}")
+            return 0
+        if args.calibration is None:
+            raise BadInput("track run: --calibration is required (shoal track calibrate)")
+        try:
+            data = json.loads(Path(args.calibration).read_text())
+            cal = vision.Calibration.from_dict(data, args.calibration)
+        except (OSError, ValueError) as exc:
+            raise BadInput(f"--calibration {args.calibration}: {_one_line(exc)}") from None
+        send_to = parse_udp(args.send) if args.send else None
+        if args.log:
+            _writable_target(Path(args.log), "--log", is_dir=False)
+        if args.json:
+            _writable_target(Path(args.json), "--json", is_dir=False)
+        report = vision.track_source(
+            args.source,
+            layout,
+            cal,
+            rate_hz=args.rate,
+            send_to=send_to,
+            log=args.log,
+            truth=args.truth,
+        )
+    except (BadInput, ValueError, ConfigError, StopIteration) as exc:
+        return _fail(_one_line(exc) if not isinstance(exc, StopIteration) else "no frames")
+    fixes = ", ".join(f"robot {k}: {v}" for k, v in report["fixes"].items()) or "none"
+    print(f"{report['frames']} frames; fixes per robot: {fixes}")
+    if "position_error_m" in report:
+        pe, he = report["position_error_m"], report["heading_error_deg"]
+        print(
+            f"against the truth: position error median {pe['median'] * 100:.2f} cm "
+            f"(95 % {pe['p95'] * 100:.2f} cm), heading error median {he['median']:.2f} deg "
+            f"(95 % {he['p95']:.2f} deg), identity swaps {report['identity_swaps']}"
+        )
+    if args.json:
+        write_json(Path(args.json), report)
+    return 0
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     """Draw a session log with the trajectory plot and the animation."""
     log = Path(args.log)
@@ -1117,6 +1209,25 @@ def _add_deploy_parsers(sub: Any) -> None:
         help="serve a live view for Foxglove on PORT or HOST:PORT (host 127.0.0.1 by default)",
     )
     p.set_defaults(func=cmd_dry_run)
+
+    p = sub.add_parser("track", help="overhead-camera tracker: synth frames, calibrate, run")
+    p.add_argument("action", choices=("synth", "calibrate", "run"))
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="scenario fields")
+    p.add_argument("--source", help="camera index (0), video file or image folder")
+    p.add_argument("--layout", help="marker layout YAML (default: robots 0..N-1, corners 46-49)")
+    p.add_argument("--calibration", help="calibration JSON of shoal track calibrate (run)")
+    p.add_argument("--scenario", default="p2", help="scenario: pool size, robots (default p2)")
+    p.add_argument("--rate", type=float, help="frame rate, Hz (image folders: default 20)")
+    p.add_argument("--send", help="udp://HOST:PORT: send a pose packet per frame (run)")
+    p.add_argument("--log", help="JSON lines of every frame's poses (run; a new file)")
+    p.add_argument("--truth", help="truth.csv of synthetic frames: measure the errors (run)")
+    p.add_argument("--json", help="write the report to this JSON file (run)")
+    p.add_argument("--out", help="synth: frames folder; calibrate: calibration JSON")
+    p.add_argument("--seconds", type=float, default=12.0, help="synth: episode length (s)")
+    p.add_argument("--seed", type=_seed, default=0, help="synth: the episode's seed")
+    p.add_argument("--pursuers", default="voronoi", help="synth: scripted pursuers")
+    p.add_argument("--evader", default="flee", help="synth: scripted evader")
+    p.set_defaults(func=cmd_track)
 
     p = sub.add_parser("replay", help="draw a session log: trajectory.png and episode.gif")
     p.add_argument("log", help="session log (JSON lines, or MCAP for a .mcap file)")

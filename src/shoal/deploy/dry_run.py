@@ -161,8 +161,13 @@ def run_episode(
     in_process: bool = False,
     log_format: str = "jsonl",
     live: str | None = None,
+    camera: Any = None,
 ) -> dict[str, Any]:
-    """One episode: the two processes (or threads, ``in_process``), the fault, the figures."""
+    """One episode: the two processes (or threads, ``in_process``), the fault, the figures.
+    ``camera`` (in-process only): the robots' poses reach the runtime through it (see
+    :class:`shoal.deploy.virtual_robot.VirtualRobots`), e.g. a camera + tracker."""
+    if camera is not None and not in_process:
+        raise ValueError("a camera in the loop runs in process (in_process=True)")
     manifest = read_manifest(export_dir)
     scenario = manifest_scenario(manifest)
     n = scenario.n_pursuers + 1
@@ -200,6 +205,7 @@ def run_episode(
                 commanded=manifest["team"]["name"], opponent=opponent, seed=seed,
                 episode=episode, batch=batch, speedup=speedup,
                 estop_to=("127.0.0.1", estop_port), max_steps=steps, log_path=world_log,
+                camera=camera,
             )  # fmt: skip
             rc_runtime, errors = _threads(
                 world_kw, export_dir, cfg, master, world_json, duration, timeout_s

@@ -186,6 +186,7 @@ class VirtualRobots:
         linger_s: float = 0.5,
         log_path: str | Path | None = None,
         clock: Callable[[], float] = time.monotonic,
+        camera: Callable[[float, torch.Tensor, list[int]], list[RobotPose]] | None = None,
     ) -> None:
         if not 0 <= episode < batch:
             raise ValueError(f"episode {episode} is not a slot of a batch of {batch}")
@@ -237,6 +238,10 @@ class VirtualRobots:
         self.faults = faults
         self.plan = plan
         self.tracker_period = 1.0 / tracker_hz
+        # what the pose packets carry: the true poses, or what a camera + tracker make of them
+        # (camera(t_s, poses [N, 3], wire ids in slot order) -> RobotPose list, e.g.
+        # shoal.deploy.vision.CameraTracker); the session log keeps the truth either way
+        self.camera = camera
         self.linger_s = linger_s
         self._clock = clock
         self.t0 = clock()
@@ -484,7 +489,8 @@ class VirtualRobots:
         pose = self.poses_at(now)
         fault = self.plan.kind if self.fault_t is not None and now >= self.fault_t else "none"
         robots = [RobotPose(rid, *map(float, pose[self.slot[rid]])) for rid in self.ids]
-        packet = PosePacket(seq=self.seq % (1 << 32), t_s=now, robots=tuple(robots))
+        seen = robots if self.camera is None else self.camera(now, pose, list(self.ids))
+        packet = PosePacket(seq=self.seq % (1 << 32), t_s=now, robots=tuple(seen))
         self.seq += 1
         if self.log is not None:
             rows = [[r.id, r.x, r.y, r.heading, r.quality] for r in robots]
@@ -494,7 +500,7 @@ class VirtualRobots:
             return
         if fault == "stale-pose":
             packet = PosePacket(
-                seq=packet.seq, t_s=now, robots=tuple(r for r in robots if r.id != self.victim)
+                seq=packet.seq, t_s=now, robots=tuple(r for r in seen if r.id != self.victim)
             )
         data = bytearray(encode_poses(packet))
         if fault == "corrupt-frames" or self.rng.random() < self.faults.corrupt:
