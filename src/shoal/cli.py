@@ -43,6 +43,7 @@ from shoal.deploy.commands import (
     run_virtual_robots,
 )
 from shoal.deploy.export import ExportError, export_run, manifest_scenario, read_manifest
+from shoal.deploy.identify import identify
 from shoal.deploy.live import parse_live
 from shoal.deploy.session_log import (
     LOG_FORMATS,
@@ -522,7 +523,24 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
                 _writable_target(Path(path), opt, is_dir=False)
         _check_positive("--hidden", args.hidden)
         _check_positive("--iters", args.iters)
-        if args.from_log:  # logged (f, b) and pose-differenced velocities (docs/deploy.md)
+        identified: list[dict[str, Any]] = []
+        if args.from_log:  # the lag and the noise first: they need no F_s refit
+            for log in args.from_log:  # the lag and the noise, per log
+                try:
+                    ident = identify(read_session_log(log))
+                except ValueError as exc:
+                    print(f"{log}: no lag / noise estimate ({_one_line(exc)})")
+                    continue
+                identified.append({"log": str(log), **ident})
+                lo, hi = ident["lag_s_ci"]
+                print(
+                    f"{log}: lag {ident['lag_s']:.3f} s [{lo:.3f}, {hi:.3f}], sigma_v "
+                    f"{ident['sigma_v']:.4f} m/s [{ident['sigma_v_ci'][0]:.4f}, "
+                    f"{ident['sigma_v_ci'][1]:.4f}], sigma_omega {ident['sigma_omega']:.4f} "
+                    f"rad/s [{ident['sigma_omega_ci'][0]:.4f}, {ident['sigma_omega_ci'][1]:.4f}]"
+                    f" ({ident['intervals']} intervals, 95 % bootstrap)"
+                )
+            # logged (f, b) and pose-differenced velocities (docs/deploy.md)
             trials, log_report = trials_from_logs(args.from_log)
             data = Path(f"{len(args.from_log)} session log(s)")
             print(
@@ -556,7 +574,7 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
     save_weights(result, out)
     print(f"weights -> {out} (simulate it with: dynamics_weights={out})")
     if args.report:
-        write_json(Path(args.report), rep)
+        write_json(Path(args.report), {**rep, **({"identified": identified} if identified else {})})
         print(f"report  -> {args.report}")
     if args.plot:
         plot_fit(result, trials, args.plot)
@@ -841,6 +859,7 @@ def cmd_virtual_robot(args: argparse.Namespace) -> int:
         _check_range("--episode", args.episode, 0, args.batch - 1)
         _check_range("--speedup", args.speedup, 0.1, 100)
         _check_range("--tracker-hz", args.tracker_hz, 0, 1000, lo_open=True)
+        _check_range("--lag", args.lag, 0, 5)
         for opt in ("drop", "corrupt", "corrupt_commands"):
             _check_range(f"--{opt.replace('_', '-')}", getattr(args, opt), 0, 1)
         _check_range("--delay", args.delay, 0, 60)
@@ -881,6 +900,7 @@ def cmd_virtual_robot(args: argparse.Namespace) -> int:
         estop_to=estop_to,
         max_steps=args.max_steps,
         log_path=args.log,
+        lag_s=args.lag,
     )
     print(
         f"episode ended ({result['ended_by']}): captured {result['captured']}, "
@@ -910,6 +930,7 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
         except (ValueError, CheckpointError) as exc:
             raise BadInput(f"--evader {args.evader}: {_one_line(exc)}") from None
         _check_range("--speedup", args.speedup, 0.1, 100)
+        _check_range("--lag", args.lag, 0, 5)
         _check_range("--fault-step", args.fault_step, 0)
         _check_range("--max-steps", args.max_steps, 1)
         if args.live is not None:
@@ -932,6 +953,7 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
             workdir=args.workdir,
             log_format=args.log_format,
             live=args.live,
+            lag_s=args.lag,
         )
     except (BadInput, CheckpointError, ConfigError, ExportError, RuntimeError, ValueError) as exc:
         return _fail(_one_line(exc))
@@ -1171,6 +1193,7 @@ def _add_deploy_parsers(sub: Any) -> None:
     p.add_argument("--batch", type=int, default=1, help="spawn batch size (as shoal eval)")
     p.add_argument("--speedup", type=float, default=1.0, help="faster than real time")
     p.add_argument("--tracker-hz", type=float, default=20.0, help="pose rate (session Hz)")
+    p.add_argument("--lag", type=float, default=0.0, help="command-response lag of the fish (s)")
     p.add_argument("--drop", type=float, default=0.0, help="drop pose datagrams (prob.)")
     p.add_argument("--delay", type=float, default=0.0, help="delay pose datagrams (s)")
     p.add_argument("--corrupt", type=float, default=0.0, help="corrupt pose datagrams (prob.)")
@@ -1194,6 +1217,7 @@ def _add_deploy_parsers(sub: Any) -> None:
     p.add_argument("--episodes", type=int, default=1, help="episodes (spawns as shoal eval)")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--speedup", type=float, default=10.0, help="x real time (default 10)")
+    p.add_argument("--lag", type=float, default=0.0, help="the virtual fish's response lag (s)")
     p.add_argument("--fault-step", type=int, default=4, help="decision step of the fault")
     p.add_argument("--evader", default="flee", help="scripted opponent (default flee)")
     p.add_argument("--max-steps", type=int, help="episode length (default the scenario's)")

@@ -162,6 +162,7 @@ def run_episode(
     log_format: str = "jsonl",
     live: str | None = None,
     camera: Any = None,
+    lag_s: float = 0.0,
 ) -> dict[str, Any]:
     """One episode: the two processes (or threads, ``in_process``), the fault, the figures.
     ``camera`` (in-process only): the robots' poses reach the runtime through it (see
@@ -205,7 +206,7 @@ def run_episode(
                 commanded=manifest["team"]["name"], opponent=opponent, seed=seed,
                 episode=episode, batch=batch, speedup=speedup,
                 estop_to=("127.0.0.1", estop_port), max_steps=steps, log_path=world_log,
-                camera=camera,
+                camera=camera, lag_s=lag_s,
             )  # fmt: skip
             rc_runtime, errors = _threads(
                 world_kw, export_dir, cfg, master, world_json, duration, timeout_s
@@ -229,6 +230,7 @@ def run_episode(
                 "--result", str(world_json),
                 "--hold", "30",
                 "--log", str(world_log),
+                "--lag", str(lag_s),
             )  # fmt: skip
             runtime_cmd = _cli(
                 "deploy",
@@ -301,6 +303,7 @@ def dry_run(
     in_process: bool = False,
     log_format: str = "jsonl",
     live: str | None = None,
+    lag_s: float = 0.0,
 ) -> dict[str, Any]:
     """Play ``episodes`` dry-run episodes of ``policy`` (a run or an export folder) with
     ``fault`` injected in each; the report (see the module docstring). ``in_process`` runs
@@ -329,6 +332,7 @@ def dry_run(
             in_process=in_process,
             log_format=log_format,
             live=live,
+            lag_s=lag_s,
         )  # fmt: skip
         for k in range(episodes)
     ]

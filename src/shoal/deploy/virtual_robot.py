@@ -10,7 +10,9 @@ It also plays the team the runtime does not command (the evader: a scripted one 
 Motion. Each robot follows its latest command: on every accepted frame its motion restarts
 from where it is, at the command's F_s velocities with a fresh noise draw (one draw per
 decision step, as in the env), integrated with the model's midpoint rule
-(:func:`shoal.robot.motion.unicycle`) over the time since; a command held for 1.2 steps
+(:func:`shoal.robot.motion.unicycle`) over the time since (with ``lag_s`` > 0 the new velocities
+are reached through a first-order lag of that time constant, as a real fish settles into a
+new beat, from the velocities it had); a command held for 1.2 steps
 without a new one renews (new noise), as the env's next step would. STOP/ESTOP frames, or
 no valid frame for ``robot_timeout_s`` (the robot's own watchdog), halt the robot where it
 is; a KEEPALIVE frame (the runtime's repeat of the current command) only feeds that
@@ -187,6 +189,7 @@ class VirtualRobots:
         log_path: str | Path | None = None,
         clock: Callable[[], float] = time.monotonic,
         camera: Callable[[float, torch.Tensor, list[int]], list[RobotPose]] | None = None,
+        lag_s: float = 0.0,
     ) -> None:
         if not 0 <= episode < batch:
             raise ValueError(f"episode {episode} is not a slot of a batch of {batch}")
@@ -228,6 +231,13 @@ class VirtualRobots:
         self.t_start = torch.zeros(self.N, dtype=torch.float64)
         self.v = torch.zeros(self.N)
         self.w = torch.zeros(self.N)
+        # command-response lag: a new command's (v, omega) is approached from the robot's
+        # current ones with this first-order time constant (s; 0: at once, the env's rule)
+        if not (math.isfinite(lag_s) and lag_s >= 0):
+            raise ValueError(f"lag_s must be a number >= 0, got {lag_s}")
+        self.lag_s = float(lag_s)
+        self.v0 = torch.zeros(self.N)  # the velocities each robot's motion started from
+        self.w0 = torch.zeros(self.N)
         self.f = torch.zeros(self.N, dtype=torch.float64)
         self.b = torch.zeros(self.N, dtype=torch.float64)
         self.stopped = torch.ones(self.N, dtype=torch.bool)
@@ -302,6 +312,7 @@ class VirtualRobots:
             "dt": self.dt,
             "speedup": self.speedup,
             "fault": self.plan.kind,
+            "lag_s": self.lag_s,
             "factors": {
                 str(k): [float(self.limits.speed_factor[k]), float(self.limits.yaw_factor[k])]
                 for k in range(self.N)
@@ -317,10 +328,42 @@ class VirtualRobots:
     def poses_at(self, t: float) -> torch.Tensor:
         """Every robot's pose [N, 3] at session time t (clamped to the pool)."""
         tau = (t - self.t_start).clamp(min=0.0).float()
-        pose = unicycle(self.start, self.v, self.w, tau)
+        if self.lag_s > 0:
+            pose = self._lagged(tau)
+        else:
+            pose = unicycle(self.start, self.v, self.w, tau)
         pose[:, 0].clamp_(-self.half[0], self.half[0])
         pose[:, 1].clamp_(-self.half[1], self.half[1])
         return pose
+
+    LAG_SUBSTEPS = 32  # midpoint sub-steps of the lagged motion over one interval
+
+    def _lagged(self, tau: torch.Tensor) -> torch.Tensor:
+        """Poses [N, 3] after ``tau`` [N] s of motion whose velocities relax from (v0, w0) to
+        (v, w) with time constant ``lag_s``: the heading in closed form, the position by
+        midpoint sub-steps."""
+        L = self.lag_s
+        k = self.LAG_SUBSTEPS
+        s = tau[:, None] * (torch.arange(k) + 0.5) / k  # [N, k] midpoints
+        decay = torch.exp(-s / L)
+        v = self.v[:, None] + (self.v0 - self.v)[:, None] * decay
+        psi = (
+            self.start[:, 2:3] + self.w[:, None] * s + (self.w0 - self.w)[:, None] * L * (1 - decay)
+        )
+        h = tau[:, None] / k
+        x = self.start[:, 0] + (v * torch.cos(psi) * h).sum(1)
+        y = self.start[:, 1] + (v * torch.sin(psi) * h).sum(1)
+        d = torch.exp(-tau / L)
+        heading = self.start[:, 2] + self.w * tau + (self.w0 - self.w) * L * (1 - d)
+        return torch.stack([x, y, torch.remainder(heading + math.pi, 2 * math.pi) - math.pi], 1)
+
+    def velocities_at(self, t: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every robot's actual (v m/s, omega rad/s) [N] at session time t."""
+        if self.lag_s <= 0:
+            return self.v.clone(), self.w.clone()
+        tau = (t - self.t_start).clamp(min=0.0).float()
+        d = torch.exp(-tau / self.lag_s)
+        return self.v + (self.v0 - self.v) * d, self.w + (self.w0 - self.w) * d
 
     def _restart(self, rows: torch.Tensor, t: float, pose: torch.Tensor | None = None) -> None:
         """Restart the motion of robots ``rows`` [N] bool at time t: from their pose then, at
@@ -332,6 +375,11 @@ class VirtualRobots:
         if self.opp_holds:
             halt[self.opp_team.agents] = True
         v, w = v.masked_fill(halt, 0.0), w.masked_fill(halt, 0.0)
+        if self.lag_s > 0:  # the new motion starts from the velocities the robot has now
+            v_now, w_now = self.velocities_at(t)
+            stop = rows & self.stopped  # a halted robot stops at once (no coasting)
+            self.v0 = torch.where(rows, v_now.masked_fill(stop, 0.0), self.v0)
+            self.w0 = torch.where(rows, w_now.masked_fill(stop, 0.0), self.w0)
         self.start = torch.where(rows[:, None], pose, self.start)
         self.t_start = torch.where(rows, torch.tensor(t, dtype=torch.float64), self.t_start)
         self.v = torch.where(rows, v, self.v)

@@ -1,0 +1,71 @@
+"""Sim-to-real identification: a dry run of a virtual fish with a known lag and noise, and the
+estimate from its session log (docs/deploy.md, "Lag and noise from a log")."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from shoal.config import load_scenario
+from shoal.deploy.dry_run import dry_run
+from shoal.deploy.identify import identify
+from shoal.deploy.session_log import read_session_log
+from shoal.deploy.virtual_robot import PtyPort, VirtualRobots
+
+
+def _log(tmp_path, lag_s, seed=0):
+    rep = dry_run(
+        "p2_mhsa", max_steps=120, in_process=True, workdir=tmp_path / f"w{lag_s}", speedup=5.0,
+        lag_s=lag_s, seed=seed,
+    )  # fmt: skip
+    return read_session_log(rep["runs"][0]["robots_log"])
+
+
+@pytest.mark.parametrize("lag_s", [0.0, 0.2])
+def test_lag_and_noise_are_recovered_from_one_dry_run_log(tmp_path, lag_s):
+    session = _log(tmp_path, lag_s)
+    assert session.header["lag_s"] == lag_s
+    est = identify(session, boot=50)
+    if lag_s == 0:
+        assert est["lag_s"] < 0.03
+    else:
+        assert abs(est["lag_s"] - lag_s) <= 0.2 * lag_s
+    scen = load_scenario("p2")
+    assert abs(est["sigma_v"] - scen.sigma_v) <= 0.3 * scen.sigma_v
+    assert abs(est["sigma_omega"] - scen.sigma_omega) <= 0.3 * scen.sigma_omega
+    lo, hi = est["sigma_v_ci"]
+    assert lo <= est["sigma_v"] <= hi and est["intervals"] >= 10
+
+
+def test_a_lagged_fish_settles_into_its_command_exponentially():
+    master, _ = PtyPort.open()
+    world = VirtualRobots(
+        load_scenario("p2", {"sigma_v": 0.0, "sigma_omega": 0.0}), {1: 0, 2: 1, 3: 2, 4: 3},
+        ("127.0.0.1", 9), master, lag_s=0.3, clock=lambda: 0.0,
+    )  # fmt: skip
+    try:
+        rows = torch.tensor([True, False, False, False])
+        world.f[0], world.b[0], world.stopped[0] = 1.0, 0.3, False
+        world._restart(rows, 0.0)
+        target = float(world.v[0])
+        assert target > 0 and float(world.velocities_at(0.0)[0][0]) == 0.0  # from rest
+        v = float(world.velocities_at(0.3)[0][0])
+        assert math.isclose(v, target * (1 - math.exp(-1.0)), rel_tol=1e-5)
+        p0, p1 = world.poses_at(0.0), world.poses_at(0.3)
+        moved = float(torch.hypot(*(p1[0, :2] - p0[0, :2])))
+        expected = target * (0.3 - 0.3 * (1 - math.exp(-1.0)))  # v * (t - L (1 - e^(-t/L)))
+        assert math.isclose(moved, expected, rel_tol=0.02)
+        with pytest.raises(ValueError, match="lag_s"):
+            VirtualRobots(load_scenario("p2"), {1: 0, 2: 1, 3: 2, 4: 3}, ("127.0.0.1", 9),
+                          master, lag_s=-1.0)  # fmt: skip
+    finally:
+        master.close()
+
+
+def test_too_short_a_log_is_refused(tmp_path):
+    session = _log(tmp_path, 0.1)
+    session.records["frame"] = session.of("frame")[:5]  # a few commands only
+    with pytest.raises(ValueError, match="at least 10 clean command intervals"):
+        identify(session)
