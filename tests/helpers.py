@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from shoal.config import load_experiment
+from shoal.config import deep_merge, load_experiment
 from shoal.evaluate import env_factory, run_episodes
 from shoal.policies import make_pursuers
 from shoal.train.runner import Runner
@@ -78,3 +78,41 @@ def wide_net_success(
         progress=False,
     )
     return learned.success_rate, rand.success_rate
+
+
+# A tiny training run (seconds): the flagship's config with small nets, envs and episodes.
+TINY = {
+    "scenario_overrides": {
+        "actions": "discrete",
+        "max_steps": 15,
+        "curriculum": {"window": 4, "threshold": 0.1},
+    },
+    "train": {
+        "num_envs": 4,
+        "eval_every": 8,
+        "eval_episodes": 4,
+        "total_episodes": 100000,
+    },
+    "algo": {
+        "params": {
+            "hidden": 16,
+            "heads": 2,
+            "warmup_steps": 48,
+            "batch_size": 32,
+            "buffer_size": 4000,
+        }
+    },
+}
+
+
+def tiny(**extra):
+    return load_experiment(None, deep_merge(TINY, extra) if extra else TINY)
+
+
+def params(trainer):
+    sd = trainer.learner.state_dict()
+    return {
+        f"{net}.{k}": v
+        for net in ("actor", "critic", "target_actor", "target_critic")
+        for k, v in sd[net].items()
+    }

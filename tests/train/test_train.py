@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import params, tiny
 from shoal.checkpoint import CheckpointError, load_checkpoint
-from shoal.config import ConfigError, deep_merge, load_experiment
+from shoal.config import ConfigError, load_experiment
 from shoal.env.pettingzoo import parallel_env
 from shoal.evaluate import env_factory, run_episodes
 from shoal.policies import make_pursuers
@@ -23,42 +24,6 @@ from shoal.train.runner import (
     finish_run,
     resume_runner,
 )
-
-TINY = {
-    "scenario_overrides": {
-        "actions": "discrete",
-        "max_steps": 15,
-        "curriculum": {"window": 4, "threshold": 0.1},
-    },
-    "train": {
-        "num_envs": 4,
-        "eval_every": 8,
-        "eval_episodes": 4,
-        "total_episodes": 100000,
-    },
-    "algo": {
-        "params": {
-            "hidden": 16,
-            "heads": 2,
-            "warmup_steps": 48,
-            "batch_size": 32,
-            "buffer_size": 4000,
-        }
-    },
-}
-
-
-def tiny(**extra):
-    return load_experiment(None, deep_merge(TINY, extra) if extra else TINY)
-
-
-def params(trainer):
-    sd = trainer.learner.state_dict()
-    return {
-        f"{net}.{k}": v
-        for net in ("actor", "critic", "target_actor", "target_critic")
-        for k, v in sd[net].items()
-    }
 
 
 @pytest.mark.parametrize("evader", ["flee", "random"])

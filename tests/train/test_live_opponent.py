@@ -3,8 +3,8 @@
 import pytest
 import torch
 import yaml
-from tests.train.test_train import TINY, params
 
+from helpers import TINY, params
 from shoal.config import ConfigError, deep_merge, load_experiment
 from shoal.make import make_env
 from shoal.train.live import LIVE_FILE
