@@ -60,6 +60,16 @@ def _ray() -> None:
     assert issubclass(ray.exceptions.RayTaskError, Exception)
 
 
+def _vision() -> None:
+    cv2 = importlib.import_module("cv2")  # what shoal.deploy.vision calls
+    aruco = cv2.aruco
+    for name in ("ArucoDetector", "DetectorParameters", "getPredefinedDictionary",
+                 "generateImageMarker"):  # fmt: skip
+        assert callable(getattr(aruco, name)), name
+    for name in ("findHomography", "getPerspectiveTransform", "warpPerspective", "VideoCapture"):
+        assert callable(getattr(cv2, name)), name
+
+
 def _dev() -> None:
     importlib.import_module("pytest").main  # noqa: B018
     importlib.import_module("importlinter")
@@ -72,6 +82,7 @@ ENTRY_POINTS: dict[str, Callable[[], None]] = {
     "torchrl": _torchrl,
     "deploy": _deploy,
     "ray": _ray,
+    "vision": _vision,
     "dev": _dev,
 }
 
