@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from shoal.deploy.session_log import KEEPALIVE_FLAG, Session
+from shoal.deploy.session_log import Session, commands_and_tracks
 
 LAG_GRID_S = np.concatenate([[0.0], np.geomspace(0.01, 1.0, 60)])  # candidate lags (s)
 
@@ -61,15 +61,7 @@ def _intervals(
     factors = h.get("factors", {})
     dt = float(h["dt"])
     hw, hh = (0.5 * float(p) for p in h["pool"])
-    frames: dict[int, list[dict]] = defaultdict(list)
-    for rec in session.of("frame"):
-        if not int(rec["flags"]) & KEEPALIVE_FLAG:
-            frames[int(rec["id"])].append(rec)
-    tracks: dict[int, list[tuple[float, float, float, float]]] = defaultdict(list)
-    for rec in session.of("pose"):
-        for rid, x, y, psi, q in rec["robots"]:
-            if q > 0:
-                tracks[int(rid)].append((float(rec["t"]), float(x), float(y), float(psi)))
+    frames, tracks = commands_and_tracks(session)
     out: list[_Interval] = []
     dropped: dict[str, int] = defaultdict(int)
     for rid, fr in frames.items():

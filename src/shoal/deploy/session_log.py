@@ -355,6 +355,23 @@ class LogSamples:
     dropped: dict[str, int]
 
 
+def commands_and_tracks(
+    session: Session,
+) -> tuple[dict[int, list[dict]], dict[int, list[tuple[float, float, float, float]]]]:
+    """Per robot id: its command frames in order (KEEPALIVE repeats left out: they continue
+    the command they repeat), and its pose samples (t, x, y, psi) with a fix (quality > 0)."""
+    frames: dict[int, list[dict]] = defaultdict(list)
+    for rec in session.of("frame"):
+        if not int(rec["flags"]) & KEEPALIVE_FLAG:  # a repeat of the command: same interval
+            frames[int(rec["id"])].append(rec)
+    tracks: dict[int, list[tuple[float, float, float, float]]] = defaultdict(list)
+    for rec in session.of("pose"):
+        for rid, x, y, psi, q in rec["robots"]:
+            if q > 0:
+                tracks[int(rid)].append((rec["t"], x, y, psi))
+    return frames, tracks
+
+
 def samples_from_log(
     session: Session, *, dt_tolerance: float = 0.2, wall_margin_m: float = 0.05
 ) -> LogSamples:
@@ -374,15 +391,7 @@ def samples_from_log(
     factors = h.get("factors", {})
     dt = float(h["dt"])
     hw, hh = (0.5 * float(p) for p in h["pool"])
-    frames: dict[int, list[dict]] = defaultdict(list)
-    for rec in session.of("frame"):
-        if not int(rec["flags"]) & KEEPALIVE_FLAG:  # a repeat of the command: same interval
-            frames[int(rec["id"])].append(rec)
-    tracks: dict[int, list[tuple[float, float, float, float]]] = defaultdict(list)
-    for rec in session.of("pose"):
-        for rid, x, y, psi, q in rec["robots"]:
-            if q > 0:
-                tracks[int(rid)].append((rec["t"], x, y, psi))
+    frames, tracks = commands_and_tracks(session)
     out = LogSamples([], [], [], [], defaultdict(int))
     for rid, fr in frames.items():
         if len(tracks[rid]) < 2:
