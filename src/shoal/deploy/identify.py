@@ -56,12 +56,8 @@ class _Interval:
 def _intervals(
     session: Session, min_samples: int = 5, wall_margin_m: float = 0.05
 ) -> tuple[list[_Interval], dict[str, int]]:
-    h = session.header
-    slots = {int(k): int(v) for k, v in h["robots"].items()}
-    factors = h.get("factors", {})
-    dt = float(h["dt"])
-    hw, hh = (0.5 * float(p) for p in h["pool"])
-    frames, tracks = commands_and_tracks(session)
+    log = commands_and_tracks(session)
+    frames, tracks, dt, (hw, hh) = log.frames, log.tracks, log.dt, log.half
     out: list[_Interval] = []
     dropped: dict[str, int] = defaultdict(int)
     for rid, fr in frames.items():
@@ -69,7 +65,7 @@ def _intervals(
             continue
         arr = np.asarray(sorted(tracks[rid]), dtype=np.float64)
         ts, xy, psi = arr[:, 0], arr[:, 1:3], np.unwrap(arr[:, 3])
-        sv, sw = factors.get(str(slots.get(rid, 0)), (1.0, 1.0))
+        sv, sw = log.factor(rid)
         last_end = None
         for a, b in zip(fr, fr[1:], strict=False):
             if a["flags"] or b["flags"] or a["f"] <= 0:

@@ -355,11 +355,29 @@ class LogSamples:
     dropped: dict[str, int]
 
 
-def commands_and_tracks(
-    session: Session,
-) -> tuple[dict[int, list[dict]], dict[int, list[tuple[float, float, float, float]]]]:
-    """Per robot id: its command frames in order (KEEPALIVE repeats left out: they continue
-    the command they repeat), and its pose samples (t, x, y, psi) with a fix (quality > 0)."""
+@dataclass
+class CommandLog:
+    """What the F_s refit and the identification read from a session log: per robot id its
+    command frames in order (KEEPALIVE repeats left out: they continue the command they
+    repeat) and its pose samples (t, x, y, psi) with a fix (quality > 0); the decision period
+    ``dt`` (s), the pool's half-extents (m) and each robot's (speed, yaw) factors."""
+
+    frames: dict[int, list[dict]]
+    tracks: dict[int, list[tuple[float, float, float, float]]]
+    dt: float
+    half: tuple[float, float]
+    slots: dict[int, int]
+    factors: dict[str, Any]
+
+    def factor(self, rid: int) -> tuple[float, float]:
+        """Robot ``rid``'s (speed factor, yaw factor) (1, 1 when the header has none)."""
+        sv, sw = self.factors.get(str(self.slots.get(rid, 0)), (1.0, 1.0))
+        return float(sv), float(sw)
+
+
+def commands_and_tracks(session: Session) -> CommandLog:
+    """The :class:`CommandLog` of ``session``."""
+    h = session.header
     frames: dict[int, list[dict]] = defaultdict(list)
     for rec in session.of("frame"):
         if not int(rec["flags"]) & KEEPALIVE_FLAG:  # a repeat of the command: same interval
@@ -369,7 +387,15 @@ def commands_and_tracks(
         for rid, x, y, psi, q in rec["robots"]:
             if q > 0:
                 tracks[int(rid)].append((rec["t"], x, y, psi))
-    return frames, tracks
+    hw, hh = (0.5 * float(p) for p in h["pool"])
+    return CommandLog(
+        frames=frames,
+        tracks=tracks,
+        dt=float(h["dt"]),
+        half=(hw, hh),
+        slots={int(k): int(v) for k, v in h["robots"].items()},
+        factors=h.get("factors", {}),
+    )
 
 
 def samples_from_log(
@@ -386,12 +412,8 @@ def samples_from_log(
     over it; both are divided by the robot's speed / yaw factor so the fit is of the nominal
     fish (factor 1, what F_s models).
     """
-    h = session.header
-    slots = {int(k): int(v) for k, v in h["robots"].items()}
-    factors = h.get("factors", {})
-    dt = float(h["dt"])
-    hw, hh = (0.5 * float(p) for p in h["pool"])
-    frames, tracks = commands_and_tracks(session)
+    log = commands_and_tracks(session)
+    frames, tracks, dt, (hw, hh) = log.frames, log.tracks, log.dt, log.half
     out = LogSamples([], [], [], [], defaultdict(int))
     for rid, fr in frames.items():
         if len(tracks[rid]) < 2:
@@ -400,7 +422,7 @@ def samples_from_log(
         ts, ps = arr[:, 0], arr[:, 1:].copy()
         ps[:, 2] = np.unwrap(ps[:, 2])
         gap = 3 * float(np.median(np.diff(ts))) if len(ts) > 2 else dt
-        sv, sw = factors.get(str(slots.get(rid, 0)), (1.0, 1.0))
+        sv, sw = log.factor(rid)
         for a, b in zip(fr, fr[1:], strict=False):
             span = b["t"] - a["t"]
             if a["flags"] or b["flags"] or a["f"] <= 0:
