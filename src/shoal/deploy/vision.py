@@ -26,6 +26,7 @@ so the whole chain can be tested without a camera. User documentation: docs/depl
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Iterator, Sequence
@@ -34,8 +35,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from shoal.deploy.wire import RobotPose
+from shoal.make import make_env
 
 CORNER_INSET_M = 0.15  # the calibration markers' centres, this far inside each pool corner
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -438,8 +441,6 @@ def simulate_poses(
     """One simulated episode's poses [T, N, 3] sampled at ``rate_hz`` for ``seconds``: the
     scripted teams play it at the scenario's decision rate and the poses in between are
     interpolated (linearly, heading along the shorter turn)."""
-    from shoal.make import make_env  # noqa: PLC0415 (the env only for synthetic frames)
-
     env = make_env(scenario, num_envs=1, evader=evader, pursuers=pursuers)
     env.reset(seed=seed)
     dt = float(env.cfg.dt)
@@ -472,8 +473,6 @@ def write_synthetic(
 ) -> dict[str, Any]:
     """Render ``poses`` [T, N, 3] (robot k has wire id k) as ``out/frame_<k>.png``, with
     ``out/truth.csv`` (t_s, id, x, y, psi) and ``out/layout.yaml``; returns a summary."""
-    import yaml  # noqa: PLC0415
-
     cv2 = cv2_module()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -526,14 +525,12 @@ def track_source(
     errors. Returns the report: frames, fixes per robot, and with truth the median and 95th
     percentile position (m) and heading (deg) errors and the identity swaps (a robot reported
     nearer another robot's true position than 0.2 m from its own)."""
-    import json  # noqa: PLC0415
-
     table = read_truth(truth) if truth is not None else None
     if log is not None and Path(log).exists():
         raise ValueError(f"{log}: exists; a tracker log is never overwritten (name a new file)")
     sender = None
     if send_to is not None:
-        from shoal.deploy.link import UdpSender  # noqa: PLC0415 (sockets only when sending)
+        from shoal.deploy.link import UdpSender  # noqa: PLC0415 (extra deploy: pyserial)
 
         sender = UdpSender(send_to[1], send_to[0])
     tracker = Tracker(layout, calibration, alpha=alpha, beta=beta)
