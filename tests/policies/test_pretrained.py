@@ -4,6 +4,7 @@ a policy without a learner, and it catches the evaders its figures say."""
 from __future__ import annotations
 
 import pytest
+import torch
 
 from shoal.checkpoint import load_checkpoint
 from shoal.cli import main
@@ -23,6 +24,10 @@ def test_the_flagship_team_ships_as_a_policy_without_its_learner():
     figures = blob["figures"]
     assert figures["train_episodes"] == team.cfg.train.total_episodes
     assert set(figures["capture_rate"]) >= set(team.cfg.eval.evaders)
+    # "flagship" names the same team
+    assert "flagship" in team_names() and teams["flagship"] == teams["p2_mhsa"]
+    other = load_policy("flagship")
+    assert all(torch.equal(other.weights[k], team.weights[k]) for k in team.weights)
 
 
 def test_the_pretrained_team_plays_where_a_team_is_named():

@@ -34,11 +34,17 @@ def shipped_evaders() -> dict[str, Path]:
 TEAMS_DIR = DATA_DIR / "teams"
 
 
+# other names of shipped teams: ``flagship`` is the flagship recipe's team, whatever its name
+TEAM_ALIASES = {"flagship": "p2_mhsa"}
+
+
 def shipped_teams() -> dict[str, Path]:
     """The pretrained pursuer teams shipped with the package, by name (``p2_mhsa``: the
-    flagship recipe, seed 0): every ``policies/data/teams/<name>.pt``, a team file
-    (:func:`export_team`) that :func:`load_policy` reads wherever a run folder is named."""
-    return {p.stem: p for p in sorted(TEAMS_DIR.glob("*.pt"))}
+    flagship recipe, seed 0, also named ``flagship``): every
+    ``policies/data/teams/<name>.pt``, a team file (:func:`export_team`) that
+    :func:`load_policy` reads wherever a run folder is named."""
+    teams = {p.stem: p for p in sorted(TEAMS_DIR.glob("*.pt"))}
+    return {**teams, **{a: teams[t] for a, t in TEAM_ALIASES.items() if t in teams}}
 
 
 class LearnedPolicy:
