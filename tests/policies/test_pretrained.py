@@ -24,10 +24,27 @@ def test_the_flagship_team_ships_as_a_policy_without_its_learner():
     figures = blob["figures"]
     assert figures["train_episodes"] == team.cfg.train.total_episodes
     assert set(figures["capture_rate"]) >= set(team.cfg.eval.evaders)
-    # "flagship" names the same team
-    assert "flagship" in team_names() and teams["flagship"] == teams["p2_mhsa"]
-    other = load_policy("flagship")
-    assert all(torch.equal(other.weights[k], team.weights[k]) for k in team.weights)
+
+
+def test_the_co_trained_team_ships_as_the_flagship():
+    teams = shipped_teams()
+    assert "flagship" in team_names() and teams["flagship"] == teams["p2_mhsa_cotrain"]
+    team, alias = load_policy("p2_mhsa_cotrain"), load_policy("flagship")
+    assert all(torch.equal(alias.weights[k], team.weights[k]) for k in team.weights)
+    assert team.cfg.name == "p2_mhsa_cotrain" and team.cfg.train.live_opponent == "p2_evader"
+    figures = load_checkpoint(teams["p2_mhsa_cotrain"])["figures"]
+    assert figures["train_episodes"] >= team.cfg.train.total_episodes
+    assert set(figures["capture_rate"]) >= set(team.cfg.eval.evaders)
+    assert min(figures["capture_rate"].values()) >= 0.95  # every shipped evader, flee, sampling
+    res = run_episodes(  # and it plays as its figures say (seeded)
+        env_factory(team.cfg.scenario, team.cfg.scenario_overrides, evader="adversarial_14"),
+        team_policy("flagship", "pursuer"),
+        64,
+        seed=5,
+        record=False,
+        progress=False,
+    )
+    assert res.success_rate >= 0.95
 
 
 def test_the_pretrained_team_plays_where_a_team_is_named():

@@ -34,13 +34,14 @@ def shipped_evaders() -> dict[str, Path]:
 TEAMS_DIR = DATA_DIR / "teams"
 
 
-# other names of shipped teams: ``flagship`` is the flagship recipe's team, whatever its name
-TEAM_ALIASES = {"flagship": "p2_mhsa"}
+# other names of shipped teams: ``flagship`` is the most robust shipped team (co-trained)
+TEAM_ALIASES = {"flagship": "p2_mhsa_cotrain"}
 
 
 def shipped_teams() -> dict[str, Path]:
     """The pretrained pursuer teams shipped with the package, by name (``p2_mhsa``: the
-    flagship recipe, seed 0, also named ``flagship``): every
+    main job's recipe, seed 0; ``p2_mhsa_cotrain``: the co-trained recipe, seed 6, also named
+    ``flagship``): every
     ``policies/data/teams/<name>.pt``, a team file (:func:`export_team`) that
     :func:`load_policy` reads wherever a run folder is named."""
     teams = {p.stem: p for p in sorted(TEAMS_DIR.glob("*.pt"))}
