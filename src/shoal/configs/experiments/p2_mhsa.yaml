@@ -13,6 +13,8 @@
 # 20-33 % at 1.6M; five generations (seed 2, never tuned on), worst of two MARL-MHSA
 # attackers: 94 % at 0.4M, 74 % at 0.8M, 44.2 % at 1.6M, 42.4 % at 3.2M (one attacker);
 # a MAPPO attacker 86.8 % at 1.6M (docs/robustness.md, "Exploitability as a curve").
+# The co-trained variant p2_mhsa_cotrain (a live attacker trained inside this pool, about
+# twice the training) holds 82.2 / 80.6 % at 1.6M; its seed-6 team ships as `flagship`.
 # Learned teams overfit the evaders they met, so every shipped one is in the pool, and unseen
 # evaders are measured by `shoal exploit` and against benchmarks/heldout_evaders/.
 name: p2_mhsa
