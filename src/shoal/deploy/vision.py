@@ -26,6 +26,7 @@ so the whole chain can be tested without a camera. User documentation: docs/depl
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -135,14 +136,19 @@ def _dictionary(name: str) -> Any:
     return cv2.aruco.getPredefinedDictionary(code)
 
 
-def detect(gray: np.ndarray, layout: MarkerLayout) -> dict[int, np.ndarray]:
-    """Every marker of ``layout``'s dictionary seen in ``gray`` [H, W] uint8: id -> its four
-    corners [4, 2] in pixels (top-left, top-right, bottom-right, bottom-left of the marker)."""
+@functools.lru_cache(maxsize=8)
+def _detector(dictionary: str) -> Any:
+    """One ArUco detector per dictionary (sub-pixel corners), built once, not per frame."""
     cv2 = cv2_module()
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-    detector = cv2.aruco.ArucoDetector(_dictionary(layout.dictionary), params)
-    corners, ids, _ = detector.detectMarkers(gray)
+    return cv2.aruco.ArucoDetector(_dictionary(dictionary), params)
+
+
+def detect(gray: np.ndarray, layout: MarkerLayout) -> dict[int, np.ndarray]:
+    """Every marker of ``layout``'s dictionary seen in ``gray`` [H, W] uint8: id -> its four
+    corners [4, 2] in pixels (top-left, top-right, bottom-right, bottom-left of the marker)."""
+    corners, ids, _ = _detector(layout.dictionary).detectMarkers(gray)
     if ids is None:
         return {}
     pairs = zip(ids.ravel(), corners, strict=True)
