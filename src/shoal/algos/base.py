@@ -20,7 +20,7 @@ from __future__ import annotations
 import copy
 import importlib
 from dataclasses import dataclass, fields
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import torch
 
@@ -181,6 +181,104 @@ def load_learner_state(
     algo.updates = int(state["updates"])
 
 
+class _DataLearner:
+    """The checkpoint shared by both learner families: the parts of :data:`STATE_PARTS` (or
+    the subclass's ``PARTS``), its integer ``COUNTERS`` and its data (``DATA``: the replay or
+    the rollout)."""
+
+    PARTS: ClassVar[tuple[str, ...]] = STATE_PARTS
+    COUNTERS: ClassVar[tuple[str, ...]] = ()
+    DATA: ClassVar[str] = ""
+
+    def state_dict(self) -> dict:
+        """Networks, optimisers, RNG, counters and the data held."""
+        counters = {k: getattr(self, k) for k in self.COUNTERS}
+        data = getattr(self, self.DATA).state_dict()
+        return {**learner_state(self, self.PARTS), **counters, self.DATA: data}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Inverse of :meth:`state_dict`."""
+        load_learner_state(self, state, self.PARTS)
+        for k in self.COUNTERS:
+            setattr(self, k, int(state[k]))
+        getattr(self, self.DATA).load_state_dict(state[self.DATA])
+
+
+class ReplayLearner(_DataLearner):
+    """Base of the off-policy learners (MARL-MHSA, AC, MADDPG, QMIX): a
+    :class:`~shoal.algos.buffers.Replay` in ``self.replay`` does the storing, the warm-up and
+    the update schedule; a subclass builds its networks and the replay in ``__init__`` and
+    gives :meth:`explore` (the exploring action after the warm-up) and :meth:`learn` (one
+    gradient step on a batch). Its file holds only that maths."""
+
+    DATA = "replay"
+    replay: Any  # shoal.algos.buffers.Replay
+    actor: torch.nn.Module
+
+    @torch.no_grad()
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor | None = None, explore: bool = True
+    ) -> torch.Tensor:
+        """obs [E, n, D] -> actions [E, n] (discrete) or [E, n, A] in [-1, 1]: the actor's
+        most likely action without ``explore``; uniform random ones while the replay warms
+        up; :meth:`explore`'s after."""
+        if not explore:
+            return self.actor.mode(obs)
+        if self.replay.warming_up:
+            return self.replay.random_actions(obs)
+        return self.explore(obs)
+
+    def explore(self, obs: torch.Tensor) -> torch.Tensor:
+        """The exploring action for obs [E, n, D] once the replay is warm."""
+        raise NotImplementedError
+
+    def process_env_step(self, step: EnvStep) -> None:
+        """Store the step in the replay buffer (time-outs bootstrap, see ``Replay``)."""
+        self.replay.store(step)
+
+    def update(self) -> dict[str, float]:
+        """The gradient updates due after the last step ({} while warming up)."""
+        return self.replay.update(self.learn)
+
+    def learn(self, batch: Any) -> dict[str, float]:
+        """One gradient step on a replay ``Batch``; returns the losses."""
+        raise NotImplementedError
+
+
+class RolloutLearner(_DataLearner):
+    """Base of the on-policy learners (MAPPO, COMA): a
+    :class:`~shoal.algos.buffers.RolloutBuffer` in ``self.rollout`` holds T consecutive
+    steps; actions are sampled from the stochastic actor; :meth:`learn` runs on the full
+    rollout, which is then cleared."""
+
+    DATA = "rollout"
+    rollout: Any  # shoal.algos.buffers.RolloutBuffer
+    actor: torch.nn.Module
+    gen: torch.Generator
+
+    @torch.no_grad()
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor | None = None, explore: bool = True
+    ) -> torch.Tensor:
+        """obs [E, n, D] -> actions [E, n] or [E, n, A]: sampled from pi (``explore``), else
+        the most likely action."""
+        if not explore:
+            return self.actor.mode(obs)
+        return self.actor.sample(obs, self.gen)[0]
+
+    def process_env_step(self, step: EnvStep) -> None:
+        """Append the step to the rollout (its bootstrap state where the episode ended)."""
+        self.rollout.add_step(step)
+
+    def update(self) -> dict[str, float]:
+        """{} until the rollout is full; then :meth:`learn` on it, and the rollout cleared."""
+        return self.rollout.update(self.learn)
+
+    def learn(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
+        """The updates on a full rollout ({name: [T, E, ...]}); returns the losses."""
+        raise NotImplementedError
+
+
 ALGORITHMS = {
     "mhsa": ("shoal.algos.mhsa", "MARLMHSA"),
     "mhsa-p2": ("shoal.algos.mhsa_p2", "MARLMHSAP2"),
@@ -254,6 +352,8 @@ __all__ = [
     "Capabilities",
     "EnvStep",
     "Learner",
+    "ReplayLearner",
+    "RolloutLearner",
     "attach_networks",
     "check_capabilities",
     "env_step",

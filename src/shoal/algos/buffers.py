@@ -37,6 +37,29 @@ class Batch:
     done: torch.Tensor  # [B] float, 1 where the episode terminated (not on time-outs)
 
 
+def transition_fields(
+    lead: tuple[int, ...],
+    n_agents: int,
+    obs_dim: int,
+    state_dim: int,
+    action_shape: tuple[int, ...],
+    discrete: bool,
+) -> dict[str, torch.Tensor]:
+    """Zeroed storage of one team's transitions with leading dims ``lead`` (L...): obs and
+    next_obs [L..., n, D], state and next_state [L..., S], actions [L..., n] long (discrete)
+    or [L..., n, A] float, rewards [L..., n]."""
+    P = n_agents
+    act_dtype = torch.long if discrete else torch.float32
+    return {
+        "obs": torch.zeros(*lead, P, obs_dim),
+        "state": torch.zeros(*lead, state_dim),
+        "actions": torch.zeros(*lead, P, *action_shape, dtype=act_dtype),
+        "rewards": torch.zeros(*lead, P),
+        "next_obs": torch.zeros(*lead, P, obs_dim),
+        "next_state": torch.zeros(*lead, state_dim),
+    }
+
+
 class ReplayBuffer:
     """A ring buffer of fixed capacity, filled E transitions at a time."""
 
@@ -54,18 +77,9 @@ class ReplayBuffer:
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1, got {capacity}")
         self.capacity = capacity
-        P = n_agents
-        self.data = {
-            "obs": torch.zeros(capacity, P, obs_dim),
-            "state": torch.zeros(capacity, state_dim),
-            "actions": torch.zeros(
-                capacity, P, *action_shape, dtype=torch.long if discrete else torch.float32
-            ),
-            "rewards": torch.zeros(capacity, P),
-            "next_obs": torch.zeros(capacity, P, obs_dim),
-            "next_state": torch.zeros(capacity, state_dim),
-            "done": torch.zeros(capacity),
-        }
+        lead = (capacity,)
+        self.data = transition_fields(lead, n_agents, obs_dim, state_dim, action_shape, discrete)
+        self.data["done"] = torch.zeros(lead)
         self.pos = 0
         self.size = 0
 
@@ -253,21 +267,26 @@ class RolloutBuffer:
     ) -> None:
         if steps < 1 or num_envs < 1:
             raise ValueError(f"rollout needs steps >= 1 and num_envs >= 1, got {steps}, {num_envs}")
-        T, E, P = steps, num_envs, n_agents
-        self.steps, self.num_envs = T, E
-        self.data = {
-            "obs": torch.zeros(T, E, P, obs_dim),
-            "state": torch.zeros(T, E, state_dim),
-            "actions": torch.zeros(
-                T, E, P, *action_shape, dtype=torch.long if discrete else torch.float32
-            ),
-            "rewards": torch.zeros(T, E, P),
-            "next_obs": torch.zeros(T, E, P, obs_dim),
-            "next_state": torch.zeros(T, E, state_dim),
-            "terminated": torch.zeros(T, E),
-            "truncated": torch.zeros(T, E),
-        }
+        self.steps, self.num_envs = steps, num_envs
+        lead = (steps, num_envs)
+        self.data = transition_fields(lead, n_agents, obs_dim, state_dim, action_shape, discrete)
+        self.data["terminated"] = torch.zeros(lead)
+        self.data["truncated"] = torch.zeros(lead)
         self.pos = 0
+
+    @classmethod
+    def for_team(cls, team: Team, steps: int, num_envs: int, discrete: bool) -> RolloutBuffer:
+        """A rollout of ``steps`` x ``num_envs`` for ``team``'s sizes (``discrete``: actions
+        stored as indices)."""
+        return cls(
+            steps,
+            num_envs,
+            team.n_agents,
+            team.obs_dim,
+            team.state_dim,
+            team.action_shape,
+            discrete,
+        )
 
     def __len__(self) -> int:
         """Batched env steps held (0 .. T)."""

@@ -61,8 +61,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shoal.algos.base import Capabilities, EnvStep, learner_state, load_learner_state
+from shoal.algos.base import Capabilities, RolloutLearner
 from shoal.algos.buffers import RolloutBuffer
+from shoal.algos.nets import gradient_step
 from shoal.env.core import Team
 from shoal.policies.actors import Actor, mlp
 
@@ -134,7 +135,7 @@ class COMACritic(nn.Module):
         return self.net(x)
 
 
-class COMA:
+class COMA(RolloutLearner):
     """COMA learner for one team (shared actor, one centralized counterfactual critic)."""
 
     name = "coma"
@@ -187,35 +188,7 @@ class COMA:
         self.gen = torch.Generator().manual_seed(seed + 1)
         self.updates = 0  # gradient steps (critic steps and actor steps)
         self.critic_steps = 0
-        self.rollout = RolloutBuffer(
-            cfg.rollout_steps,
-            num_envs,
-            team.n_agents,
-            team.obs_dim,
-            team.state_dim,
-            team.action_shape,
-            True,
-        )
-
-    # -- acting -------------------------------------------------------------------------------
-
-    @torch.no_grad()
-    def act(
-        self, obs: torch.Tensor, state: torch.Tensor | None = None, explore: bool = True
-    ) -> torch.Tensor:
-        """obs [E, n, D] -> actions [E, n]: sampled from pi (``explore``), else the most
-        likely one."""
-        if not explore:
-            return self.actor.mode(obs)
-        return self.actor.sample(obs, self.gen)[0]
-
-    def process_env_step(self, step: EnvStep) -> None:
-        """Append the step to the rollout (its bootstrap state where the episode ended)."""
-        self.rollout.add_step(step)
-
-    def update(self) -> dict[str, float]:
-        """{} until the rollout is full; then the critic and actor steps, rollout cleared."""
-        return self.rollout.update(self.learn)
+        self.rollout = RolloutBuffer.for_team(team, cfg.rollout_steps, num_envs, True)
 
     # -- learning -----------------------------------------------------------------------------
 
@@ -264,10 +237,7 @@ class COMA:
                 q_all = self.critic(state[idx], obs[idx], actions[idx])
                 q = q_all.gather(-1, actions[idx][..., None]).squeeze(-1)
                 critic_loss = F.mse_loss(q, G[idx])
-                self.critic_opt.zero_grad(set_to_none=True)
-                critic_loss.backward()
-                nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip)
-                self.critic_opt.step()
+                gradient_step(self.critic_opt, critic_loss, self.critic.parameters(), c.grad_clip)
                 self.critic_steps += 1
                 self.updates += 1
                 if self.critic_steps % c.target_update_interval == 0:
@@ -283,10 +253,7 @@ class COMA:
         logp = logp_all.gather(-1, actions[..., None]).squeeze(-1)
         entropy = -(probs * logp_all).sum(-1).mean()
         actor_loss = -(logp * adv).mean() - c.entropy_coef * entropy
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
-        self.actor_opt.step()
+        gradient_step(self.actor_opt, actor_loss, self.actor.parameters(), c.grad_clip)
         self.updates += 1
         return {
             "critic_loss": critic_loss.item(),
@@ -298,17 +265,4 @@ class COMA:
     # -- checkpointing ------------------------------------------------------------------------
 
     PARTS = ("actor", "critic", "target_critic", "actor_opt", "critic_opt")
-
-    def state_dict(self) -> dict:
-        """Networks, optimisers, RNG, step counts and the rollout held."""
-        return {
-            **learner_state(self, self.PARTS),
-            "critic_steps": self.critic_steps,
-            "rollout": self.rollout.state_dict(),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        """Inverse of :meth:`state_dict`."""
-        load_learner_state(self, state, self.PARTS)
-        self.critic_steps = int(state["critic_steps"])
-        self.rollout.load_state_dict(state["rollout"])
+    COUNTERS = ("critic_steps",)

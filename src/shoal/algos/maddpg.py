@@ -46,15 +46,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shoal.algos.base import (
-    Capabilities,
-    EnvStep,
-    attach_networks,
-    learner_state,
-    load_learner_state,
-)
+from shoal.algos.base import Capabilities, ReplayLearner, attach_networks
 from shoal.algos.buffers import Batch, Replay, ReplaySettings
-from shoal.algos.nets import one_hot_or_value, soft_update
+from shoal.algos.nets import gradient_step, one_hot_or_value, soft_update
 from shoal.config import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, UNIT, Range
 from shoal.env.core import Team
 from shoal.policies.actors import BatchedMLP, MADDPGActor
@@ -103,7 +97,7 @@ class CentralCritics(nn.Module):
         return self.net(x.transpose(0, 1)).squeeze(-1).transpose(0, 1)
 
 
-class MADDPG:
+class MADDPG(ReplayLearner):
     """MADDPG learner for one team (separate parameters per agent)."""
 
     name = "maddpg"
@@ -172,17 +166,9 @@ class MADDPG:
         frac = min(1.0, self.updates / c.noise_decay_updates)
         return c.noise_std + frac * (c.noise_final - c.noise_std)
 
-    @torch.no_grad()
-    def act(
-        self, obs: torch.Tensor, state: torch.Tensor | None = None, explore: bool = True
-    ) -> torch.Tensor:
-        """obs [E, n, D] -> actions [E, n] (discrete) or [E, n, A] in [-1, 1]; random while
-        the replay warms up, exploration noise after, the deterministic action without
-        ``explore``."""
-        if not explore:
-            return self.actor.mode(obs)
-        if self.replay.warming_up:
-            return self.replay.random_actions(obs)
+    def explore(self, obs: torch.Tensor) -> torch.Tensor:
+        """The actor's action with exploration: Gumbel noise on the logits (discrete) or
+        Gaussian noise of std :meth:`noise_std` on tanh(u), clipped to [-1, 1]."""
         u = self.actor(obs)
         if self.spec.discrete:
             return (u + gumbel(u, self.gen)).argmax(-1)
@@ -223,14 +209,6 @@ class MADDPG:
         eye = torch.eye(N, dtype=torch.bool, device=own.device)[None, :, :, None]
         return torch.where(eye, own[:, None], batch_actions[:, None])
 
-    def process_env_step(self, step: EnvStep) -> None:
-        """Store the step in the replay buffer (time-outs bootstrap, see :class:`Replay`)."""
-        self.replay.store(step)
-
-    def update(self) -> dict[str, float]:
-        """The gradient updates due after the last step ({} while warming up)."""
-        return self.replay.update(self.learn)
-
     def learn(self, batch: Batch) -> dict[str, float]:
         """One critic and one actor step for every agent on ``batch``; soft target updates."""
         c = self.cfg
@@ -239,19 +217,25 @@ class MADDPG:
         y = self.critic_target(batch)
         q = self.critic(batch.state, a_batch)
         critic_loss = F.mse_loss(q, y)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        clip_grad_per_agent(list(self.critic.parameters()), c.grad_clip)
-        self.critic_opt.step()
+        gradient_step(
+            self.critic_opt,
+            critic_loss,
+            self.critic.parameters(),
+            c.grad_clip,
+            clip=clip_grad_per_agent,
+        )
 
         own, u = self.policy_action(self.actor, batch.obs, True)
         q_pi = self.critic(batch.state, self.masked_joint_actions(a_batch, own))  # [B, N]
         reg = (u**2).mean(-1)
         actor_loss = (-q_pi + c.action_reg * reg).mean(0).sum()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        clip_grad_per_agent(list(self.actor.parameters()), c.grad_clip)
-        self.actor_opt.step()
+        gradient_step(
+            self.actor_opt,
+            actor_loss,
+            self.actor.parameters(),
+            c.grad_clip,
+            clip=clip_grad_per_agent,
+        )
         self.critic_opt.zero_grad(set_to_none=True)  # drop the actor loss's critic grads
 
         soft_update(self.target_critic, self.critic, c.tau)
@@ -263,14 +247,3 @@ class MADDPG:
             "q_mean": q.mean().item(),
             "noise_std": self.noise_std(),
         }
-
-    # -- checkpointing ------------------------------------------------------------------------
-
-    def state_dict(self) -> dict:
-        """Networks, optimisers, RNG, update count and the replay data."""
-        return {**learner_state(self), "replay": self.replay.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        """Inverse of :meth:`state_dict`."""
-        load_learner_state(self, state)
-        self.replay.load_state_dict(state["replay"])

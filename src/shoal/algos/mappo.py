@@ -61,8 +61,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shoal.algos.base import Capabilities, EnvStep, learner_state, load_learner_state
+from shoal.algos.base import Capabilities, RolloutLearner
 from shoal.algos.buffers import RolloutBuffer
+from shoal.algos.nets import gradient_step
 from shoal.env.core import Team
 from shoal.policies.actors import LOG_STD_MAX, LOG_STD_MIN, Actor, mlp
 
@@ -171,7 +172,7 @@ class ValueNorm(nn.Module):
         return x * std + mean
 
 
-class MAPPO:
+class MAPPO(RolloutLearner):
     """MAPPO learner for one team (one actor shared by its agents, one centralized value)."""
 
     name = "mappo"
@@ -226,35 +227,7 @@ class MAPPO:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, eps=1e-5)
         self.gen = torch.Generator().manual_seed(seed + 1)
         self.updates = 0
-        self.rollout = RolloutBuffer(
-            cfg.rollout_steps,
-            num_envs,
-            team.n_agents,
-            team.obs_dim,
-            team.state_dim,
-            team.action_shape,
-            team.discrete,
-        )
-
-    # -- acting -------------------------------------------------------------------------------
-
-    @torch.no_grad()
-    def act(
-        self, obs: torch.Tensor, state: torch.Tensor | None = None, explore: bool = True
-    ) -> torch.Tensor:
-        """obs [E, n, D] -> actions [E, n] or [E, n, A]: sampled from pi (``explore``), else
-        the most likely action."""
-        if not explore:
-            return self.actor.mode(obs)
-        return self.actor.sample(obs, self.gen)[0]
-
-    def process_env_step(self, step: EnvStep) -> None:
-        """Append the step to the rollout (its bootstrap state where the episode ended)."""
-        self.rollout.add_step(step)
-
-    def update(self) -> dict[str, float]:
-        """{} until the rollout is full; then the PPO epochs on it, and the rollout cleared."""
-        return self.rollout.update(self.learn)
+        self.rollout = RolloutBuffer.for_team(team, cfg.rollout_steps, num_envs, team.discrete)
 
     # -- learning -----------------------------------------------------------------------------
 
@@ -310,17 +283,11 @@ class MAPPO:
                 logp, entropy = log_prob_and_entropy(self.actor, obs[idx], actions[idx])
                 policy_loss = clipped_policy_loss(logp, logp_old[idx], adv[idx], c.clip)
                 actor_loss = policy_loss - c.entropy_coef * entropy.mean()
-                self.actor_opt.zero_grad(set_to_none=True)
-                actor_loss.backward()
-                nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
-                self.actor_opt.step()
+                gradient_step(self.actor_opt, actor_loss, self.actor.parameters(), c.grad_clip)
 
                 v = self.critic(state[idx])
                 critic_loss = clipped_value_loss(v, v_old[idx], target[idx], c.value_clip)
-                self.critic_opt.zero_grad(set_to_none=True)
-                critic_loss.backward()
-                nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip)
-                self.critic_opt.step()
+                gradient_step(self.critic_opt, critic_loss, self.critic.parameters(), c.grad_clip)
                 self.updates += 1
                 with torch.no_grad():
                     log_ratio = logp - logp_old[idx]
@@ -336,12 +303,3 @@ class MAPPO:
     # -- checkpointing ------------------------------------------------------------------------
 
     PARTS = ("actor", "critic", "value_norm", "actor_opt", "critic_opt")
-
-    def state_dict(self) -> dict:
-        """Networks, value statistics, optimisers, RNG, update count and the rollout held."""
-        return {**learner_state(self, self.PARTS), "rollout": self.rollout.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        """Inverse of :meth:`state_dict`."""
-        load_learner_state(self, state, self.PARTS)
-        self.rollout.load_state_dict(state["rollout"])

@@ -40,15 +40,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shoal.algos.base import (
-    Capabilities,
-    EnvStep,
-    attach_networks,
-    learner_state,
-    load_learner_state,
-)
+from shoal.algos.base import Capabilities, ReplayLearner, attach_networks
 from shoal.algos.buffers import Batch, Replay, ReplaySettings
-from shoal.algos.nets import one_hot_or_value, soft_update
+from shoal.algos.nets import gradient_step, one_hot_or_value, soft_update
 from shoal.config import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, UNIT, Range
 from shoal.env.core import Team
 from shoal.policies.actors import Actor, ObsEncoder, mlp
@@ -163,7 +157,40 @@ class AttentionCritic(nn.Module):
         return self.head(feats).squeeze(-1)
 
 
-class MARLMHSA:
+@dataclass(frozen=True)
+class AttentionSettings(ReplaySettings):
+    """The hyper-parameters both attention learners (``mhsa`` and ``mhsa-p2``) take, with the
+    replay settings of :class:`ReplaySettings`."""
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "hidden": AT_LEAST_ONE,
+        "heads": AT_LEAST_ONE,
+        "attn_reg": NON_NEGATIVE,
+        "gamma": UNIT,
+        "tau": Range(0.0, 1.0, lo_open=True),
+        "lr_actor": POSITIVE,
+        "lr_critic": POSITIVE,
+        "grad_clip": POSITIVE,
+        "reward_scale": POSITIVE,
+    }
+
+    hidden: int = 64
+    heads: int = 4
+    attn_reg: float = 1e-3  # lambda: the attention regulariser's weight
+    gamma: float = 0.95
+    tau: float = 0.01
+    lr_actor: float = 1e-3
+    lr_critic: float = 1e-3
+    grad_clip: float = 10.0
+    reward_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.hidden % self.heads:
+            raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+
+
+class MARLMHSA(ReplayLearner):
     """MARL-MHSA learner for one team (parameters shared across its agents)."""
 
     name = "mhsa"
@@ -173,41 +200,16 @@ class MARLMHSA:
     critic_cls = AttentionCritic
 
     @dataclass(frozen=True)
-    class Config(ReplaySettings):
-        """Hyper-parameters (and the replay settings of :class:`ReplaySettings`)."""
+    class Config(AttentionSettings):
+        """Hyper-parameters (those of :class:`AttentionSettings` and the entropy term's)."""
 
         RANGES: ClassVar[dict[str, Range]] = {
-            "hidden": AT_LEAST_ONE,
-            "heads": AT_LEAST_ONE,
-            "attn_reg": NON_NEGATIVE,
-            "gamma": UNIT,
-            "tau": Range(0.0, 1.0, lo_open=True),
-            "lr_actor": POSITIVE,
-            "lr_critic": POSITIVE,
             "alpha": NON_NEGATIVE,
-            "grad_clip": POSITIVE,
             "baseline_samples": AT_LEAST_ONE,
-            "reward_scale": POSITIVE,
         }
 
-        hidden: int = 64
-        heads: int = 4
-        attn_reg: float = 1e-3  # lambda, attention-logit regularisation
-        gamma: float = 0.95
-        tau: float = 0.01
-        lr_actor: float = 1e-3
-        lr_critic: float = 1e-3
         alpha: float = 0.02  # entropy temperature
-        grad_clip: float = 10.0
         baseline_samples: int = 8  # continuous actions: samples of the sampled baseline
-        reward_scale: float = 1.0
-
-        def __post_init__(self) -> None:
-            super().__post_init__()
-            if self.hidden % self.heads:
-                raise ValueError(
-                    f"hidden ({self.hidden}) must be divisible by heads ({self.heads})"
-                )
 
     def __init__(self, team: Team, cfg: Config, seed: int = 0, num_envs: int = 1) -> None:
         self.spec = team
@@ -224,25 +226,9 @@ class MARLMHSA:
 
     # -- acting -------------------------------------------------------------------------------
 
-    @torch.no_grad()
-    def act(
-        self, obs: torch.Tensor, state: torch.Tensor | None = None, explore: bool = True
-    ) -> torch.Tensor:
-        """obs [E, n, D] -> actions [E, n] (discrete) or [E, n, A] in [-1, 1]; random while
-        the replay warms up (``explore``), the most likely action without ``explore``."""
-        if not explore:
-            return self.actor.mode(obs)
-        if self.replay.warming_up:
-            return self.replay.random_actions(obs)
+    def explore(self, obs: torch.Tensor) -> torch.Tensor:
+        """A sample of the stochastic actor for obs [E, n, D]."""
         return self.actor.sample(obs, self.gen)[0]
-
-    def process_env_step(self, step: EnvStep) -> None:
-        """Store the step in the replay buffer (time-outs bootstrap, see :class:`Replay`)."""
-        self.replay.store(step)
-
-    def update(self) -> dict[str, float]:
-        """The gradient updates due after the last step ({} while warming up)."""
-        return self.replay.update(self.learn)
 
     # -- learning -----------------------------------------------------------------------------
 
@@ -274,10 +260,9 @@ class MARLMHSA:
         y = self.critic_target(batch)
         q, _, reg = self.critic(batch.obs, batch.actions)
         critic_loss = F.mse_loss(q, y) + c.attn_reg * reg
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip, foreach=True)
-        self.critic_opt.step()
+        gradient_step(
+            self.critic_opt, critic_loss, self.critic.parameters(), c.grad_clip, foreach=True
+        )
 
         # actor: every agent's action resampled from the current policies
         out = self.actor(batch.obs)
@@ -296,10 +281,9 @@ class MARLMHSA:
         else:
             adv = self.baseline_advantage(batch.obs, a.detach())
             actor_loss = (logp * (c.alpha * logp - adv).detach()).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip, foreach=True)
-        self.actor_opt.step()
+        gradient_step(
+            self.actor_opt, actor_loss, self.actor.parameters(), c.grad_clip, foreach=True
+        )
 
         soft_update(self.target_critic, self.critic, c.tau)
         soft_update(self.target_actor, self.actor, c.tau)
@@ -311,14 +295,3 @@ class MARLMHSA:
             "entropy": -logp.mean().item(),
             "attn_reg": reg.item(),
         }
-
-    # -- checkpointing ------------------------------------------------------------------------
-
-    def state_dict(self) -> dict:
-        """Networks, optimisers, RNG, update count and the replay data."""
-        return {**learner_state(self), "replay": self.replay.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        """Inverse of :meth:`state_dict`."""
-        load_learner_state(self, state)
-        self.replay.load_state_dict(state["replay"])

@@ -34,17 +34,15 @@ for the first ``warmup_steps`` transitions. Target networks follow by soft updat
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
 from shoal.algos.base import Capabilities
-from shoal.algos.buffers import Batch, ReplaySettings
-from shoal.algos.mhsa import MARLMHSA
-from shoal.algos.nets import one_hot_or_value, soft_update
-from shoal.config import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, UNIT, Range
+from shoal.algos.buffers import Batch
+from shoal.algos.mhsa import MARLMHSA, AttentionSettings
+from shoal.algos.nets import gradient_step, one_hot_or_value, soft_update
 from shoal.env.core import Team
 from shoal.policies.actors import ObsEncoder, mlp
 
@@ -124,37 +122,9 @@ class MARLMHSAP2(MARLMHSA):
     )
 
     @dataclass(frozen=True)
-    class Config(ReplaySettings):
-        """Hyper-parameters (and the replay settings of :class:`ReplaySettings`)."""
-
-        RANGES: ClassVar[dict[str, Range]] = {
-            "hidden": AT_LEAST_ONE,
-            "heads": AT_LEAST_ONE,
-            "attn_reg": NON_NEGATIVE,
-            "gamma": UNIT,
-            "tau": Range(0.0, 1.0, lo_open=True),
-            "lr_actor": POSITIVE,
-            "lr_critic": POSITIVE,
-            "grad_clip": POSITIVE,
-            "reward_scale": POSITIVE,
-        }
-
-        hidden: int = 64
-        heads: int = 4
-        attn_reg: float = 1e-3  # lambda, inside the softmax's denominator
-        gamma: float = 0.95
-        tau: float = 0.01
-        lr_actor: float = 1e-3
-        lr_critic: float = 1e-3
-        grad_clip: float = 10.0
-        reward_scale: float = 1.0
-
-        def __post_init__(self) -> None:
-            super().__post_init__()
-            if self.hidden % self.heads:
-                raise ValueError(
-                    f"hidden ({self.hidden}) must be divisible by heads ({self.heads})"
-                )
+    class Config(AttentionSettings):
+        """Hyper-parameters (:class:`~shoal.algos.mhsa.AttentionSettings`; no entropy term,
+        and ``attn_reg`` is lambda inside the softmax's denominator)."""
 
     def _make_critic(self) -> nn.Module:
         return P2AttentionCritic(self.spec, self.cfg.hidden, self.cfg.heads, self.cfg.attn_reg)
@@ -173,19 +143,17 @@ class MARLMHSAP2(MARLMHSA):
         y = self.critic_target(batch)
         q = self.critic(batch.obs, batch.actions)
         critic_loss = F.mse_loss(q, y)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip, foreach=True)
-        self.critic_opt.step()
+        gradient_step(
+            self.critic_opt, critic_loss, self.critic.parameters(), c.grad_clip, foreach=True
+        )
 
         a, logp, _, _ = self.actor.sample(batch.obs, self.gen)
         with torch.no_grad():
             q_pi = self.critic(batch.obs, a.detach())
         actor_loss = -(logp * q_pi).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip, foreach=True)
-        self.actor_opt.step()
+        gradient_step(
+            self.actor_opt, actor_loss, self.actor.parameters(), c.grad_clip, foreach=True
+        )
 
         soft_update(self.target_critic, self.critic, c.tau)
         soft_update(self.target_actor, self.actor, c.tau)

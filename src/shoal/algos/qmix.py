@@ -57,8 +57,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shoal.algos.base import Capabilities, EnvStep, learner_state, load_learner_state
+from shoal.algos.base import Capabilities, EnvStep, ReplayLearner
 from shoal.algos.buffers import Batch, Replay, ReplaySettings
+from shoal.algos.nets import gradient_step
 from shoal.env.core import Team
 from shoal.policies.actors import QUtility
 
@@ -92,7 +93,7 @@ class QMixer(nn.Module):
         return (torch.bmm(h, w2).view(B) + self.value(state).view(B)).view(B)
 
 
-class QMIX:
+class QMIX(ReplayLearner):
     """QMIX learner for one team (shared utilities, a state-conditioned monotonic mixer)."""
 
     name = "qmix"
@@ -154,29 +155,18 @@ class QMIX:
         frac = min(1.0, self.env_steps / c.eps_anneal_steps)
         return c.eps_start + frac * (c.eps_final - c.eps_start)
 
-    @torch.no_grad()
-    def act(
-        self, obs: torch.Tensor, state: torch.Tensor | None = None, explore: bool = True
-    ) -> torch.Tensor:
-        """obs [E, n, D] -> actions [E, n]: uniform while the replay warms up, then
-        epsilon-greedy per agent; greedy without ``explore``."""
+    def explore(self, obs: torch.Tensor) -> torch.Tensor:
+        """Epsilon-greedy per agent: a uniform action with probability :meth:`epsilon`,
+        else the greedy one ([E, n])."""
         greedy = self.actor.mode(obs)
-        if not explore:
-            return greedy
-        if self.replay.warming_up:
-            return self.replay.random_actions(obs)
         random = torch.randint(0, self.spec.n_actions, greedy.shape, generator=self.gen)
         pick = torch.rand(greedy.shape, generator=self.gen) < self.epsilon()
         return torch.where(pick.to(greedy.device), random.to(greedy.device), greedy)
 
     def process_env_step(self, step: EnvStep) -> None:
         """Store the step in the replay buffer (time-outs bootstrap) and advance epsilon."""
-        self.replay.store(step)
+        super().process_env_step(step)
         self.env_steps += step.obs.shape[0]
-
-    def update(self) -> dict[str, float]:
-        """The gradient updates due after the last step ({} while warming up)."""
-        return self.replay.update(self.learn)
 
     # -- learning -----------------------------------------------------------------------------
 
@@ -201,11 +191,9 @@ class QMIX:
         y = self.critic_target(batch)
         q_tot = self.mixer(self.chosen(self.actor(batch.obs), batch.actions), batch.state)
         loss = F.mse_loss(q_tot, y)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        params = [*self.actor.parameters(), *self.mixer.parameters()]
-        nn.utils.clip_grad_norm_(params, c.grad_clip)
-        self.opt.step()
+        gradient_step(
+            self.opt, loss, [*self.actor.parameters(), *self.mixer.parameters()], c.grad_clip
+        )
         self.updates += 1
         if self.updates % c.target_update_interval == 0:
             self.target_actor.load_state_dict(self.actor.state_dict())
@@ -219,17 +207,4 @@ class QMIX:
     # -- checkpointing ------------------------------------------------------------------------
 
     PARTS = ("actor", "mixer", "target_actor", "target_mixer", "opt")
-
-    def state_dict(self) -> dict:
-        """Networks, optimiser, RNG, counters and the replay data."""
-        return {
-            **learner_state(self, self.PARTS),
-            "env_steps": self.env_steps,
-            "replay": self.replay.state_dict(),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        """Inverse of :meth:`state_dict`."""
-        load_learner_state(self, state, self.PARTS)
-        self.env_steps = int(state["env_steps"])
-        self.replay.load_state_dict(state["replay"])
+    COUNTERS = ("env_steps",)
