@@ -71,6 +71,12 @@ MUTATIONS = [
         "final_obs=None,",
     ),
     Mutation(
+        "a learner's checkpoint restores no replay or rollout data",
+        "algos/base.py",
+        "getattr(self, self.DATA).load_state_dict(state[self.DATA])",
+        "pass",
+    ),
+    Mutation(
         "capture bonus dropped (p2)",
         "env/rewards.py",
         "bonus = capture_bonus * (\n",
