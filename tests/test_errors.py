@@ -39,7 +39,8 @@ from shoal.env.pettingzoo import parallel_env
 from shoal.make import make_env
 from shoal.policies.learned import load_policy
 from shoal.robot.fit import DataError, Trials, fit_dynamics, load_trials
-from shoal.train.runner import RunFolderBusy, Runner, resume_runner
+from shoal.train.runfolder import RunFolderBusy
+from shoal.train.runner import Runner, resume_runner
 
 SHOAL = [sys.executable, "-m", "shoal.cli"]
 NO_CUDA = not torch.cuda.is_available()

@@ -57,6 +57,7 @@ from shoal.logs import read_metrics
 from shoal.make import pursuer_names
 from shoal.policies.evaders import EVADERS
 from shoal.report import write_outputs
+from shoal.train.finish import FINAL_EVAL_SEED
 from shoal.train.selfplay import Interrupted, run_phase
 
 SUITES = ("p2-table", "scaling", "p1-scripted")
@@ -78,7 +79,7 @@ SCALING_METHODS = ("MARL-MHSA", "AC", "MADDPG")
 SCALING_SIZES = (3, 5, 8)
 P1_METHODS = {"MADDPG": ("maddpg", "p1_maddpg"), "MAPPO": ("mappo", "p1_mappo")}
 P1_REFERENCE_CONFIG = "p1_maddpg"
-SCRIPTED_EVAL_SEED = 20_000  # finish_run's evaluation seed: scripted seed 0 meets the same spawns
+SCRIPTED_EVAL_SEED = FINAL_EVAL_SEED  # scripted seed 0 meets the final evaluation's spawns
 CURVE_KEYS = (
     "episodes",
     "env_steps",

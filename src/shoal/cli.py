@@ -58,14 +58,9 @@ from shoal.make import evader_names, make_env, pursuer_names, team_names
 from shoal.policies.learned import TrainedTeam, export_actor, load_policy
 from shoal.robot.dynamics import DEFAULT_TABLE
 from shoal.robot.fit import DataError, fit_dynamics, load_trials, plot_fit, save_weights
-from shoal.train.runner import (
-    RunFolderBusy,
-    Runner,
-    TrainingDiverged,
-    finish_run,
-    new_run_dir,
-    resume_runner,
-)
+from shoal.train.finish import train_to_end
+from shoal.train.runfolder import RunFolderBusy, new_run_dir
+from shoal.train.runner import Runner, TrainingDiverged, resume_runner
 from shoal.train.selfplay import (
     EVADER_CONFIG,
     EXPLOIT_BUDGET_STEPS,
@@ -279,7 +274,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def _train(runner: Runner) -> int:
     try:
-        summary = runner.run()
+        summary, results = train_to_end(runner)
     except TrainingDiverged as exc:
         return _fail(_one_line(exc))
     print(
@@ -292,10 +287,9 @@ def _train(runner: Runner) -> int:
             f"before the budget of {runner.cfg.train.total_episodes} episodes: the team is "
             "less trained than the recipe's; eval.json records it"
         )
-    if summary["status"] == "interrupted":
+    if results is None:  # interrupted
         print(f"checkpoint saved; continue with: shoal train --resume {runner.run_dir}")
         return 0
-    results = finish_run(runner)
     table = results.get("evaders", results.get("pursuers", {}))
     for name, s in table.items():
         if "error" in s:

@@ -7,8 +7,9 @@ import yaml
 from helpers import TINY, params
 from shoal.config import ConfigError, deep_merge, load_experiment
 from shoal.make import make_env
+from shoal.train.finish import finish_run
 from shoal.train.live import LIVE_FILE
-from shoal.train.runner import Runner, finish_run, resume_runner
+from shoal.train.runner import Runner, resume_runner
 
 LIVE_RECIPE = {
     "base": "p2_evader",

@@ -17,13 +17,8 @@ from shoal.evaluate import env_factory, run_episodes
 from shoal.policies import make_pursuers
 from shoal.policies.learned import load_policy, policy_checkpoint
 from shoal.policies.mixture import MixturePolicy
-from shoal.train.runner import (
-    Runner,
-    TrainingDiverged,
-    episodes_to_convergence,
-    finish_run,
-    resume_runner,
-)
+from shoal.train.finish import episodes_to_convergence, finish_run
+from shoal.train.runner import Runner, TrainingDiverged, resume_runner
 
 
 @pytest.mark.parametrize("evader", ["flee", "random"])

@@ -8,9 +8,8 @@ best.pt}, eval.json and plots. ``--resume`` restores every piece of state (the l
 networks, optimisers, data and RNG, the env's state including its policies' RNG, the
 curriculum), so a resumed run ends with bitwise the same parameters as an uninterrupted one.
 
-One training at a time owns a run folder: :meth:`Runner.lock` takes an OS lock on
-run_dir/.lock (``flock``; it dies with the process, so a killed run leaves no stale lock), and
-a second training into the folder gets :class:`RunFolderBusy`. A run starts by tidying what a
+One training at a time owns a run folder (:meth:`Runner.lock`, :mod:`shoal.train.runfolder`);
+the final evaluation and report are :mod:`shoal.train.finish`. A run starts by tidying what a
 kill -9 can leave behind: temp files of an interrupted checkpoint write, and metrics.csv rows
 logged after the checkpoint it continues from.
 Either team can learn; the other is played by the env (a scripted, shipped or learned policy,
@@ -20,10 +19,7 @@ see :mod:`shoal.make`).
 from __future__ import annotations
 
 import csv
-import fcntl
-import io
 import math
-import os
 import signal
 import time
 from pathlib import Path
@@ -40,19 +36,19 @@ from shoal.checkpoint import (
     atomic_write,
     load_checkpoint,
     save_checkpoint,
-    write_json,
 )
-from shoal.config import ConfigError, ExperimentConfig, from_dict, load_scenario, load_yaml, to_dict
+from shoal.config import ExperimentConfig, from_dict, load_scenario, to_dict
 from shoal.env.core import PursuitEnv
 from shoal.evaluate import MAX_BATCH, EvalResult, run_episodes
-from shoal.logs import RunLogger, check_metrics, read_metrics
+from shoal.logs import RunLogger, check_metrics
 from shoal.make import PolicySpec, attach, resolve_policy
 from shoal.policies.actors import actor_record
-from shoal.policies.learned import LearnedPolicy, load_policy, policy_checkpoint
+from shoal.policies.learned import LearnedPolicy
 from shoal.policies.mixture import MixturePolicy
 from shoal.train.curriculum import Curriculum, apply_stage
-from shoal.train.live import LIVE_FILE, LiveOpponent
-from shoal.viz import plot_learning_curve
+from shoal.train.finish import final_opponents
+from shoal.train.live import LiveOpponent
+from shoal.train.runfolder import RunLock, check_same_run
 
 METRIC_FIELDS = [
     "episodes",
@@ -75,112 +71,6 @@ SUCCESS_WINDOW = 200  # training episodes in the rolling success rate shown and 
 
 class TrainingDiverged(RuntimeError):
     """A loss became non-finite; the last good checkpoint is kept."""
-
-
-class RunFolderBusy(RuntimeError):
-    """Another training (another process, or another Runner here) owns the run folder."""
-
-
-LOCK_NAME = ".lock"
-
-
-class RunLock:
-    """An exclusive ``flock`` on ``run_dir/.lock`` (the file holds the owner's pid).
-
-    The OS drops the lock when the process ends, however it ends, so a killed run leaves no
-    stale lock; the file itself stays (removing it would let two trainings lock two files).
-    The lock is held through a Python file object, so a RunLock dropped without ``release``
-    closes it in the file object's own (C-level) finaliser: no ``__del__`` of ours runs
-    Python code at exit, where a late Ctrl-C would print a traceback.
-    """
-
-    def __init__(self, run_dir: Path) -> None:
-        self.path = run_dir / LOCK_NAME
-        self.fh: io.FileIO | None = None
-
-    def acquire(self) -> None:
-        """Take the lock (creating the folder and the lock file); RunFolderBusy if taken."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        fh = io.FileIO(fd, "r+", closefd=True)
-        try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            owner = fh.read(32).decode(errors="replace").strip()
-            fh.close()
-            raise RunFolderBusy(
-                f"{self.path.parent}: another training is using this run folder"
-                + (f" (pid {owner})" if owner.isdigit() else "")
-                + "; wait for it to end, or train into another --out"
-            ) from None
-        fh.truncate(0)
-        fh.write(f"{os.getpid()}\n".encode())
-        self.fh = fh
-
-    def release(self) -> None:
-        """Give the lock back (closing the file drops it)."""
-        fh, self.fh = self.fh, None
-        if fh is not None:
-            fh.close()
-
-    @property
-    def held(self) -> bool:
-        """True while this object holds the lock."""
-        return self.fh is not None
-
-
-def _first_difference(a: Any, b: Any, key: str = "") -> str | None:
-    """The dotted key of the first difference between two plain-data trees, or None."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        for k in list(a) + [k for k in b if k not in a]:
-            diff = _first_difference(a.get(k), b.get(k), f"{key}.{k}" if key else str(k))
-            if diff is not None:
-                return diff
-        return None
-    return None if a == b else (key or "<top level>")
-
-
-def _check_same_run(run_dir: Path, blob: dict[str, Any], source: str) -> None:
-    """CheckpointError unless the checkpoint's config is the run folder's config.yaml (a
-    checkpoint copied in from another run must not take the folder over)."""
-    path = run_dir / "config.yaml"
-    if not path.is_file():
-        return
-    try:
-        folder = load_yaml(path)
-    except ConfigError as exc:
-        raise CheckpointError(f"{path}: unreadable ({exc}); refusing to resume") from None
-    ours = yaml.safe_load(yaml.safe_dump(blob.get("config"), sort_keys=False))
-    diff = _first_difference(ours, folder)
-    if diff is not None:
-        raise CheckpointError(
-            f"{source}: belongs to another run: its config has {diff}={_lookup(ours, diff)!r}, "
-            f"{path} has {diff}={_lookup(folder, diff)!r}; refusing to resume (nothing was "
-            "written)"
-        )
-
-
-def _lookup(tree: Any, dotted: str) -> Any:
-    for part in dotted.split("."):
-        tree = tree.get(part) if isinstance(tree, dict) else None
-    return tree
-
-
-def episodes_to_convergence(rows: list[dict[str, float]], tol: float = 0.05) -> int | None:
-    """Episodes to convergence (docs/bench.md): with S_final the mean success of the last
-    three evaluations, the smallest training-episode count E such that every evaluation at or
-    after E has success >= S_final - tol. None without evaluations."""
-    rows = [r for r in rows if "success_rate" in r]
-    if not rows:
-        return None
-    s_final = sum(r["success_rate"] for r in rows[-3:]) / len(rows[-3:])
-    conv = int(rows[-1]["episodes"])
-    for r in reversed(rows):
-        if r["success_rate"] >= s_final - tol:
-            conv = int(r["episodes"])
-        else:
-            break
-    return conv
 
 
 class Runner:
@@ -536,101 +426,6 @@ class Runner:
             self.save("best.pt")
 
 
-def new_run_dir(cfg: ExperimentConfig, root: str | Path = "runs") -> Path:
-    """runs/<name>-s<seed>-<time>."""
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path(root) / f"{cfg.name}-s{cfg.seed}-{stamp}"
-
-
-def final_opponents(runner: Runner) -> list[PolicySpec]:
-    """Who the final evaluation plays: the configured evaders, or an evader run's pursuers."""
-    if runner.team.name == "pursuer":
-        return list(runner.cfg.eval.evaders)
-    return [runner.opponent_spec]
-
-
-def finish_run(runner: Runner, episodes: int | None = None) -> dict:
-    """Final evaluation on the full task against each opponent, eval.json, learning curves
-    (under the run folder's lock: taken here unless the runner holds it)."""
-    took = runner.lock()
-    try:
-        return _finish(runner, episodes)
-    finally:
-        if took:
-            runner.unlock()
-
-
-def _finish(runner: Runner, episodes: int | None) -> dict:
-    cfg = runner.cfg
-    n = episodes or cfg.eval.episodes
-    # the run's policy (train.policy_checkpoint): the learner as it ends, or best.pt's actor
-    checkpoint = policy_checkpoint(runner.run_dir)
-    actor = None
-    if checkpoint != "last.pt":
-        actor = load_policy(runner.run_dir, checkpoint).actor
-    results: dict[str, Any] = {
-        "run": str(runner.run_dir),
-        "algo": cfg.algo.name,
-        "team": runner.team.name,
-        "scenario": cfg.scenario,
-        "seed": cfg.seed,
-        "checkpoint": checkpoint,
-        "train_episodes": runner.episodes,
-        "train_env_steps": runner.env_steps,
-        "train_wall_s": round(runner.wall_s, 2),
-        # how training ended: "finished" (its whole budget) or "time limit" (the explicit
-        # train.time_limit_s cap stopped it first: a less trained team than the recipe's)
-        "train_status": runner.stop_status or "finished",
-        "train_budget_episodes": cfg.train.total_episodes,
-        "train_time_limit_s": cfg.train.time_limit_s,
-        "evaders" if runner.team.name == "pursuer" else "pursuers": {},
-    }
-    table = results["evaders" if runner.team.name == "pursuer" else "pursuers"]
-    for opp in final_opponents(runner):
-        try:
-            res = runner.evaluate(opp, n, seed=20_000, actor=actor)
-        except (ValueError, FileNotFoundError, CheckpointError) as exc:
-            table[str(opp)] = {"error": str(exc)}
-            continue
-        table[str(opp)] = res.summary()
-    if runner.live is not None:
-        runner.live.export(runner.run_dir / LIVE_FILE, str(runner.run_dir))
-        results["live_opponent"] = runner.live.summary()
-    rows = read_metrics(runner.run_dir)
-    results["episodes_to_convergence"] = episodes_to_convergence(rows)
-    write_json(runner.run_dir / "eval.json", results)
-    if rows:
-        plot_learning_curve(
-            rows,
-            runner.run_dir / "learning_curve.png",
-            x="episodes",
-            title=f"{cfg.name}: success vs training episodes",
-        )
-        plot_learning_curve(
-            rows,
-            runner.run_dir / "success_vs_wallclock.png",
-            x="wall_s",
-            title=f"{cfg.name}: success vs wall-clock",
-            xlabel="wall-clock (s)",
-        )
-        survival = [
-            {"episodes": r["episodes"], "survival_s": r["mean_episode_steps"] * runner.scenario.dt}
-            for r in rows
-            if r.get("mean_episode_steps") is not None and r.get("episodes") is not None
-        ]
-        if runner.team.name == "evader" and survival:
-            # how long the evader lasts at each periodic evaluation (P1's survival time)
-            plot_learning_curve(
-                survival,
-                runner.run_dir / "survival_vs_episodes.png",
-                x="episodes",
-                y="survival_s",
-                title=f"{cfg.name}: the evader's survival time vs training episodes",
-                ylabel="mean episode length (s): capture or time-out",
-            )
-    return results
-
-
 def resume_runner(run_dir: str | Path, progress: bool = True) -> Runner:
     """Rebuild a Runner from run_dir/checkpoints/last.pt. Writes nothing: CheckpointError if
     the checkpoint is unusable, belongs to another run (its config is not the folder's
@@ -642,7 +437,7 @@ def resume_runner(run_dir: str | Path, progress: bool = True) -> Runner:
         cfg = from_dict(ExperimentConfig, blob["config"], str(path))
     except Exception as exc:
         raise CheckpointError(f"{path}: checkpoint config unreadable ({exc})") from exc
-    _check_same_run(run_dir, blob, str(path))
+    check_same_run(run_dir, blob, str(path))
     try:
         check_metrics(run_dir)  # the file the run appends to, before any work
     except ValueError as exc:
@@ -652,14 +447,4 @@ def resume_runner(run_dir: str | Path, progress: bool = True) -> Runner:
     return runner
 
 
-__all__ = [
-    "METRIC_FIELDS",
-    "RunFolderBusy",
-    "RunLock",
-    "Runner",
-    "TrainingDiverged",
-    "episodes_to_convergence",
-    "finish_run",
-    "new_run_dir",
-    "resume_runner",
-]
+__all__ = ["METRIC_FIELDS", "Runner", "TrainingDiverged", "resume_runner"]

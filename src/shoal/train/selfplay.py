@@ -35,7 +35,8 @@ from shoal.evaluate import env_factory, run_episodes, team_policy
 from shoal.logs import read_metrics
 from shoal.make import PolicySpec
 from shoal.policies.learned import export_actor, load_policy, shipped_teams
-from shoal.train.runner import Runner, finish_run, resume_runner
+from shoal.train.finish import train_to_end
+from shoal.train.runner import Runner, resume_runner
 from shoal.viz import plot_crossplay, plot_learning_curve
 
 EVADER_CONFIG = "p2_evader"
@@ -71,10 +72,10 @@ def run_phase(
     else:
         runner = Runner(cfg, run_dir, progress=progress)
         log(f"  training {run_dir} ({cfg.name}, {cfg.train.team} team)")
-    summary = runner.run()
-    if summary["status"] == "interrupted":
+    results = train_to_end(runner)[1]
+    if results is None:
         raise Interrupted(str(run_dir))
-    return finish_run(runner)
+    return results
 
 
 @dataclass
