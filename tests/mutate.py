@@ -107,6 +107,24 @@ MUTATIONS = [
         "torch.sub(bonus, torch.mul(d_pe, alpha), out=out[:, :P])",
     ),
     Mutation(
+        "boundary term dropped from the rewards",
+        "env/rewards.py",
+        "return out.sub_(boundary)",
+        "return out",
+    ),
+    Mutation(
+        "time term dropped from the pursuers' rewards",
+        "env/rewards.py",
+        "out[:, :P] -= time_penalty",
+        "pass",
+    ),
+    Mutation(
+        "capture (termination) on the wrong distance",
+        "env/core.py",
+        "captured = (d_pe <= c.capture_radius).any(1)",
+        "captured = (d_pe <= 2 * c.capture_radius).any(1)",
+    ),
+    Mutation(
         "target network never updated",
         "algos/nets.py",
         "torch._foreach_add_(targets, sources, alpha=tau)",

@@ -8,6 +8,7 @@ data-driven model noise-free, so its steps are reproducible to the last bit.
 from __future__ import annotations
 
 import math
+from dataclasses import fields, replace
 
 import pytest
 import torch
@@ -15,7 +16,7 @@ import torch
 from shoal.config import ConfigError, load_scenario
 from shoal.env.core import PursuitEnv
 from shoal.env.observations import LocalLayout, global_state
-from shoal.env.rewards import boundary_term, compute_rewards
+from shoal.env.rewards import RewardConfig, boundary_term, compute_rewards
 from shoal.make import make_env
 from shoal.train.curriculum import STAGE_FIELDS, Curriculum, apply_stage, stages_of
 
@@ -247,25 +248,29 @@ def test_p2_boundary_term_values():
     assert torch.allclose(boundary_term(pos), expect, atol=1e-6)
 
 
+P2_REWARD = RewardConfig(
+    "p2", capture_radius=0.3, capture_bonus=10.0, distance_weight=0.15, leave_penalty=10.0
+)
+
+
 def test_p2_rewards_on_hand_placed_positions():
     # pursuers at |p| = 1.0, 1.75, 2.2 m around an evader at the origin
     pos = torch.tensor([[[1.0, 0.0], [0.0, 1.75], [-2.2, 0.0], [0.0, 0.0]]])
     d = pos[:, :3].norm(dim=-1)
-    kw = dict(capture_radius=0.3, capture_bonus=10.0, capture_bonus_shared=False, alpha=0.15)
     stay = torch.zeros(1, 4, dtype=torch.bool)  # nobody left the pool
-    r = compute_rewards("p2", pos, d, torch.tensor([False]), stay, 3, beta=10.0, **kw)
+    r = compute_rewards(P2_REWARD, pos, d, torch.tensor([False]), stay, 3)
     expect = [-0.15, -0.15 * 1.75 - 0.5, -0.15 * 2.2 - math.exp(0.4), 0.15 * 1.0]
     assert torch.allclose(r[0], torch.tensor(expect), atol=1e-5)
     # capture: only the pursuer within R_c gets the bonus in p2
     pos[0, 0] = torch.tensor([0.2, 0.0])
     d = pos[:, :3].norm(dim=-1)
-    r = compute_rewards("p2", pos, d, torch.tensor([True]), stay, 3, beta=10.0, **kw)
+    r = compute_rewards(P2_REWARD, pos, d, torch.tensor([True]), stay, 3)
     assert r[0, 0].item() == pytest.approx(10 - 0.15 * 0.2, abs=1e-5)
     assert r[0, 1].item() == pytest.approx(expect[1], abs=1e-5)
     assert r[0, 3].item() == pytest.approx(-10 + 0.15 * 0.2, abs=1e-5)
     # the time term: taken from every pursuer, given to the evader, every step
     timed = compute_rewards(
-        "p2", pos, d, torch.tensor([True]), stay, 3, beta=10.0, time_penalty=0.25, **kw
+        replace(P2_REWARD, time_penalty=0.25), pos, d, torch.tensor([True]), stay, 3
     )
     torch.testing.assert_close(timed - r, torch.tensor([[-0.25, -0.25, -0.25, 0.25]]))
 
@@ -280,16 +285,53 @@ def test_p2_nearest_distance_term_is_the_teams():
         ]
     )
     d = pos[:, :3].norm(dim=-1)
-    kw = dict(capture_radius=0.3, capture_bonus=10.0, capture_bonus_shared=False, alpha=0.15)
     stay = torch.zeros(2, 4, dtype=torch.bool)
-    args = ("p2", pos, d, torch.tensor([False, False]), stay, 3)
-    own = compute_rewards(*args, beta=10.0, **kw)
-    near = compute_rewards(*args, beta=10.0, distance_term="nearest", **kw)
+    args = (pos, d, torch.tensor([False, False]), stay, 3)
+    own = compute_rewards(P2_REWARD, *args)
+    near = compute_rewards(replace(P2_REWARD, distance_term="nearest"), *args)
     # every pursuer's distance term becomes -0.15 * 0.5; boundary terms and the evader stay
     diff = torch.tensor([[0.0, 0.15 * 1.25, 0.15 * 1.7, 0.0], [0.15 * 1.25, 0.15 * 1.7, 0.0, 0.0]])
     torch.testing.assert_close(near - own, diff)
     with pytest.raises(ValueError, match="distance_term"):
-        compute_rewards(*args, beta=10.0, distance_term="mean", **kw)
+        compute_rewards(replace(P2_REWARD, distance_term="mean"), *args)
+
+
+def test_the_reward_record_is_the_scenarios():
+    c = load_scenario("p2", {"alpha": 0.2, "beta": 3.0, "capture_radius": 0.5})
+    r = RewardConfig.of(c)
+    assert (r.preset, r.distance_weight, r.leave_penalty, r.capture_radius) == ("p2", 0.2, 3.0, 0.5)
+    assert (r.soft_radius, r.hard_radius) == (c.area_soft_radius, c.area_radius)
+    # every field of the record is read from the scenario (none left at its default)
+    defaults = RewardConfig()
+    odd = load_scenario(
+        "p1",
+        {
+            "capture_bonus": 7.0, "capture_bonus_shared": True, "alpha": 0.3, "beta": 2.0,
+            "area_soft_radius": 1.2, "area_radius": 1.9, "boundary_weight": 0.4,
+            "time_penalty": 0.1, "distance_term": "nearest", "capture_radius": 0.45,
+        },
+    )  # fmt: skip
+    got = RewardConfig.of(odd)
+    assert all(getattr(got, f.name) != getattr(defaults, f.name) for f in fields(RewardConfig))
+
+
+def test_capture_is_exactly_a_pursuer_within_the_capture_radius():
+    # one env per gap between pursuer 0 and the evader; the others far away. After one step
+    # an episode terminates exactly where the nearest pursuer is within R_c = 0.3 m
+    gaps = [0.1, 0.25, 0.4, 0.5, 0.6, 0.8, 1.2, 2.0]
+    env = make_env("p2", num_envs=len(gaps), evader="agent", **NOISE_FREE)
+    env.reset(seed=0)
+    place(
+        env,
+        [[[-0.5 - g, 0.0, 0.0], [1.5, 1.2, 0.0], [1.5, -1.2, 0.0], [-0.5, 0.0, 0.0]] for g in gaps],
+    )
+    a = slow(env, 4)
+    _, _, term, trunc, info = env.step({"pursuer": a[:, :3], "evader": a[:, 3:]})
+    p = info["pose"][:, :, :2]
+    d = (p[:, :3] - p[:, 3:]).norm(dim=-1).amin(1)  # [E] nearest pursuer, m
+    assert torch.equal(term, d <= 0.3) and not trunc.any()
+    assert term.any() and (~term).any()
+    assert ((d > 0.3) & (d <= 0.6)).any()  # a near miss: a wider radius would capture it
 
 
 def test_p2_rewards_through_step():

@@ -84,7 +84,7 @@ from shoal.env.observations import (
     global_state,
     local_observations,
 )
-from shoal.env.rewards import compute_rewards
+from shoal.env.rewards import RewardConfig, compute_rewards
 from shoal.robot.motion import DataDrivenModel, TailBeatModel, build_model
 from shoal.robot.spec import Agility, Limits
 
@@ -166,6 +166,7 @@ class PursuitEnv:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.base_cfg = cfg
         self.cfg = cfg
+        self._reward, self._reward_of = RewardConfig.of(cfg), cfg  # the task's reward record
         self.num_envs = num_envs
         self.device = check_device(device)
         self.n_pursuers = cfg.n_pursuers
@@ -523,24 +524,9 @@ class PursuitEnv:
         dy = new[:, :P, 1] - new[:, P:, 1]
         d_pe = torch.mul(dx, dx).addcmul_(dy, dy).sqrt_()  # [E, P], m
         captured = (d_pe <= c.capture_radius).any(1)
-        rewards = compute_rewards(
-            c.reward,
-            xy,
-            d_pe,
-            captured,
-            left,
-            P,
-            c.capture_radius,
-            c.capture_bonus,
-            c.capture_bonus_shared,
-            c.alpha,
-            c.beta,
-            c.area_soft_radius,
-            c.area_radius,
-            c.boundary_weight,
-            c.time_penalty,
-            c.distance_term,
-        )
+        if self._reward_of is not c:  # the task changed (curriculum, set_task, a load)
+            self._reward, self._reward_of = RewardConfig.of(c), c
+        rewards = compute_rewards(self._reward, xy, d_pe, captured, left, P)
         self.steps += 1
         terminated = captured
         done = captured | (self.steps >= c.max_steps)

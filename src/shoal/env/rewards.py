@@ -5,7 +5,11 @@ The presets, their constants and units: docs/environment.md, "Rewards".
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
+
+from shoal.config import ScenarioConfig
 
 
 def _radius(pos: torch.Tensor) -> torch.Tensor:
@@ -30,51 +34,88 @@ def boundary_term(pos: torch.Tensor, soft: float = 1.5, hard: float = 2.0) -> to
     return torch.where(r < soft, 0.0, torch.where(r < hard, ramp, outer))
 
 
+@dataclass(frozen=True)
+class RewardConfig:
+    """The reward's terms and weights, one record (the scenario's YAML keys in brackets).
+
+    ``preset`` "p1" or "p2" [reward]; ``capture_radius`` R_c (m); ``capture_bonus`` paid on
+    capture (p2: to each pursuer within R_c, or to all with ``capture_bonus_shared``);
+    ``distance_weight`` the weight of the d_ie distance term [alpha]; ``leave_penalty`` p1's
+    penalty for a move that would leave the pool [beta]; ``soft_radius`` / ``hard_radius`` p2's
+    boundary term's ramp and wall (m) [area_soft_radius, area_radius]; ``boundary_weight``
+    scales the boundary term (p2's r_sub, p1's beta), 1.0 the paper's; ``time_penalty`` taken
+    from every pursuer and given to the evader every step; ``distance_term`` whose distance a
+    pursuer's term uses: ``own`` (the papers') or ``nearest`` (the team's nearest pursuer's,
+    as MPE's simple_tag shapes its adversaries). A new term is one field here and its line in
+    :func:`compute_rewards`.
+    """
+
+    preset: str = "p2"
+    capture_radius: float = 0.3
+    capture_bonus: float = 10.0
+    capture_bonus_shared: bool = False
+    distance_weight: float = 0.15
+    leave_penalty: float = 10.0
+    soft_radius: float = 1.5
+    hard_radius: float = 2.0
+    boundary_weight: float = 1.0
+    time_penalty: float = 0.0
+    distance_term: str = "own"
+
+    @classmethod
+    def of(cls, scenario: ScenarioConfig) -> RewardConfig:
+        """The reward of a scenario (its current task: the curriculum changes R_c)."""
+        c = scenario
+        return cls(
+            c.reward,
+            c.capture_radius,
+            c.capture_bonus,
+            c.capture_bonus_shared,
+            c.alpha,
+            c.beta,
+            c.area_soft_radius,
+            c.area_radius,
+            c.boundary_weight,
+            c.time_penalty,
+            c.distance_term,
+        )
+
+
 def compute_rewards(
-    preset: str,
+    cfg: RewardConfig,
     pos: torch.Tensor,
     d_pe: torch.Tensor,
     captured: torch.Tensor,
     left_pool: torch.Tensor,
     n_pursuers: int,
-    capture_radius: float,
-    capture_bonus: float,
-    capture_bonus_shared: bool,
-    alpha: float,
-    beta: float,
-    soft: float = 1.5,
-    hard: float = 2.0,
-    boundary_weight: float = 1.0,
-    time_penalty: float = 0.0,
-    distance_term: str = "own",
 ) -> torch.Tensor:
-    """Rewards [E, N] (pursuers, then the evader).
-
-    ``boundary_weight`` scales the boundary term (p2's r_sub, p1's beta); 1.0 is the paper's.
-    ``time_penalty`` is taken from every pursuer and given to the evader on every step (0.0,
-    the papers' reward, by default). ``distance_term`` picks the d_ie of a pursuer's
-    -alpha d_ie: ``own`` (the papers': its own distance to the evader) or ``nearest`` (the
-    team's nearest pursuer's, the same for every pursuer, as MPE's simple_tag shapes its
-    adversaries: only one pursuer need be close, the others are free to cut the evader off).
+    """Rewards [E, N] (pursuers, then the evader) under the terms of ``cfg``.
 
     pos [E, N, 2] m; d_pe [E, P] pursuer-evader distances (m); captured [E] bool;
     left_pool [E, N] bool, robots whose move would have left the pool (before clamping).
     p1: +capture_bonus on capture, -alpha d_ie, -beta if the move would leave the pool.
     p2: +capture_bonus if d_ie <= R_c, -alpha d_ie, -r_sub(|p_i|).
     The evader gets the inverse: -capture_bonus on capture, +alpha * (distance to the nearest
-    pursuer), minus its own boundary penalty.
+    pursuer), minus its own boundary penalty (alpha = ``distance_weight``, beta =
+    ``leave_penalty``).
     """
+    capture_bonus, alpha, beta = cfg.capture_bonus, cfg.distance_weight, cfg.leave_penalty
+    boundary_weight, time_penalty, distance_term = (
+        cfg.boundary_weight,
+        cfg.time_penalty,
+        cfg.distance_term,
+    )
     P = n_pursuers
     E, N = pos.shape[:2]
     dtype = pos.dtype
-    if preset == "p1":
+    if cfg.preset == "p1":
         bonus = (capture_bonus * captured.to(dtype))[:, None]
         boundary = left_pool.to(dtype).mul_(beta * boundary_weight)
     else:
         bonus = capture_bonus * (
-            captured.to(dtype)[:, None] if capture_bonus_shared else d_pe <= capture_radius
+            captured.to(dtype)[:, None] if cfg.capture_bonus_shared else d_pe <= cfg.capture_radius
         )
-        boundary = boundary_term(pos, soft, hard).mul_(boundary_weight)
+        boundary = boundary_term(pos, cfg.soft_radius, cfg.hard_radius).mul_(boundary_weight)
     out = torch.empty(E, N, dtype=dtype, device=pos.device)
     nearest = d_pe.amin(1)  # [E]
     if distance_term == "own":
