@@ -413,6 +413,7 @@ class ScenarioConfig(Record):
         "time_penalty": NON_NEGATIVE,
         "area_radius": POSITIVE,
         "area_soft_radius": POSITIVE,
+        "command_lag_s": Range(0.0, 5.0),
     }
 
     name: str = "p2"
@@ -458,15 +459,54 @@ class ScenarioConfig(Record):
     distance_term: Literal["own", "nearest"] = "own"
     area_radius: float = 2.0  # P2's operational area |p| < 2 m
     area_soft_radius: float = 1.5
+    # Sim-to-real (docs/environment.md, "Command lag and domain randomisation"), data-driven
+    # model only: a new command's (v, omega) is reached through a first-order lag of this
+    # time constant (s; 0: at once, the papers' model), and per episode every robot of every
+    # env may draw its own speed and turn multipliers and lag from these [low, high] ranges
+    # (uniform; (1, 1) and None: no randomisation).
+    command_lag_s: float = 0.0
+    randomize_speed: tuple[float, float] = (1.0, 1.0)
+    randomize_turn: tuple[float, float] = (1.0, 1.0)
+    randomize_lag_s: tuple[float, float] | None = None
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
 
     def __post_init__(self) -> None:
         super().__post_init__()  # every number finite and in RANGES
+        for key in ("randomize_speed", "randomize_turn", "randomize_lag_s"):
+            span = getattr(self, key)
+            if span is None:
+                continue
+            lo, hi = span
+            lag = key == "randomize_lag_s"
+            ok = math.isfinite(lo) and math.isfinite(hi) and lo <= hi
+            if not ok or (lo < 0 or hi > 5.0 if lag else lo <= 0):
+                need = "0 <= low <= high <= 5 s" if lag else "0 < low <= high"
+                raise ValueError(f"{key} {list(span)}: expected [low, high] with {need}")
+        if self.model == "tailbeat" and self.has_actuation_dynamics:
+            raise ValueError(
+                "command_lag_s and randomize_* apply to the data-driven model only "
+                "(model: datadriven); the tail-beat model moves by waypoints"
+            )
         if min(self.pool) <= 2 * self.spawn_wall_margin:
             raise ValueError(
                 f"pool {list(self.pool)} too small for spawn_wall_margin "
                 f"{self.spawn_wall_margin}: each side must exceed twice the margin"
             )
+
+    @property
+    def randomized(self) -> bool:
+        """Whether robots draw per-episode speed, turn or lag (domain randomisation)."""
+        return (
+            self.randomize_speed != (1.0, 1.0)
+            or self.randomize_turn != (1.0, 1.0)
+            or self.randomize_lag_s is not None
+        )
+
+    @property
+    def has_actuation_dynamics(self) -> bool:
+        """Whether a step goes beyond the papers' instant command response: a lag, or
+        randomised robots."""
+        return self.command_lag_s > 0 or self.randomized
 
     def replace(self, **changes: Any) -> ScenarioConfig:
         """A copy with ``changes`` applied (validated again)."""

@@ -65,7 +65,7 @@ from shoal.deploy.wire import (
     encode_poses,
 )
 from shoal.make import make_env
-from shoal.robot.motion import DataDrivenModel, unicycle
+from shoal.robot.motion import DataDrivenModel, lagged_unicycle, unicycle
 
 # A command (or a step) held this many decision periods without the next one renews: late
 # decisions (jitter) extend the step they follow instead of splitting it.
@@ -340,22 +340,11 @@ class VirtualRobots:
 
     def _lagged(self, tau: torch.Tensor) -> torch.Tensor:
         """Poses [N, 3] after ``tau`` [N] s of motion whose velocities relax from (v0, w0) to
-        (v, w) with time constant ``lag_s``: the heading in closed form, the position by
-        midpoint sub-steps."""
-        L = self.lag_s
-        k = self.LAG_SUBSTEPS
-        s = tau[:, None] * (torch.arange(k) + 0.5) / k  # [N, k] midpoints
-        decay = torch.exp(-s / L)
-        v = self.v[:, None] + (self.v0 - self.v)[:, None] * decay
-        psi = (
-            self.start[:, 2:3] + self.w[:, None] * s + (self.w0 - self.w)[:, None] * L * (1 - decay)
+        (v, w) with time constant ``lag_s`` (:func:`shoal.robot.motion.lagged_unicycle`)."""
+        pose, _, _ = lagged_unicycle(
+            self.start, self.v0, self.w0, self.v, self.w, self.lag_s, tau, self.LAG_SUBSTEPS
         )
-        h = tau[:, None] / k
-        x = self.start[:, 0] + (v * torch.cos(psi) * h).sum(1)
-        y = self.start[:, 1] + (v * torch.sin(psi) * h).sum(1)
-        d = torch.exp(-tau / L)
-        heading = self.start[:, 2] + self.w * tau + (self.w0 - self.w) * L * (1 - d)
-        return torch.stack([x, y, torch.remainder(heading + math.pi, 2 * math.pi) - math.pi], 1)
+        return pose
 
     def velocities_at(self, t: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Every robot's actual (v m/s, omega rad/s) [N] at session time t."""

@@ -85,7 +85,7 @@ from shoal.env.observations import (
     local_observations,
 )
 from shoal.env.rewards import RewardConfig, compute_rewards
-from shoal.robot.motion import DataDrivenModel, TailBeatModel, build_model
+from shoal.robot.motion import DataDrivenModel, TailBeatModel, build_model, lagged_unicycle
 from shoal.robot.spec import Agility, Limits
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
@@ -185,6 +185,12 @@ class PursuitEnv:
         self._set_limits()
         self.pose = torch.zeros(num_envs, self.n_agents, 3, device=self.device)
         self.steps = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+        # actuation dynamics (scenario command_lag_s / randomize_*; docs/environment.md):
+        # each robot's velocities now (v m/s, omega rad/s) [E, N, 2] and its episode's
+        # (speed multiplier, turn multiplier, lag s) [E, N, 3]
+        self.velocity = torch.zeros(num_envs, self.n_agents, 2, device=self.device)
+        self.actuation = torch.ones(num_envs, self.n_agents, 3, device=self.device)
+        self.actuation[..., 2] = cfg.command_lag_s
         self._obs: dict[str, torch.Tensor] | None = None
 
     # -- configuration --------------------------------------------------------------------
@@ -317,6 +323,8 @@ class PursuitEnv:
         out: dict[str, Any] = {
             "pose": self.pose.clone(),
             "steps": self.steps.clone(),
+            "velocity": self.velocity.clone(),
+            "actuation": self.actuation.clone(),
             "obs": None if self._obs is None else {k: v.clone() for k, v in self._obs.items()},
             "task": to_dict(self.cfg),
             "gen": self.gen.get_state(),
@@ -341,6 +349,9 @@ class PursuitEnv:
         self._set_limits()
         self.pose = pose.clone().to(self.device)
         self.steps = state["steps"].clone().to(self.device)
+        if "velocity" in state:  # (states saved before the actuation dynamics have neither)
+            self.velocity = state["velocity"].clone().to(self.device)
+            self.actuation = state["actuation"].clone().to(self.device)
         obs = state["obs"]
         self._obs = None if obs is None else {k: v.clone() for k, v in obs.items()}
         self.gen.set_state(state["gen"])
@@ -407,6 +418,23 @@ class PursuitEnv:
             return
         self.pose.index_copy_(0, idx, self._spawn(n))
         self.steps.masked_fill_(mask, 0)
+        c = self.cfg
+        if c.has_actuation_dynamics:
+            self.velocity.index_fill_(0, idx, 0.0)  # every robot starts an episode at rest
+            self.actuation.index_copy_(0, idx, self._draw_actuation(n))
+
+    def _draw_actuation(self, n: int) -> torch.Tensor:
+        """(speed multiplier, turn multiplier, lag s) [n, N, 3] of n new episodes: uniform in
+        the scenario's randomize_* ranges (one draw from the env's generator when any range
+        is set), else (1, 1, command_lag_s)."""
+        c = self.cfg
+        lag = c.randomize_lag_s or (c.command_lag_s, c.command_lag_s)
+        lo = torch.tensor([c.randomize_speed[0], c.randomize_turn[0], lag[0]], device=self.device)
+        hi = torch.tensor([c.randomize_speed[1], c.randomize_turn[1], lag[1]], device=self.device)
+        if not c.randomized:
+            return lo.expand(n, self.n_agents, 3).clone()
+        u = torch.rand(n, self.n_agents, 3, generator=self.gen, device=self.device)
+        return lo + u * (hi - lo)
 
     def _observe(self, pose: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         pose = self.pose if pose is None else pose
@@ -493,6 +521,18 @@ class PursuitEnv:
             parts.append(self._team_actions(t, a))
         return torch.cat(parts, dim=1)
 
+    def _actuated_step(self, act: torch.Tensor) -> torch.Tensor:
+        """Poses [E, N, 3] after one step with the actuation dynamics: the model's noisy
+        velocities scaled by each robot's episode multipliers, reached through its lag from
+        the velocities it has now (:func:`shoal.robot.motion.lagged_unicycle`)."""
+        v, w = self.model.noisy_velocities(act, self.limits, self.gen)
+        a = self.actuation
+        v, w = v * a[..., 0], w * a[..., 1]
+        v0, w0 = self.velocity.unbind(-1)
+        new, v1, w1 = lagged_unicycle(self.pose, v0, w0, v, w, a[..., 2], self.model.dt)
+        self.velocity = torch.stack([v1, w1], dim=-1)
+        return new
+
     def step(
         self, actions: Any = None
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, dict[str, Any]]:
@@ -505,7 +545,10 @@ class PursuitEnv:
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
         act = self._joint_actions({} if actions is None else actions)
-        new = self.model.step(self.pose, act, self.limits, self.gen)  # a fresh tensor
+        if self.cfg.has_actuation_dynamics:
+            new = self._actuated_step(act)
+        else:  # the papers' instant command response
+            new = self.model.step(self.pose, act, self.limits, self.gen)  # a fresh tensor
         P = self.n_pursuers
         if self.holds_position["evader"]:
             new[:, P:] = self.pose[:, P:]

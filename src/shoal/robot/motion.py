@@ -64,6 +64,43 @@ def unicycle(
     return torch.stack([x, y, psi], dim=-1)
 
 
+def lagged_unicycle(
+    pose: torch.Tensor,
+    v0: torch.Tensor,
+    w0: torch.Tensor,
+    v: torch.Tensor,
+    w: torch.Tensor,
+    lag: torch.Tensor | float,
+    t: torch.Tensor | float,
+    substeps: int = 8,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Motion whose velocities settle from (v0, w0) to the commanded (v, w) (m/s, rad/s,
+    [..., N]) with a first-order lag of time constant ``lag`` (s, a float or [..., N]; 0 is
+    no lag), over ``t`` s (a float or [..., N]) from pose [..., N, 3]::
+
+        v(s) = v + (v0 - v) e^(-s / lag),  psi(s) = psi + w s + (w0 - w) lag (1 - e^(-s / lag))
+
+    The heading in closed form, the position by ``substeps`` midpoint sub-steps. Returns the
+    poses [..., N, 3] and the velocities reached, v(t) and w(t) [..., N]. A real fish settles
+    into a new command over a fraction of a second (docs/environment.md, "Command lag and
+    domain randomisation"); with lag 0 this is
+    :func:`unicycle` up to the sub-steps' rounding.
+    """
+    t = torch.as_tensor(t, dtype=v.dtype, device=v.device).expand_as(v)
+    L = torch.as_tensor(lag, dtype=v.dtype, device=v.device).expand_as(v).clamp(min=1e-6)
+    k = substeps
+    s = t[..., None] * ((torch.arange(k, dtype=v.dtype, device=v.device) + 0.5) / k)
+    decay = torch.exp(-s / L[..., None])  # [..., N, k]
+    vs = v[..., None] + (v0 - v)[..., None] * decay
+    psi = pose[..., 2:3] + w[..., None] * s + ((w0 - w) * L)[..., None] * (1 - decay)
+    h = t[..., None] / k
+    x = pose[..., 0] + (vs * torch.cos(psi) * h).sum(-1)
+    y = pose[..., 1] + (vs * torch.sin(psi) * h).sum(-1)
+    d = torch.exp(-t / L)
+    heading = wrap_angle(pose[..., 2] + w * t + (w0 - w) * L * (1 - d))
+    return torch.stack([x, y, heading], dim=-1), v + (v0 - v) * d, w + (w0 - w) * d
+
+
 class MotionModel(Protocol):
     """What every caller of a motion model may use; both models below satisfy it.
 
