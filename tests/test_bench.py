@@ -55,6 +55,7 @@ TINY = Budget(
     },
 )
 TWO = ["MARL-MHSA", "MAPPO"]
+TINY_ATTACK = Budget("tiny", TINY.overrides, attack_steps=1500, attack_episodes=8)
 
 
 # -- the plan --------------------------------------------------------------------------------
@@ -345,6 +346,59 @@ def test_a_killed_cell_resumes_from_its_checkpoint(reference, tmp_path):
 
 
 @pytest.mark.slow
+def test_exploit_suite_attacks_the_tables_own_teams(reference):
+    # p2-exploit reuses the p2-table's trained cell (no retraining), attacks it and the
+    # scripted reference with two fresh best responses each, and tabulates the curve
+    table_eval = cell_dir(reference, plan("p2-table", 1, TINY, methods=["MAPPO"])[0])
+    stamp = (table_eval / "eval.json").stat().st_mtime_ns
+    res = run_bench(
+        "p2-exploit",
+        reference,
+        1,
+        TINY_ATTACK,
+        methods=["MAPPO", "voronoi"],
+        progress=False,
+        log=lambda s: None,
+    )
+    assert res["ran"] == ["mappo-s0", "voronoi-s0"]
+    assert (table_eval / "eval.json").stat().st_mtime_ns == stamp
+    out = reference / "p2-exploit"
+    rows = list(csv.DictReader((out / "results.csv").read_text().splitlines()))
+    assert [(r["method"], r["attack_seed"]) for r in rows] == [
+        ("MAPPO", "101"), ("MAPPO", "102"), ("voronoi", "101"), ("voronoi", "102")
+    ]  # fmt: skip
+    assert all(r["budget_steps"] == "1500" and r["episodes"] == "8" for r in rows)
+    for r in rows:
+        assert 0.0 <= float(r["success_lo"]) <= float(r["success"]) <= float(r["success_hi"])
+        assert r["capture_at_1500"] == r["success"]  # the final point closes the curve
+    report = (out / "report.md").read_text()
+    assert "| MAPPO | 1 |" in report and "| voronoi | 1 |" in report
+    assert (out / "exploit_curves.png").stat().st_size > 0
+    for seed in (101, 102):
+        attack = cell_dir(reference, plan("p2-exploit", 1, TINY_ATTACK, ["MAPPO"])[0])
+        assert (attack / f"attack-s{seed}" / "exploit.json").is_file()
+    # finished: skipped on a rerun
+    again = run_bench(
+        "p2-exploit", reference, 1, TINY_ATTACK, methods=["MAPPO", "voronoi"], progress=False,
+        log=lambda s: None,
+    )  # fmt: skip
+    assert again["ran"] == [] and again["skipped"] == ["mappo-s0", "voronoi-s0"]
+
+
+def test_exploit_plan_defaults_to_the_best_methods_and_voronoi():
+    cells = plan("p2-exploit", 2, QUICK)
+    assert [(c.method, c.seed) for c in cells] == [
+        (m, s) for m in ("MARL-MHSA", "MAPPO", "QMIX", "voronoi") for s in (0, 1)
+    ]
+    table = {c.key: c for c in plan("p2-table", 2, QUICK)}
+    for c in cells:  # the same team as the table's cell, then attacked
+        assert (c.config, c.overrides, c.team) == (
+            table[c.key].config, table[c.key].overrides, table[c.key].team
+        )  # fmt: skip
+        assert c.attack_seeds == (101, 102) and c.attack_steps == QUICK.attack_steps
+    assert plan("p2-exploit", 1, FULL)[0].attack_steps == 1_600_000
+
+
 def test_ray_backend_gives_the_local_results(reference, tmp_path):
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)

@@ -8,6 +8,12 @@ Suites
   (read from that config), and evaluated against ``adversarial``, ``sampling`` and ``flee``;
   the scripted ``voronoi`` and ``pronav`` teams are reference rows (evaluated, not trained).
 * ``scaling``: MARL-MHSA, AC and MADDPG at 3, 5 and 8 pursuers, the same protocol.
+* ``p2-exploit``: exploitability as a curve for the p2-table's teams (by default MARL-MHSA,
+  MAPPO, QMIX and the scripted ``voronoi``): each team seed's trained cell (the p2-table's own
+  run folder, ``DIR/cells/p2-table/<method>-s<seed>``, trained here if the table has not yet)
+  is attacked by fresh best-response evaders (two attacker seeds, MARL-MHSA, the ``shoal
+  exploit`` budget: 1.6M env steps at ``full``), and the report gives the capture rate at
+  0.4M / 0.8M / 1.6M attacker steps (the worst attacker per team seed, mean over seeds).
 * ``p1-scripted``: the learned p1 teams (``p1_maddpg``, ``p1_mappo``) and every scripted
   pursuer team against every scripted evader on p1: capture rate, capture time and the
   learned teams' capture-time reduction (P1 claims 30 %).
@@ -42,7 +48,7 @@ import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -58,9 +64,9 @@ from shoal.make import pursuer_names
 from shoal.policies.evaders import EVADERS
 from shoal.report import write_outputs
 from shoal.train.finish import FINAL_EVAL_SEED
-from shoal.train.selfplay import Interrupted, run_phase
+from shoal.train.selfplay import EXPLOIT_BUDGET_STEPS, Interrupted, exploit, run_phase
 
-SUITES = ("p2-table", "scaling", "p1-scripted")
+SUITES = ("p2-table", "scaling", "p1-scripted", "p2-exploit")
 BACKENDS = ("local", "ray")
 PROTOCOL_CONFIG = "p2_mhsa"  # P2's protocol: its `evader:` pool trains every learned p2 cell
 P2_EVADERS = ("adversarial", "sampling", "flee")
@@ -74,6 +80,10 @@ P2_METHODS = {  # row label -> (folder slug, experiment config)
     "MADDPG": ("maddpg", "p2_maddpg"),
 }
 P2_SCRIPTED = ("voronoi", "pronav")
+# p2-exploit: the methods attacked by default (the flagship method, the two best of the full
+# table, the scripted reference) and the attackers' seeds (the budget sets their length)
+EXPLOIT_DEFAULT = ("MARL-MHSA", "MAPPO", "QMIX", "voronoi")
+EXPLOIT_ATTACK_SEEDS = (101, 102)
 QUICK_POOL = ("adversarial", "sampling", "flee")  # the quick budget's training pool
 SCALING_METHODS = ("MARL-MHSA", "AC", "MADDPG")
 SCALING_SIZES = (3, 5, 8)
@@ -103,6 +113,8 @@ class Budget:
     name: str
     overrides: dict[str, dict[str, Any]]
     note: str = ""
+    attack_steps: int = EXPLOIT_BUDGET_STEPS  # p2-exploit: each best response's env steps
+    attack_episodes: int = 500  # p2-exploit: the final evaluation of each attack
 
 
 QUICK = Budget(
@@ -125,6 +137,8 @@ QUICK = Budget(
     },
     "a few hundred training episodes per cell, to check the plumbing in minutes; these "
     "numbers are not the benchmark's results",
+    attack_steps=20_000,
+    attack_episodes=50,
 )
 FULL = Budget(
     "full",
@@ -157,10 +171,14 @@ class Cell:
     scenario: str = "p2"
     scenario_overrides: dict[str, Any] = field(default_factory=dict)
     episodes: int = 200
+    # an exploit cell (p2-exploit): the team above is attacked by one best response per seed
+    attack_seeds: tuple[int, ...] = ()
+    attack_steps: int | None = None
+    attack_episodes: int = 500
 
     @property
     def kind(self) -> str:
-        """``learned`` or ``scripted``."""
+        """``learned`` or ``scripted`` (the team's kind; an exploit cell attacks it)."""
         return "scripted" if self.config is None else "learned"
 
 
@@ -175,13 +193,15 @@ def suite_methods(suite: str) -> list[str]:
         return list(SCALING_METHODS)
     if suite == "p1-scripted":
         return [*P1_METHODS, *pursuer_names()]
+    if suite == "p2-exploit":
+        return [*P2_METHODS, *P2_SCRIPTED]
     raise BenchError(f"unknown suite {suite!r}; choose one of {', '.join(SUITES)}")
 
 
 def _pick(suite: str, methods: Iterable[str] | None) -> list[str]:
     known = suite_methods(suite)
     if methods is None:
-        return known
+        return list(EXPLOIT_DEFAULT) if suite == "p2-exploit" else known
     by_name = {m.lower(): m for m in known}
     by_name.update({slug: m for m, (slug, _) in {**P2_METHODS, **P1_METHODS}.items()})
     picked = []
@@ -281,6 +301,18 @@ def plan(
     if seeds < 1:
         raise BenchError(f"--seeds must be >= 1, got {seeds}")
     picked = _pick(suite, methods)
+    if suite == "p2-exploit":
+        # the p2-table's own cells (the same run folders), each then attacked
+        return [
+            replace(
+                c,
+                suite=suite,
+                attack_seeds=EXPLOIT_ATTACK_SEEDS,
+                attack_steps=budget.attack_steps,
+                attack_episodes=budget.attack_episodes,
+            )
+            for c in plan("p2-table", seeds, budget, picked, heldout)
+        ]
     cells: list[Cell] = []
     if suite in ("p2-table", "scaling"):
         evaders = table_evaders(suite, budget, heldout)
@@ -376,6 +408,8 @@ def run_cell(cell: Cell, root: str) -> dict[str, Any]:
     learning curve, episodes to convergence, wall-clock). Meant for a fresh process."""
     torch.set_num_threads(1)
     run_dir = cell_dir(root, cell)
+    if cell.attack_seeds:
+        return _run_exploit_cell(cell, root)
     if cell.config is None:
         report = _evaluate_scripted(cell, run_dir)
     else:
@@ -393,6 +427,53 @@ def run_cell(cell: Cell, root: str) -> dict[str, Any]:
         "train_wall_s": report.get("train_wall_s", 0.0),
         "curve": curve,
     }
+
+
+def _run_exploit_cell(cell: Cell, root: str) -> dict[str, Any]:
+    """Train (or reuse) the p2-table's cell of this team, then attack it once per attacker
+    seed (``shoal exploit``, resumable); the record holds each attack's summary and curve."""
+    if cell.config is None:
+        team: str = str(cell.team)
+        overrides: dict[str, Any] | None = dict(cell.scenario_overrides)
+    else:
+        team_dir = cell_dir(root, replace(cell, suite="p2-table"))
+        run_phase(load_experiment(cell.config, cell.overrides), team_dir, False, _quiet)
+        team, overrides = str(team_dir), None
+    attacks = []
+    for seed in cell.attack_seeds:
+        summary = exploit(
+            team,
+            cell_dir(root, cell) / f"attack-s{seed}",
+            cell.attack_steps,
+            seed=seed,
+            episodes=cell.attack_episodes,
+            overrides=overrides,
+            progress=False,
+        )
+        attacks.append({k: summary[k] for k in EXPLOIT_KEYS})
+    return {
+        "cell": _plain(asdict(cell)),
+        "evaders": {},
+        "attacks": attacks,
+        "episodes_to_convergence": None,
+        "train_episodes": 0,
+        "train_wall_s": round(sum(a["train_wall_s"] for a in attacks), 1),
+        "curve": [],
+    }
+
+
+EXPLOIT_KEYS = (
+    "seed",
+    "success_rate",
+    "success_rate_ci",
+    "mean_success_steps",
+    "episodes",
+    "budget_steps",
+    "train_wall_s",
+    "capture_at_steps",
+    "first_steps_below",
+    "curve",
+)
 
 
 def _plain(data: Any) -> Any:
@@ -555,8 +636,12 @@ def run_bench(
             path = cell_dir(root, cell) / "cell.json"
             write_json(path, record, indent=1)
             records[cell.key] = record
-            main = record["evaders"][cell.evaders[0]]["success_rate"]
-            bar.set_postfix_str(f"{cell.key}: {main:.0%} vs {cell.evaders[0]}")
+            if cell.attack_seeds:
+                worst = min(a["success_rate"] for a in record["attacks"])
+                bar.set_postfix_str(f"{cell.key}: {worst:.0%} vs its worst best response")
+            else:
+                main = record["evaders"][cell.evaders[0]]["success_rate"]
+                bar.set_postfix_str(f"{cell.key}: {main:.0%} vs {cell.evaders[0]}")
         bar.update(1)
 
     try:

@@ -1429,7 +1429,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "bench",
-        help="benchmark suites: P2's table, the scaling study, P1's scripted comparison",
+        help="benchmark suites: P2's table, the scaling study, P1's scripted comparison, "
+        "exploitability curves of the table's teams",
     )
     p.add_argument("--suite", required=True, choices=SUITES)
     p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per method (default 3)")

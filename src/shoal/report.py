@@ -506,6 +506,139 @@ def marl_eval_data(suite: str, budget: str, records: list[dict[str, Any]]) -> di
     return data
 
 
+# -- exploitability (p2-exploit) ------------------------------------------------------------------
+
+EXPLOIT_FIELDS = [
+    "suite",
+    "budget",
+    "method",
+    "kind",
+    "team_seed",
+    "attack_seed",
+    "budget_steps",
+    "episodes",
+    "success",
+    "success_lo",
+    "success_hi",
+    "first_steps_below_90",
+    "first_steps_below_50",
+]
+
+
+def _exploit_budgets(records: list[dict[str, Any]]) -> list[int]:
+    """The attacker budgets (env steps) every attack reached, in order."""
+    keys: set[int] | None = None
+    for r in records:
+        for a in r["attacks"]:
+            reached = {int(k) for k, v in a["capture_at_steps"].items() if v is not None}
+            keys = reached if keys is None else keys & reached
+    return sorted(keys or ())
+
+
+def exploit_rows(records: list[dict[str, Any]], budget: str) -> list[dict[str, str]]:
+    """results.csv of p2-exploit: one row per (team seed, attacker seed), with the capture
+    rate read off the curve at each budget it reached (``capture_at_<steps>``)."""
+    budgets = _exploit_budgets(records)
+    rows = []
+    for r in records:
+        c = r["cell"]
+        for a in r["attacks"]:
+            lo, hi = a["success_rate_ci"]
+            row = {
+                "suite": c["suite"],
+                "budget": budget,
+                "method": c["method"],
+                "kind": "scripted" if c["config"] is None else "learned",
+                "team_seed": str(c["seed"]),
+                "attack_seed": str(a["seed"]),
+                "budget_steps": _num(a["budget_steps"]),
+                "episodes": str(a["episodes"]),
+                "success": _num(a["success_rate"]),
+                "success_lo": _num(lo),
+                "success_hi": _num(hi),
+                "first_steps_below_90": _num(a["first_steps_below"]["90"]),
+                "first_steps_below_50": _num(a["first_steps_below"]["50"]),
+            }
+            row.update({f"capture_at_{b}": _num(a["capture_at_steps"][str(b)]) for b in budgets})
+            rows.append(row)
+    return rows
+
+
+def _first_below(rs: list[dict[str, Any]], th: str) -> str:
+    """The range over attacks of the first attacker budget where capture fell below th %."""
+    firsts = [a["first_steps_below"][th] for r in rs for a in r["attacks"]]
+    fell = [f / 1e6 for f in firsts if f is not None]
+    if not fell:
+        return "never"
+    text = f"{min(fell):.2f}M" if len(fell) == 1 else f"{min(fell):.2f}-{max(fell):.2f}M"
+    return text + (f" ({len(firsts) - len(fell)} never)" if len(fell) < len(firsts) else "")
+
+
+def report_exploit(budget: BudgetLabel, records: list[dict[str, Any]], curve_png: str) -> str:
+    """report.md of the p2-exploit suite."""
+    budgets = _exploit_budgets(records)
+    n_attacks = len(records[0]["attacks"]) if records else 0
+    lines = _header("p2-exploit", budget, records)
+    lines += [
+        "Exploitability: every team is attacked by fresh best-response evaders (MARL-MHSA, "
+        f"`shoal exploit`, {n_attacks} attacker seeds per team seed), trained from scratch "
+        "against the frozen team. A cell is the team's capture rate against the **worst** of "
+        "its attackers at that attacker budget (their periodic evaluations on a fixed seed; "
+        "the final figure is a 500-episode evaluation at the full budget), mean over team "
+        "seeds.",
+        "",
+        "| team | team seeds | "
+        + " | ".join(f"capture at {b / 1e6:g}M" for b in budgets)
+        + " | first < 90 % | first < 50 % | attacker training (s, mean) |",
+        "|---|---:|" + "---:|" * len(budgets) + "---|---|---:|",
+    ]
+    for (method, _n), rs in _groups(records).items():
+        cells = []
+        for b in budgets:
+            worst = [min(a["capture_at_steps"][str(b)] for a in r["attacks"]) for r in rs]
+            cells.append(_fmt(worst, 100.0, clip=True) + " %")
+        walls = [a["train_wall_s"] for r in rs for a in r["attacks"]]
+        lines.append(
+            f"| {method} | {len(rs)} | "
+            + " | ".join(cells)
+            + f" | {_first_below(rs, '90')} | {_first_below(rs, '50')} | "
+            + f"{sum(walls) / max(len(walls), 1):.0f} |"
+        )
+    lines += ["", f"![capture against the attacker's budget]({curve_png})", ""]
+    return "\n".join(lines)
+
+
+def write_exploit_outputs(
+    out: Path, budget: BudgetLabel, records: list[dict[str, Any]]
+) -> dict[str, str]:
+    """results.csv, report.md and exploit_curves.png of the p2-exploit suite."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows = exploit_rows(records, budget.name)
+    fields = EXPLOIT_FIELDS + [f"capture_at_{b}" for b in _exploit_budgets(records)]
+    _write_csv(out / "results.csv", fields, rows)
+    curves = {
+        f"{r['cell']['method']} s{r['cell']['seed']} a{a['seed']}": [
+            {**p, "env_steps_m": p["env_steps"] / 1e6} for p in a["curve"]
+        ]
+        for r in records
+        for a in r["attacks"]
+    }
+    plot_learning_curve(
+        curves,
+        out / "exploit_curves.png",
+        x="env_steps_m",
+        title=f"p2-exploit ({budget.name} budget): capture vs the attacker's budget",
+        xlabel="best response's training (million env steps)",
+    )
+    text = report_exploit(budget, records, "exploit_curves.png")
+    atomic_write(out / "report.md", lambda p: p.write_text(text))
+    return {
+        "results.csv": str(out / "results.csv"),
+        "exploit_curves.png": str(out / "exploit_curves.png"),
+        "report.md": str(out / "report.md"),
+    }
+
+
 def write_outputs(
     out: Path,
     suite: str,
@@ -516,6 +649,8 @@ def write_outputs(
     """results.csv, timings.csv, report.md, learning-curve PNGs and marl_eval.json of
     ``suite``'s cell ``records`` in ``out`` (``protocol``: the config whose evader pool the
     p2 cells trained against, named in the report); returns name -> path."""
+    if suite == "p2-exploit":
+        return write_exploit_outputs(out, budget, records)
     out.mkdir(parents=True, exist_ok=True)
     paths: dict[str, str] = {}
     _write_csv(out / "results.csv", RESULT_FIELDS, result_rows(records, budget.name))

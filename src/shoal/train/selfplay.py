@@ -326,7 +326,12 @@ def capture_at(curve: Sequence[dict[str, Any]], budget: int) -> float | None:
     (None when the curve does not reach that far: the attack was shorter)."""
     if not curve or curve[-1]["env_steps"] < budget * 0.98:  # a budget's last batched step
         return None
-    before = [p for p in curve if p["env_steps"] <= budget]
+    # the final evaluation counts at its budget even when the last batched step overshot it
+    before = [
+        p
+        for p in curve
+        if p["env_steps"] <= budget or (p.get("final") and p["env_steps"] <= budget * 1.02)
+    ]
     return before[-1]["success_rate"] if before else None
 
 
