@@ -5,7 +5,7 @@ The presets, their constants and units: docs/environment.md, "Rewards".
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -46,8 +46,8 @@ class RewardConfig:
     scales the boundary term (p2's r_sub, p1's beta), 1.0 the paper's; ``time_penalty`` taken
     from every pursuer and given to the evader every step; ``distance_term`` whose distance a
     pursuer's term uses: ``own`` (the papers') or ``nearest`` (the team's nearest pursuer's,
-    as MPE's simple_tag shapes its adversaries). A new term is one field here and its line in
-    :func:`compute_rewards`.
+    as MPE's simple_tag shapes its adversaries). A new term is a scenario field of the same
+    name (config.py, with its range), one field here and its line in :func:`compute_rewards`.
     """
 
     preset: str = "p2"
@@ -64,21 +64,22 @@ class RewardConfig:
 
     @classmethod
     def of(cls, scenario: ScenarioConfig) -> RewardConfig:
-        """The reward of a scenario (its current task: the curriculum changes R_c)."""
-        c = scenario
+        """The reward of a scenario (its current task: the curriculum changes R_c): each
+        field read from the scenario field of the same name, or of its YAML name in
+        :data:`SCENARIO_NAMES`."""
         return cls(
-            c.reward,
-            c.capture_radius,
-            c.capture_bonus,
-            c.capture_bonus_shared,
-            c.alpha,
-            c.beta,
-            c.area_soft_radius,
-            c.area_radius,
-            c.boundary_weight,
-            c.time_penalty,
-            c.distance_term,
+            **{f.name: getattr(scenario, SCENARIO_NAMES.get(f.name, f.name)) for f in fields(cls)}
         )
+
+
+# RewardConfig fields whose scenario (YAML) key has another name
+SCENARIO_NAMES = {
+    "preset": "reward",
+    "distance_weight": "alpha",
+    "leave_penalty": "beta",
+    "soft_radius": "area_soft_radius",
+    "hard_radius": "area_radius",
+}
 
 
 def compute_rewards(
