@@ -2,8 +2,9 @@
 slower, less agile or outpaced, side by side with the scripted teams measured the same way.
 
 Each team plays the same evader on its own training scenario (a learned team's run overrides,
-e.g. the flagship's discrete actions and boundary weight; scripted teams on the flagship's) with
-one perturbation applied on top, as scenario fields (docs/environment.md, "Command lag and
+e.g. the flagship's discrete actions and boundary weight, less any lag or randomisation it
+trained with; scripted teams on the flagship's) with one perturbation applied on top, as
+scenario fields (docs/environment.md, "Command lag and
 domain randomisation"):
 
 ==================  ========================================================================
@@ -39,6 +40,7 @@ from shoal.evaluate import env_factory, run_episodes, team_policy
 from shoal.make import pursuer_names
 from shoal.policies.learned import load_policy
 
+ACTUATION_KEYS = ("command_lag_s", "randomize_speed", "randomize_turn", "randomize_lag_s")
 RANDOM_ROBOTS = {
     "randomize_speed": [0.8, 1.2],
     "randomize_turn": [0.75, 1.25],
@@ -66,6 +68,10 @@ def measure(
     scripted = team in pursuer_names()
     trained = None if scripted else load_policy(team)
     overrides = dict(base) if scripted else dict(trained.cfg.scenario_overrides)
+    # the perturbation alone sets the actuation: a team trained with randomised robots is
+    # measured on the same nominal and perturbed robots as the others
+    for key in ACTUATION_KEYS:
+        overrides.pop(key, None)
     scenario_name = "p2" if scripted else trained.cfg.scenario
     nominal = load_scenario(scenario_name, overrides)
     out: dict[str, dict[str, float | None]] = {}
