@@ -6,7 +6,9 @@
 # Seed 6 (never tuned on): every shipped evader and flee/sampling 100 % (200 episodes each),
 # fresh 1.6M-step MARL-MHSA best responses 82.2 / 80.6 % (p2_mhsa's five generations, seed 2:
 # 44.2 / 53.0 %), the first evaluation below 90 % at 0.69-0.86M attacker steps (p2_mhsa:
-# 0.48-0.53M) (docs/robustness.md, "Co-training"). About twice p2_mhsa's training (2085 s
+# 0.48-0.53M) (docs/robustness.md, "Co-training"). Seeds 7 and 8, run afterwards with nothing
+# changed: the worse of two such attackers 88.4 % and 94.2 % (97-100 % at 0.8M), every
+# shipped and held-out evader >= 98.5 %. About twice p2_mhsa's training (2085 s
 # with other work on the cores), so `make demo` keeps p2_mhsa; this recipe's seed-6 team
 # ships as the pretrained team `p2_mhsa_cotrain` (also named `flagship`).
 base: p2_mhsa
