@@ -244,12 +244,18 @@ CLI_CASES = [
                 ("--delay inf", "--delay inf"),
                 ("--max-steps -3", "--max-steps -3"),
                 ("--fault-step -1", "--fault-step -1"),
+                ("--scale 1=0.9", "--scale '1=0.9': '1=0.9': expected ID=SPEED:TURN"),
+                ("--scale 9=1:1", "--scale: robot 9 is not one of the robots [1, 2, 3, 4]"),
+                ("--scale 1=0:1", "--scale: robot 1: 0.0:1.0, expected numbers in (0, 5]"),
+                ("--scale 1=nan:1", "--scale: robot 1: nan:1.0"),
             ]
         )
     ],
     C("dry-run --policy {run} --max-steps 0", "--max-steps 0", id="dry-max-steps-0"),
     C("dry-run --policy {run} --speedup nan", "--speedup nan", id="dry-speedup-nan"),
     C("dry-run --policy {run} --fault-step -2", "--fault-step -2", id="dry-fault-step"),
+    C("dry-run --policy {run} --scale 2=1:1,2=1:1", "robot 2 given twice", id="dry-scale-twice"),
+    C("dry-run --policy {run} --scale 5=1:1", "--scale: robot 5 is not one", id="dry-scale-id"),
     # -- checked before any work: names, evaluation opponents, configs of the wrong team
     C("train p2_mhsa name=../../x", "name: '../../x' is not a plain name", id="name-dotdot"),
     C("train p2_mhsa name=" + "n" * 300, "is not a plain name", id="name-300-chars"),

@@ -37,6 +37,7 @@ from shoal.config import (
 from shoal.deploy.commands import (
     FAULTS,
     missing_extra,
+    parse_scale,
     parse_udp,
     run_deploy,
     run_dry_run,
@@ -534,6 +535,13 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
                     f"rad/s [{ident['sigma_omega_ci'][0]:.4f}, {ident['sigma_omega_ci'][1]:.4f}]"
                     f" ({ident['intervals']} intervals, 95 % bootstrap)"
                 )
+                for rid, sc in ident["scale"].items():
+                    print(
+                        f"  robot {rid}: speed x{sc['speed']:.3f} [{sc['speed_ci'][0]:.3f}, "
+                        f"{sc['speed_ci'][1]:.3f}], turn x{sc['turn']:.3f} "
+                        f"[{sc['turn_ci'][0]:.3f}, {sc['turn_ci'][1]:.3f}] of F_s and its "
+                        f"factors ({sc['intervals']} intervals)"
+                    )
             # logged (f, b) and pose-differenced velocities (docs/deploy.md)
             trials, log_report = trials_from_logs(args.from_log)
             data = Path(f"{len(args.from_log)} session log(s)")
@@ -820,6 +828,23 @@ def _fresh_workdir(work: Path) -> None:
         )
 
 
+def _scale_option(text: str | None, ids: list[int]) -> dict[int, tuple[float, float]] | None:
+    """``--scale ID=SPEED:TURN,...``: each named robot's (speed, turn) multipliers on its F_s
+    velocities (finite, in (0, 5]); BadInput naming the option and the bad item."""
+    if text is None:
+        return None
+    try:
+        scale = parse_scale(text)
+    except ValueError as exc:
+        raise BadInput(f"--scale {text!r}: {exc}") from None
+    for rid, pair in scale.items():
+        if rid not in ids:
+            raise BadInput(f"--scale: robot {rid} is not one of the robots {ids}")
+        if not all(math.isfinite(x) and 0 < x <= 5 for x in pair):
+            raise BadInput(f"--scale: robot {rid}: {pair[0]}:{pair[1]}, expected numbers in (0, 5]")
+    return scale
+
+
 def cmd_virtual_robot(args: argparse.Namespace) -> int:
     """Simulate N robots behind the wire formats (serial commands in, UDP poses out)."""
     try:
@@ -854,6 +879,7 @@ def cmd_virtual_robot(args: argparse.Namespace) -> int:
         _check_range("--speedup", args.speedup, 0.1, 100)
         _check_range("--tracker-hz", args.tracker_hz, 0, 1000, lo_open=True)
         _check_range("--lag", args.lag, 0, 5)
+        scale = _scale_option(args.scale, ids)
         for opt in ("drop", "corrupt", "corrupt_commands"):
             _check_range(f"--{opt.replace('_', '-')}", getattr(args, opt), 0, 1)
         _check_range("--delay", args.delay, 0, 60)
@@ -895,6 +921,7 @@ def cmd_virtual_robot(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         log_path=args.log,
         lag_s=args.lag,
+        scale=scale,
     )
     print(
         f"episode ended ({result['ended_by']}): captured {result['captured']}, "
@@ -925,6 +952,7 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
             raise BadInput(f"--evader {args.evader}: {_one_line(exc)}") from None
         _check_range("--speedup", args.speedup, 0.1, 100)
         _check_range("--lag", args.lag, 0, 5)
+        scale = _scale_option(args.scale, list(range(1, scenario.n_pursuers + 2)))
         _check_range("--fault-step", args.fault_step, 0)
         _check_range("--max-steps", args.max_steps, 1)
         if args.live is not None:
@@ -948,6 +976,7 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
             log_format=args.log_format,
             live=args.live,
             lag_s=args.lag,
+            scale=scale,
         )
     except (BadInput, CheckpointError, ConfigError, ExportError, RuntimeError, ValueError) as exc:
         return _fail(_one_line(exc))
@@ -1188,6 +1217,12 @@ def _add_deploy_parsers(sub: Any) -> None:
     p.add_argument("--speedup", type=float, default=1.0, help="faster than real time")
     p.add_argument("--tracker-hz", type=float, default=20.0, help="pose rate (session Hz)")
     p.add_argument("--lag", type=float, default=0.0, help="command-response lag of the fish (s)")
+    p.add_argument(
+        "--scale",
+        default=None,
+        metavar="ID=SPEED:TURN,...",
+        help="robots that are off the model: multipliers on their F_s speed and turn rate",
+    )
     p.add_argument("--drop", type=float, default=0.0, help="drop pose datagrams (prob.)")
     p.add_argument("--delay", type=float, default=0.0, help="delay pose datagrams (s)")
     p.add_argument("--corrupt", type=float, default=0.0, help="corrupt pose datagrams (prob.)")
@@ -1212,6 +1247,12 @@ def _add_deploy_parsers(sub: Any) -> None:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--speedup", type=float, default=10.0, help="x real time (default 10)")
     p.add_argument("--lag", type=float, default=0.0, help="the virtual fish's response lag (s)")
+    p.add_argument(
+        "--scale",
+        default=None,
+        metavar="ID=SPEED:TURN,...",
+        help="virtual fish that are off the model (robot ids 1..N): speed and turn multipliers",
+    )
     p.add_argument("--fault-step", type=int, default=4, help="decision step of the fault")
     p.add_argument("--evader", default="flee", help="scripted opponent (default flee)")
     p.add_argument("--max-steps", type=int, help="episode length (default the scenario's)")

@@ -39,6 +39,23 @@ def test_lag_and_noise_are_recovered_from_one_dry_run_log(tmp_path, lag_s):
     assert lo <= est["sigma_v"] <= hi and est["intervals"] >= 10
 
 
+def test_each_robots_speed_and_turn_scale_is_recovered_from_one_dry_run_log(tmp_path):
+    truth = {1: (0.8, 1.2), 2: (1.15, 0.85)}  # robot 3 as the model says
+    rep = dry_run(
+        "p2_mhsa", max_steps=120, in_process=True, workdir=tmp_path / "w", speedup=5.0,
+        scale=truth,
+    )  # fmt: skip
+    session = read_session_log(rep["runs"][0]["robots_log"])
+    assert session.header["scale"] == {"1": [0.8, 1.2], "2": [1.15, 0.85]}
+    est = identify(session, boot=50)["scale"]
+    assert sorted(est) == ["1", "2", "3"]  # the commanded pursuers
+    for rid, (sv, sw) in {**truth, 3: (1.0, 1.0)}.items():
+        got = est[str(rid)]
+        assert abs(got["speed"] - sv) <= 0.1 * sv, (rid, got)
+        assert abs(got["turn"] - sw) <= 0.15 * sw, (rid, got)
+        assert got["speed_ci"][0] <= got["speed"] <= got["speed_ci"][1]
+
+
 def test_a_lagged_fish_settles_into_its_command_exponentially():
     master, _ = PtyPort.open()
     world = VirtualRobots(

@@ -93,11 +93,39 @@ def parse_udp(url: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
+def format_scale(scale: dict[int, tuple[float, float]]) -> str:
+    """``{1: (0.9, 1.1)}`` -> ``"1=0.9:1.1"``: the ``--scale`` option's text."""
+    return ",".join(f"{rid}={sv}:{sw}" for rid, (sv, sw) in sorted(scale.items()))
+
+
+def parse_scale(text: str) -> dict[int, tuple[float, float]]:
+    """``"1=0.9:1.1,3=1.2:1"`` -> {robot id: (speed, turn) multipliers}; ValueError naming
+    the bad item."""
+    out: dict[int, tuple[float, float]] = {}
+    for item in (w.strip() for w in text.split(",") if w.strip()):
+        rid, eq, rest = item.partition("=")
+        sv, colon, sw = rest.partition(":")
+        try:
+            if not (eq and colon):
+                raise ValueError
+            key, pair = int(rid), (float(sv), float(sw))
+        except ValueError:
+            raise ValueError(f"{item!r}: expected ID=SPEED:TURN, e.g. 1=0.9:1.1") from None
+        if key in out:
+            raise ValueError(f"robot {key} given twice")
+        out[key] = pair
+    if not out:
+        raise ValueError("expected ID=SPEED:TURN[,ID=SPEED:TURN...]")
+    return out
+
+
 FAULTS = ("none", "feed-loss", "stale-pose", "corrupt-frames", "e-stop", "link-loss")
 
 __all__ = [
     "FAULTS",
     "missing_extra",
+    "format_scale",
+    "parse_scale",
     "parse_udp",
     "run_deploy",
     "run_dry_run",

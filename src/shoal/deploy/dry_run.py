@@ -38,6 +38,7 @@ import yaml
 
 from shoal.checkpoint import write_json
 from shoal.deploy import virtual_robot as vr
+from shoal.deploy.commands import format_scale
 from shoal.deploy.export import MANIFEST_FILE, export_run, manifest_scenario, read_manifest
 from shoal.deploy.runtime import Runtime
 from shoal.deploy.session_log import LOG_FORMATS, read_session_log
@@ -163,6 +164,7 @@ def run_episode(
     live: str | None = None,
     camera: Any = None,
     lag_s: float = 0.0,
+    scale: dict[int, tuple[float, float]] | None = None,
 ) -> dict[str, Any]:
     """One episode: the two processes (or threads, ``in_process``), the fault, the figures.
     ``camera`` (in-process only): the robots' poses reach the runtime through it (see
@@ -206,7 +208,7 @@ def run_episode(
                 commanded=manifest["team"]["name"], opponent=opponent, seed=seed,
                 episode=episode, batch=batch, speedup=speedup,
                 estop_to=("127.0.0.1", estop_port), max_steps=steps, log_path=world_log,
-                camera=camera, lag_s=lag_s,
+                camera=camera, lag_s=lag_s, scale=scale,
             )  # fmt: skip
             rc_runtime, errors = _threads(
                 world_kw, export_dir, cfg, master, world_json, duration, timeout_s
@@ -231,6 +233,7 @@ def run_episode(
                 "--hold", "30",
                 "--log", str(world_log),
                 "--lag", str(lag_s),
+                *(["--scale", format_scale(scale)] if scale else []),
             )  # fmt: skip
             runtime_cmd = _cli(
                 "deploy",
@@ -304,6 +307,7 @@ def dry_run(
     log_format: str = "jsonl",
     live: str | None = None,
     lag_s: float = 0.0,
+    scale: dict[int, tuple[float, float]] | None = None,
 ) -> dict[str, Any]:
     """Play ``episodes`` dry-run episodes of ``policy`` (a run or an export folder) with
     ``fault`` injected in each; the report (see the module docstring). ``in_process`` runs
@@ -333,6 +337,7 @@ def dry_run(
             log_format=log_format,
             live=live,
             lag_s=lag_s,
+            scale=scale,
         )  # fmt: skip
         for k in range(episodes)
     ]

@@ -36,8 +36,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 
+from shoal.config import ScenarioConfig, from_dict
 from shoal.deploy.session_log import Session, commands_and_tracks
+from shoal.robot.motion import build_model
 
 LAG_GRID_S = np.concatenate([[0.0], np.geomspace(0.01, 1.0, 60)])  # candidate lags (s)
 
@@ -45,6 +48,7 @@ LAG_GRID_S = np.concatenate([[0.0], np.geomspace(0.01, 1.0, 60)])  # candidate l
 @dataclass
 class _Interval:
     key: tuple[float, float]  # the command (f Hz to 1 mHz, b rad to 1e-4)
+    robot: int  # its robot id
     factors: tuple[float, float]  # the robot's speed and yaw factors
     s: np.ndarray  # [K] s since the command frame
     psi: np.ndarray  # [K] unwrapped heading (rad)
@@ -88,6 +92,7 @@ def _intervals(
             out.append(
                 _Interval(
                     key=(round(float(a["f"]), 3), round(float(a["b"]), 4)),
+                    robot=int(rid),
                     factors=(float(sv), float(sw)),
                     s=ts[m] - a["t"],
                     psi=psi[m],
@@ -191,6 +196,8 @@ def identify(session: Session, boot: int = 200, seed: int = 0) -> dict[str, Any]
         x = draws[:, col][np.isfinite(draws[:, col])]
         return [float(np.percentile(x, 2.5)), float(np.percentile(x, 97.5))]
 
+    j = int(np.argmin(np.abs(LAG_GRID_S - lag)))
+    scale = _robot_scales(session, ivs, speed[:, j], omega[:, j], rng, boot)
     return {
         "lag_s": lag,
         "lag_s_ci": ci(0),
@@ -201,8 +208,54 @@ def identify(session: Session, boot: int = 200, seed: int = 0) -> dict[str, Any]
         "intervals": len(ivs),
         "commands": len(set(keys)),
         "dropped": dropped,
-        "model": "first-order lag; per-interval Gaussian velocity noise (docs/deploy.md)",
+        "scale": scale,
+        "model": "first-order lag; per-interval Gaussian velocity noise; per-robot speed and "
+        "turn multipliers on F_s (docs/deploy.md)",
     }
+
+
+def _robot_scales(
+    session: Session,
+    ivs: list[_Interval],
+    speed: np.ndarray,
+    omega: np.ndarray,
+    rng: np.random.Generator,
+    boot: int,
+) -> dict[str, dict[str, Any]]:
+    """Each commanded robot's (speed, turn) multipliers on F_s: the least-squares ratio of
+    its fitted steady velocities ([I] m/s, rad/s, at the estimated lag) to what F_s (the
+    session's scenario's, else the shipped one) and its stated factors give for the same
+    commands, with a percentile bootstrap interval over its intervals."""
+    scen = session.header.get("scenario")
+    model = build_model(
+        from_dict(ScenarioConfig, scen, "session header") if scen else ScenarioConfig()
+    )
+    f = torch.tensor([iv.key[0] for iv in ivs], dtype=torch.float32)
+    b = torch.rad2deg(torch.tensor([iv.key[1] for iv in ivs], dtype=torch.float32))
+    with torch.no_grad():
+        pred = model.forward(f, b).double().numpy()  # [I, 2] nominal F_s (v, omega)
+    pred = pred * np.array([iv.factors for iv in ivs])
+    fit = np.stack([speed, omega], 1)
+    robots = np.array([iv.robot for iv in ivs])
+
+    def ratio(rows: np.ndarray) -> np.ndarray:
+        den = (pred[rows] ** 2).sum(0)
+        return np.where(den > 0, (fit[rows] * pred[rows]).sum(0) / np.maximum(den, 1e-12), np.nan)
+
+    out: dict[str, dict[str, Any]] = {}
+    for rid in sorted(set(robots.tolist())):
+        rows = np.flatnonzero(robots == rid)
+        est = ratio(rows)
+        draws = np.array([ratio(rng.choice(rows, len(rows))) for _ in range(boot)])
+        lo, hi = np.nanpercentile(draws, 2.5, 0), np.nanpercentile(draws, 97.5, 0)
+        out[str(rid)] = {
+            "speed": float(est[0]),
+            "speed_ci": [float(lo[0]), float(hi[0])],
+            "turn": float(est[1]),
+            "turn_ci": [float(lo[1]), float(hi[1])],
+            "intervals": int(len(rows)),
+        }
+    return out
 
 
 __all__ = ["LAG_GRID_S", "identify"]

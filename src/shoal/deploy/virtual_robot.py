@@ -44,7 +44,7 @@ import threading
 import time
 import tty
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -190,6 +190,7 @@ class VirtualRobots:
         clock: Callable[[], float] = time.monotonic,
         camera: Callable[[float, torch.Tensor, list[int]], list[RobotPose]] | None = None,
         lag_s: float = 0.0,
+        scale: Mapping[int, tuple[float, float]] | None = None,
     ) -> None:
         if not 0 <= episode < batch:
             raise ValueError(f"episode {episode} is not a slot of a batch of {batch}")
@@ -236,6 +237,17 @@ class VirtualRobots:
         if not (math.isfinite(lag_s) and lag_s >= 0):
             raise ValueError(f"lag_s must be a number >= 0, got {lag_s}")
         self.lag_s = float(lag_s)
+        # each robot's true (speed, turn) multipliers on its F_s velocities, on top of the
+        # factors the scenario (and the header's "factors") state: what a pool robot that is
+        # a little off the model looks like, for checking an identification against a truth
+        self.scale = {int(k): (float(v[0]), float(v[1])) for k, v in (scale or {}).items()}
+        for rid, (sv, sw) in self.scale.items():
+            if rid not in robots:
+                raise ValueError(f"scale: robot {rid} is not one of {sorted(robots)}")
+            if not all(math.isfinite(x) and 0 < x <= 5 for x in (sv, sw)):
+                raise ValueError(f"scale: robot {rid}: ({sv}, {sw}), expected numbers in (0, 5]")
+        self.scale_v = torch.tensor([self.scale.get(rid, (1.0, 1.0))[0] for rid in self.ids])
+        self.scale_w = torch.tensor([self.scale.get(rid, (1.0, 1.0))[1] for rid in self.ids])
         self.v0 = torch.zeros(self.N)  # the velocities each robot's motion started from
         self.w0 = torch.zeros(self.N)
         self.f = torch.zeros(self.N, dtype=torch.float64)
@@ -313,6 +325,7 @@ class VirtualRobots:
             "speedup": self.speedup,
             "fault": self.plan.kind,
             "lag_s": self.lag_s,
+            "scale": {str(k): list(v) for k, v in sorted(self.scale.items())},
             "factors": {
                 str(k): [float(self.limits.speed_factor[k]), float(self.limits.yaw_factor[k])]
                 for k in range(self.N)
@@ -360,6 +373,7 @@ class VirtualRobots:
         pose = self.poses_at(t) if pose is None else pose
         action = self.model.command_to_action(self.f.float(), torch.rad2deg(self.b).float())
         v, w = self.model.noisy_velocities(action, self.limits, self.gen)
+        v, w = v * self.scale_v, w * self.scale_w  # the robots' own deviation from F_s
         halt = self.stopped.clone()
         if self.opp_holds:
             halt[self.opp_team.agents] = True
