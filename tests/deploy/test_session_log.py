@@ -36,7 +36,11 @@ CSV_LOO_V, CSV_LOO_OMEGA = 0.0348, 0.0557
 
 
 def test_a_dry_run_log_replays(runs, tmp_path, capsys):
-    rep = dry_run(runs["discrete"][1].out_dir, max_steps=6, in_process=True, workdir=tmp_path)
+    # speedup 2 (not the default 10): on a loaded machine a 10x session misses pose samples at
+    # the ends of the intervals the refit reads, and the interval count below is what it checks
+    rep = dry_run(
+        runs["discrete"][1].out_dir, max_steps=6, in_process=True, workdir=tmp_path, speedup=2.0
+    )
     log = rep["runs"][0]["session_log"]
     traj = trajectory_from_log(read_session_log(log))
     T = traj.actions.shape[0]
@@ -48,7 +52,7 @@ def test_a_dry_run_log_replays(runs, tmp_path, capsys):
     session = read_session_log(log)
     assert any(f["flags"] == KEEPALIVE_FLAG == int(Flags.KEEPALIVE) for f in session.of("frame"))
     samples = samples_from_log(session)
-    assert len(samples.v) >= 3 * 3  # three robots, most decision intervals kept
+    assert len(samples.v) >= 3 * 3, dict(samples.dropped)  # three robots, most intervals kept
     assert samples.dropped.get("interval", 0) == 0
     # the robots' ground-truth log replays too
     truth = trajectory_from_log(read_session_log(rep["runs"][0]["robots_log"]))
