@@ -828,6 +828,18 @@ def _fresh_workdir(work: Path) -> None:
         )
 
 
+def _add_virtual_fish_options(p: argparse.ArgumentParser) -> None:
+    """``--lag`` and ``--scale``: how the virtual fish differ from the model (virtual-robot,
+    dry-run)."""
+    p.add_argument("--lag", type=float, default=0.0, help="the fish's command-response lag (s)")
+    p.add_argument(
+        "--scale",
+        default=None,
+        metavar="ID=SPEED:TURN,...",
+        help="fish that are off the model: multipliers on their F_s speed and turn rate",
+    )
+
+
 def _scale_option(text: str | None, ids: list[int]) -> dict[int, tuple[float, float]] | None:
     """``--scale ID=SPEED:TURN,...``: each named robot's (speed, turn) multipliers on its F_s
     velocities (finite, in (0, 5]); BadInput naming the option and the bad item."""
@@ -1216,13 +1228,7 @@ def _add_deploy_parsers(sub: Any) -> None:
     p.add_argument("--batch", type=int, default=1, help="spawn batch size (as shoal eval)")
     p.add_argument("--speedup", type=float, default=1.0, help="faster than real time")
     p.add_argument("--tracker-hz", type=float, default=20.0, help="pose rate (session Hz)")
-    p.add_argument("--lag", type=float, default=0.0, help="command-response lag of the fish (s)")
-    p.add_argument(
-        "--scale",
-        default=None,
-        metavar="ID=SPEED:TURN,...",
-        help="robots that are off the model: multipliers on their F_s speed and turn rate",
-    )
+    _add_virtual_fish_options(p)
     p.add_argument("--drop", type=float, default=0.0, help="drop pose datagrams (prob.)")
     p.add_argument("--delay", type=float, default=0.0, help="delay pose datagrams (s)")
     p.add_argument("--corrupt", type=float, default=0.0, help="corrupt pose datagrams (prob.)")
@@ -1246,13 +1252,7 @@ def _add_deploy_parsers(sub: Any) -> None:
     p.add_argument("--episodes", type=int, default=1, help="episodes (spawns as shoal eval)")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--speedup", type=float, default=10.0, help="x real time (default 10)")
-    p.add_argument("--lag", type=float, default=0.0, help="the virtual fish's response lag (s)")
-    p.add_argument(
-        "--scale",
-        default=None,
-        metavar="ID=SPEED:TURN,...",
-        help="virtual fish that are off the model (robot ids 1..N): speed and turn multipliers",
-    )
+    _add_virtual_fish_options(p)
     p.add_argument("--fault-step", type=int, default=4, help="decision step of the fault")
     p.add_argument("--evader", default="flee", help="scripted opponent (default flee)")
     p.add_argument("--max-steps", type=int, help="episode length (default the scenario's)")
