@@ -11,6 +11,7 @@ domain randomisation"):
 ``nominal``          the papers' model
 ``lag 0.25 s``       ``command_lag_s: 0.25`` (every robot settles into a command in ~0.25 s)
 ``lag 0.5 s``        ``command_lag_s: 0.5``
+``pursuers' lag``    ``command_lag_s: 0.5, actuation_team: pursuer`` (the evader as the model)
 ``pursuers 0.8x``    ``pursuer_speed_factor: 0.8``
 ``evader 1.4x``      ``evader_speed_factor`` 1.4 times the scenario's (1.2 -> 1.68)
 ``turn 0.75x``       ``pursuer_yaw_factor: 0.75``
@@ -40,7 +41,13 @@ from shoal.evaluate import env_factory, run_episodes, team_policy
 from shoal.make import pursuer_names
 from shoal.policies.learned import load_policy
 
-ACTUATION_KEYS = ("command_lag_s", "randomize_speed", "randomize_turn", "randomize_lag_s")
+ACTUATION_KEYS = (
+    "command_lag_s",
+    "actuation_team",
+    "randomize_speed",
+    "randomize_turn",
+    "randomize_lag_s",
+)
 RANDOM_ROBOTS = {
     "randomize_speed": [0.8, 1.2],
     "randomize_turn": [0.75, 1.25],
@@ -54,6 +61,7 @@ def perturbations(nominal_evader_speed: float) -> dict[str, dict[str, Any]]:
         "nominal": {},
         "lag 0.25 s": {"command_lag_s": 0.25},
         "lag 0.5 s": {"command_lag_s": 0.5},
+        "pursuers' lag 0.5 s": {"command_lag_s": 0.5, "actuation_team": "pursuer"},
         "pursuers 0.8x": {"pursuer_speed_factor": 0.8},
         "evader 1.4x": {"evader_speed_factor": round(1.4 * nominal_evader_speed, 6)},
         "turn 0.75x": {"pursuer_yaw_factor": 0.75},

@@ -463,8 +463,10 @@ class ScenarioConfig(Record):
     # model only: a new command's (v, omega) is reached through a first-order lag of this
     # time constant (s; 0: at once, the papers' model), and per episode every robot of every
     # env may draw its own speed and turn multipliers and lag from these [low, high] ranges
-    # (uniform; (1, 1) and None: no randomisation).
+    # (uniform; (1, 1) and None: no randomisation); ``actuation_team`` says whose robots:
+    # "all", or only the "pursuer" or the "evader" team's (the others as the papers' model).
     command_lag_s: float = 0.0
+    actuation_team: Literal["all", "pursuer", "evader"] = "all"
     randomize_speed: tuple[float, float] = (1.0, 1.0)
     randomize_turn: tuple[float, float] = (1.0, 1.0)
     randomize_lag_s: tuple[float, float] | None = None

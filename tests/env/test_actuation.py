@@ -113,6 +113,29 @@ def test_randomised_robots_draw_per_episode_within_the_ranges_and_resume_bitwise
     assert torch.equal(again.actuation, after[2])
 
 
+def test_one_teams_actuation_leaves_the_other_as_the_model():
+    kw = dict(randomize_speed=[0.5, 0.6], command_lag_s=0.3, actuation_team="pursuer")
+    env = make_env("p2", num_envs=8, evader="flee", **kw)
+    env.reset(seed=0)
+    a = env.actuation
+    assert (a[:, :3, 0] <= 0.6).all() and (a[:, :3, 2] == 0.3).all()
+    assert torch.equal(a[:, 3], torch.tensor([1.0, 1.0, 0.0]).expand(8, 3))
+    # the evader moves exactly as without any actuation setting (same actions, no noise)
+    base = dict(actions="discrete", spawn_min_separation=0.0, **NOISE_FREE)
+    lagged = make_env("p2", num_envs=1, evader="agent", command_lag_s=0.5,
+                      actuation_team="pursuer", **base)  # fmt: skip
+    plain = make_env("p2", num_envs=1, evader="agent", **base)
+    moved = []
+    for e in (lagged, plain):
+        e.reset(seed=0)
+        idx = e.model.fast_indices[0]
+        act = e.model.grid_action(torch.full((1, 4), idx), e.discrete)
+        e.step({"pursuer": act[:, :3], "evader": act[:, 3:]})
+        moved.append(e.pose[0].clone())
+    assert torch.equal(moved[0][3], moved[1][3])  # the evader, bitwise
+    assert not torch.allclose(moved[0][0], moved[1][0], atol=1e-3)  # a lagged pursuer
+
+
 def test_the_default_scenario_draws_nothing_for_the_actuation():
     # no lag, no ranges: the env's random stream is the papers' model's (runs reproduce)
     plain = make_env("p2", num_envs=4, evader="flee")

@@ -85,7 +85,13 @@ from shoal.env.observations import (
     local_observations,
 )
 from shoal.env.rewards import RewardConfig, compute_rewards
-from shoal.robot.motion import DataDrivenModel, TailBeatModel, build_model, lagged_unicycle
+from shoal.robot.motion import (
+    DataDrivenModel,
+    TailBeatModel,
+    build_model,
+    lagged_unicycle,
+    unicycle,
+)
 from shoal.robot.spec import Agility, Limits
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
@@ -189,8 +195,7 @@ class PursuitEnv:
         # each robot's velocities now (v m/s, omega rad/s) [E, N, 2] and its episode's
         # (speed multiplier, turn multiplier, lag s) [E, N, 3]
         self.velocity = torch.zeros(num_envs, self.n_agents, 2, device=self.device)
-        self.actuation = torch.ones(num_envs, self.n_agents, 3, device=self.device)
-        self.actuation[..., 2] = cfg.command_lag_s
+        self.actuation = self._draw_actuation(num_envs, draw=False)
         self._obs: dict[str, torch.Tensor] | None = None
 
     # -- configuration --------------------------------------------------------------------
@@ -423,18 +428,24 @@ class PursuitEnv:
             self.velocity.index_fill_(0, idx, 0.0)  # every robot starts an episode at rest
             self.actuation.index_copy_(0, idx, self._draw_actuation(n))
 
-    def _draw_actuation(self, n: int) -> torch.Tensor:
+    def _draw_actuation(self, n: int, draw: bool = True) -> torch.Tensor:
         """(speed multiplier, turn multiplier, lag s) [n, N, 3] of n new episodes: uniform in
         the scenario's randomize_* ranges (one draw from the env's generator when any range
-        is set), else (1, 1, command_lag_s)."""
+        is set and ``draw``), else (1, 1, command_lag_s); robots outside ``actuation_team``
+        get (1, 1, 0)."""
         c = self.cfg
         lag = c.randomize_lag_s or (c.command_lag_s, c.command_lag_s)
         lo = torch.tensor([c.randomize_speed[0], c.randomize_turn[0], lag[0]], device=self.device)
         hi = torch.tensor([c.randomize_speed[1], c.randomize_turn[1], lag[1]], device=self.device)
-        if not c.randomized:
-            return lo.expand(n, self.n_agents, 3).clone()
-        u = torch.rand(n, self.n_agents, 3, generator=self.gen, device=self.device)
-        return lo + u * (hi - lo)
+        out = lo.expand(n, self.n_agents, 3).clone()
+        if c.randomized and draw:
+            u = torch.rand(n, self.n_agents, 3, generator=self.gen, device=self.device)
+            out = lo + u * (hi - lo)
+        if c.actuation_team != "all":
+            P = self.n_pursuers
+            others = slice(P, None) if c.actuation_team == "pursuer" else slice(0, P)
+            out[:, others] = torch.tensor([1.0, 1.0, 0.0], device=self.device)
+        return out
 
     def _observe(self, pose: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         pose = self.pose if pose is None else pose
@@ -530,7 +541,10 @@ class PursuitEnv:
         v, w = v * a[..., 0], w * a[..., 1]
         v0, w0 = self.velocity.unbind(-1)
         new, v1, w1 = lagged_unicycle(self.pose, v0, w0, v, w, a[..., 2], self.model.dt)
-        self.velocity = torch.stack([v1, w1], dim=-1)
+        # robots without a lag move by the model's own integration, exactly
+        instant = a[..., 2] <= 0
+        new = torch.where(instant[..., None], unicycle(self.pose, v, w, self.model.dt), new)
+        self.velocity = torch.stack([torch.where(instant, v, v1), torch.where(instant, w, w1)], -1)
         return new
 
     def step(
