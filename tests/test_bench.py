@@ -324,6 +324,19 @@ def test_finished_cells_are_skipped(reference):
     assert _csv(reference) == before
 
 
+def test_a_record_from_before_a_new_cell_field_is_still_skipped(reference, tmp_path):
+    # cell.json files written before the exploit fields existed lack them: still the same cell
+    out = tmp_path / "old"
+    shutil.copytree(reference, out)
+    for path in (out / "cells" / "p2-table").glob("*/cell.json"):
+        record = json.loads(path.read_text())
+        for key in ("attack_seeds", "attack_steps", "attack_episodes"):
+            del record["cell"][key]
+        path.write_text(json.dumps(record))
+    res = run_bench("p2-table", out, 1, TINY, methods=TWO, progress=False, log=lambda s: None)
+    assert res["ran"] == [] and res["skipped"] == ["mhsa-s0", "mappo-s0"]
+
+
 def test_a_killed_cell_resumes_from_its_checkpoint(reference, tmp_path):
     out = tmp_path / "resumed"
     mhsa, mappo = plan("p2-table", 1, TINY, methods=TWO)

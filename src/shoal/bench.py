@@ -48,7 +48,7 @@ import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -572,7 +572,14 @@ def _saved_record(root: Path, cell: Cell) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     record = json.loads(path.read_text())
-    if record.get("cell") != _plain(asdict(cell)):
+    # a record written before a Cell field existed has that field's default
+    defaults = {
+        f.name: f.default if f.default_factory is MISSING else f.default_factory()
+        for f in fields(Cell)
+        if f.default is not MISSING or f.default_factory is not MISSING
+    }
+    saved = {**_plain(defaults), **(record.get("cell") or {})}
+    if saved != _plain(asdict(cell)):
         raise BenchError(
             f"{path.parent} holds a cell with other settings (another budget or config); "
             "use another --out"
