@@ -7,8 +7,8 @@
 # fresh 1.6M-step MARL-MHSA best responses 82.2 / 80.6 % (p2_mhsa's five generations, seed 2:
 # 44.2 / 53.0 %), the first evaluation below 90 % at 0.69-0.86M attacker steps (p2_mhsa:
 # 0.48-0.53M) (docs/robustness.md, "Co-training"). Seeds 7 and 8, run afterwards with nothing
-# changed: the worse of two such attackers 88.4 % and 94.2 % (97-100 % at 0.8M), every
-# shipped and held-out evader >= 98.5 %. About twice p2_mhsa's training (2085 s
+# changed: the worse of two such attackers 88.4 % and 94.2 % (97-100 % at 0.8M; a 3.2M one
+# on seed 7: 71.0 %), every shipped and held-out evader >= 98.5 %. About twice p2_mhsa's training (2085 s
 # with other work on the cores), so `make demo` keeps p2_mhsa; this recipe's seed-6 team
 # ships as the pretrained team `p2_mhsa_cotrain` (also named `flagship`).
 base: p2_mhsa
