@@ -34,6 +34,23 @@ def boundary_term(pos: torch.Tensor, soft: float = 1.5, hard: float = 2.0) -> to
     return torch.where(r < soft, 0.0, torch.where(r < hard, ramp, outer))
 
 
+# RewardConfig fields whose scenario (YAML) key has another name
+SCENARIO_NAMES = {
+    "preset": "reward",
+    "distance_weight": "alpha",
+    "leave_penalty": "beta",
+    "soft_radius": "area_soft_radius",
+    "hard_radius": "area_radius",
+}
+
+
+_P2 = ScenarioConfig()  # the default scenario: the one source of the default reward figures
+
+
+def _default(name: str) -> object:
+    return getattr(_P2, SCENARIO_NAMES.get(name, name))
+
+
 @dataclass(frozen=True)
 class RewardConfig:
     """The reward's terms and weights, one record (the scenario's YAML keys in brackets).
@@ -50,17 +67,18 @@ class RewardConfig:
     name (config.py, with its range), one field here and its line in :func:`compute_rewards`.
     """
 
-    preset: str = "p2"
-    capture_radius: float = 0.3
-    capture_bonus: float = 10.0
-    capture_bonus_shared: bool = False
-    distance_weight: float = 0.15
-    leave_penalty: float = 10.0
-    soft_radius: float = 1.5
-    hard_radius: float = 2.0
-    boundary_weight: float = 1.0
-    time_penalty: float = 0.0
-    distance_term: str = "own"
+    # defaults: the default scenario's (p2) values, read from ScenarioConfig, not repeated here
+    preset: str = _default("preset")
+    capture_radius: float = _default("capture_radius")
+    capture_bonus: float = _default("capture_bonus")
+    capture_bonus_shared: bool = _default("capture_bonus_shared")
+    distance_weight: float = _default("distance_weight")
+    leave_penalty: float = _default("leave_penalty")
+    soft_radius: float = _default("soft_radius")
+    hard_radius: float = _default("hard_radius")
+    boundary_weight: float = _default("boundary_weight")
+    time_penalty: float = _default("time_penalty")
+    distance_term: str = _default("distance_term")
 
     @classmethod
     def of(cls, scenario: ScenarioConfig) -> RewardConfig:
@@ -70,16 +88,6 @@ class RewardConfig:
         return cls(
             **{f.name: getattr(scenario, SCENARIO_NAMES.get(f.name, f.name)) for f in fields(cls)}
         )
-
-
-# RewardConfig fields whose scenario (YAML) key has another name
-SCENARIO_NAMES = {
-    "preset": "reward",
-    "distance_weight": "alpha",
-    "leave_penalty": "beta",
-    "soft_radius": "area_soft_radius",
-    "hard_radius": "area_radius",
-}
 
 
 def compute_rewards(
