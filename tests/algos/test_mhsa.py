@@ -190,3 +190,38 @@ def test_p2_critic_reads_q_from_the_heads_and_learns_a_fixed_target():
         opt.step()
     assert critic(obs, acts).shape == (64, 3)
     assert float(loss.detach()) < 0.5 * first
+
+
+def test_small_team_attention_equals_the_square_masked_form():
+    """The offset-by-offset path (N <= SMALL_TEAM) against the masked square computation."""
+    g = torch.Generator().manual_seed(3)
+    for n in (2, 3, 5):
+        q, k, v = (torch.randn(6, n, 2, 8, generator=g) for _ in range(3))
+        logits = torch.einsum("bihd,bjhd->bhij", q, k) / 8**0.5
+        eye = torch.eye(n, dtype=torch.bool)
+        w = torch.softmax(logits.masked_fill(eye, float("-inf")), -1)
+        out, w_fast, l_fast = attention(q, k, v)
+        torch.testing.assert_close(w_fast, w)
+        torch.testing.assert_close(l_fast, logits.masked_fill(eye, 0.0))
+        torch.testing.assert_close(out, torch.einsum("bhij,bjhd->bihd", w, v))
+
+
+def test_critic_attention_weights_are_square_and_regulariser_counts_self_pairs():
+    spec, env = spec_for()
+    critic = MARLMHSA(spec, MARLMHSA.Config(), seed=0).critic
+    b = batch_from_env(env)
+    _, _, reg = critic(b.obs, b.actions)
+    w = critic.last_weights
+    n = spec.n_agents
+    assert w.shape == (b.obs.shape[0], critic.heads, n, n)
+    torch.testing.assert_close(w.sum(-1), torch.ones(b.obs.shape[0], critic.heads, n))
+    # the regulariser is the mean of the square logit matrix (zero self-logits included)
+    s = critic.enc(b.obs)
+    e = critic.sa(torch.cat([s, torch.nn.functional.one_hot(b.actions.long(), spec.n_actions)], -1))
+    B, H = s.shape[0], critic.heads
+    _, _, logits = attention(
+        critic.q_proj(s).reshape(B, n, H, -1),
+        critic.k_proj(e).reshape(B, n, H, -1),
+        critic.v_proj(e).reshape(B, n, H, -1),
+    )
+    torch.testing.assert_close(reg, (logits**2).mean())

@@ -55,11 +55,12 @@ def attention(
 
     query [B, N, H, d], keys/values [B, N, H, d] -> (out [B, N, H, d], weights [B, H, N, N],
     logits [B, H, N, N]). weights[b, h, i, j] is agent i's attention on agent j; the diagonal
-    is excluded (weight 0) and each row sums to 1 when N > 1 (all zeros when N = 1).
+    is excluded (weight 0, logit 0) and each row sums to 1 when N > 1 (all zeros when N = 1).
     """
     B, N, H, d = query.shape
     if 1 < N <= SMALL_TEAM:
-        return _attention_small(query, keys, values)
+        out, w, logits = attend_others(query, keys, values)
+        return out, _full_matrix(w), _full_matrix(logits)
     q = query.permute(0, 2, 1, 3)  # [B, H, N, d]
     k = keys.permute(0, 2, 1, 3)
     v = values.permute(0, 2, 1, 3)
@@ -73,25 +74,42 @@ def attention(
     return out, w, logits.masked_fill(eye, 0.0)
 
 
-# Up to this many agents the attention runs as broadcast products instead of batched
-# matmuls: B * H products of [N, d] x [d, N] are tiny matmuls, each paying a kernel call
-# (3 agents: 2048 bmm calls of 3 x 16 x 3 per attention, about 4x slower than the broadcast).
+# Up to this many agents the attention runs agent offset by agent offset (N - 1 element-wise
+# products of [B, N, H, d]) instead of as batched matmuls: B * H products of [N, d] x [d, N]
+# are tiny matmuls, each paying a kernel call (3 agents: 2048 bmm calls of 3 x 16 x 3).
 SMALL_TEAM = 8
 
 
-def _attention_small(
+def attend_others(
     query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`attention` for small N (1 < N <= ``SMALL_TEAM``) by broadcasting: the same
-    maths, summed in another order (equal to float rounding)."""
-    B, N, H, d = query.shape
-    logits = (query.unsqueeze(2) * keys.unsqueeze(1)).sum(-1) / math.sqrt(d)  # [B, Ni, Nj, H]
-    logits = logits.permute(0, 3, 1, 2)  # [B, H, N, N]
-    eye = torch.eye(N, dtype=torch.bool, device=query.device)
-    w = torch.softmax(logits.masked_fill(eye, float("-inf")), dim=-1)
-    # out[b, i, h] = sum_j w[b, h, i, j] values[b, j, h]
-    out = (w.permute(0, 2, 3, 1).unsqueeze(-1) * values.unsqueeze(1)).sum(2)  # [B, N, H, d]
-    return out, w, logits.masked_fill(eye, 0.0)
+    """:func:`attention` for small N (1 < N <= ``SMALL_TEAM``), in the compact "others" layout.
+
+    query, keys, values [B, N, H, d] -> (out [B, N, H, d], weights [B, N, H, N - 1], logits
+    [B, N, H, N - 1]); column r - 1 is agent i's attention on agent (i + r) mod N, r = 1 ..
+    N - 1, so the self-pairs of the square layout are never computed. The same maths as the
+    masked square form, summed in another order (for N = 3 every sum has two terms, so the
+    results are bitwise those of the square form).
+    """
+    N, d = query.shape[1], query.shape[-1]
+    keys_at = [torch.roll(keys, -r, 1) for r in range(1, N)]  # [B, N, H, d]: agent (i + r) % N
+    values_at = [torch.roll(values, -r, 1) for r in range(1, N)]
+    logits = torch.stack([(query * k).sum(-1) for k in keys_at], -1) / math.sqrt(d)
+    w = torch.softmax(logits, dim=-1)  # [B, N, H, N - 1]
+    out = w[..., 0:1] * values_at[0]
+    for r in range(1, N - 1):
+        out = out + w[..., r : r + 1] * values_at[r]
+    return out, w, logits
+
+
+def _full_matrix(others: torch.Tensor) -> torch.Tensor:
+    """[B, N, H, N - 1] in :func:`attend_others`' layout -> [B, H, N, N], zero diagonal."""
+    B, N, H, _ = others.shape
+    i = torch.arange(N, device=others.device)
+    cols = (i[:, None] + torch.arange(1, N, device=others.device)) % N  # [N, N - 1]
+    full = others.new_zeros(B, N, H, N)
+    full.scatter_(-1, cols[None, :, None, :].expand(B, N, H, N - 1), others)
+    return full.permute(0, 2, 1, 3)
 
 
 class AttentionCritic(nn.Module):
@@ -110,7 +128,16 @@ class AttentionCritic(nn.Module):
         out = spec.n_actions if spec.discrete else 1
         extra = 0 if spec.discrete else spec.n_actions
         self.head = mlp([2 * hidden + extra, hidden, out])
-        self.last_weights: torch.Tensor | None = None
+        self._weights: tuple[torch.Tensor, bool] | None = None  # (weights, compact layout)
+
+    @property
+    def last_weights(self) -> torch.Tensor | None:
+        """The attention weights of the last forward pass, [B, H, N, N] (row i: agent i's
+        weights on the others, zero diagonal), or None before the first."""
+        if self._weights is None:
+            return None
+        w, compact = self._weights
+        return _full_matrix(w) if compact else w
 
     def build_context(self, spec: Team, hidden: int) -> None:
         """The layers that give agent i its context from the others: H-head attention."""
@@ -125,9 +152,15 @@ class AttentionCritic(nn.Module):
         q = self.q_proj(s).reshape(B, N, H, d)
         k = self.k_proj(e).reshape(B, N, H, d)
         v = self.v_proj(e).reshape(B, N, H, d)
-        out, w, logits = attention(q, k, v)
-        self.last_weights = w.detach()
-        reg = (logits**2).mean() if N > 1 else logits.sum() * 0
+        if 1 < N <= SMALL_TEAM:
+            out, w, logits = attend_others(q, k, v)
+            # the mean over the square [B, H, N, N] of logits^2, self-pairs counted as 0
+            reg = (logits**2).sum() / (B * H * N * N)
+            self._weights = (w.detach(), True)  # squared up on demand (last_weights)
+        else:
+            out, w, logits = attention(q, k, v)
+            self._weights = (w.detach(), False)
+            reg = (logits**2).mean() if N > 1 else logits.sum() * 0
         return out.reshape(B, N, h), reg
 
     def forward(
