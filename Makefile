@@ -16,7 +16,7 @@ $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(VENV)/bin/pip install --quiet --upgrade pip
 	$(VENV)/bin/pip install --quiet torch==2.13.0
-	$(VENV)/bin/pip install --quiet -e ".[dev,deploy,vision]"
+	$(VENV)/bin/pip install --quiet -e ".[dev,deploy,vision,benchmarl]"
 	touch $@
 
 # The main job: train the default MARL-MHSA team (all 7000 episodes, about 12 min on 2 quiet cores), evaluate, render.

@@ -137,6 +137,20 @@ def commands(manifest: dict, actions: np.ndarray) -> np.ndarray:
         return grid[np.asarray(actions, dtype=np.int64)]
     rule = act["command_rule"]
     a = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
+    if "axis" in rule:  # a tabulated map (the tracked model's): bilinear interpolation
+        axis = np.asarray(rule["axis"])
+        K = len(axis)
+        pos = (a - axis[0]) / (axis[-1] - axis[0]) * (K - 1)
+        i0 = np.clip(np.floor(pos).astype(np.int64), 0, K - 2)
+        t = np.clip(pos - i0, 0.0, 1.0)
+        out = []
+        for name in ("f_hz", "b_rad"):
+            tab = np.asarray(rule[name])
+            i, j, ti, tj = i0[:, 0], i0[:, 1], t[:, 0], t[:, 1]
+            top = tab[i, j] * (1 - tj) + tab[i, j + 1] * tj
+            bottom = tab[i + 1, j] * (1 - tj) + tab[i + 1, j + 1] * tj
+            out.append(top * (1 - ti) + bottom * ti)
+        return np.stack(out, -1)
     f = rule["f_hz"]["offset"] + a @ np.asarray(rule["f_hz"]["gain"])
     b = rule["b_rad"]["offset"] + a @ np.asarray(rule["b_rad"]["gain"])
     return np.stack([f, b], -1)

@@ -35,9 +35,14 @@ import math
 import time
 
 import torch
+import torchrl
 from tensordict.nn import TensorDictModule
 from tensordict.nn.distributions import NormalParamExtractor
-from torchrl.collectors import Collector
+
+try:
+    from torchrl.collectors import Collector
+except ImportError:  # torchrl < 0.11 calls it SyncDataCollector
+    from torchrl.collectors import SyncDataCollector as Collector
 from torchrl.data import Categorical
 from torchrl.data.replay_buffers import ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
@@ -48,6 +53,14 @@ from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
 from shoal.env.torchrl import make_torchrl_env
+
+# torchrl >= 0.12 registers policy transforms unless told not to (a feed-forward policy needs
+# none); older releases (the benchmarl extra's 0.11) have no such option
+COLLECTOR_OPTIONS = (
+    {"auto_register_policy_transforms": False}
+    if tuple(int(x) for x in torchrl.__version__.split(".")[:2]) >= (0, 12)
+    else {}
+)
 
 GROUP = "pursuer"
 
@@ -185,7 +198,7 @@ def train(
         storing_device=device,
         frames_per_batch=frames_per_batch,
         total_frames=total_frames,
-        auto_register_policy_transforms=False,  # a feed-forward policy needs none
+        **COLLECTOR_OPTIONS,
     )
     replay_buffer = ReplayBuffer(
         storage=LazyTensorStorage(frames_per_batch, device=device),

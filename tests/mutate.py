@@ -120,9 +120,21 @@ MUTATIONS = [
     ),
     Mutation(
         "capture (termination) on the wrong distance",
-        "env/core.py",
-        "captured = (d_pe <= c.capture_radius).any(1)",
-        "captured = (d_pe <= 2 * c.capture_radius).any(1)",
+        "env/task.py",
+        "return (d_pe <= self.cfg.capture_radius).any(1), d_pe",
+        "return (d_pe <= 2 * self.cfg.capture_radius).any(1), d_pe",
+    ),
+    Mutation(
+        "episode truncated one step late",
+        "env/task.py",
+        "done = captured | (steps >= self.cfg.max_steps)",
+        "done = captured | (steps > self.cfg.max_steps)",
+    ),
+    Mutation(
+        "spawns that break the separation rule are never redrawn",
+        "env/task.py",
+        "bad = ~(dmin >= c.spawn_min_separation).any(1)",
+        "bad = dmin[:, 0] != dmin[:, 0]",
     ),
     Mutation(
         "target network never updated",
@@ -132,9 +144,9 @@ MUTATIONS = [
     ),
     Mutation(
         "truncation reported as termination",
-        "env/core.py",
-        "truncated = done ^ captured  # max_steps reached without capture",
-        "truncated = done & captured",
+        "env/task.py",
+        "return captured, done ^ captured, done",
+        "return captured, done & captured, done",
     ),
     Mutation(
         "prioritized pool counts the learner's wins as the member's",

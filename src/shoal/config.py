@@ -419,7 +419,7 @@ class ScenarioConfig(Record):
     name: str = "p2"
     version: int = 1
     n_pursuers: int = 3
-    model: Literal["datadriven", "tailbeat"] = "datadriven"
+    model: Literal["datadriven", "tailbeat", "tracked"] = "datadriven"
     actions: Literal["continuous", "discrete"] = "continuous"
     observation: Literal["local", "global"] = "local"
     reward: Literal["p1", "p2"] = "p2"
@@ -486,8 +486,9 @@ class ScenarioConfig(Record):
                 raise ValueError(f"{key} {list(span)}: expected [low, high] with {need}")
         if self.model == "tailbeat" and self.has_actuation_dynamics:
             raise ValueError(
-                "command_lag_s and randomize_* apply to the data-driven model only "
-                "(model: datadriven); the tail-beat model moves by waypoints"
+                "command_lag_s and randomize_* apply to the data-driven robot only "
+                "(model: datadriven, or tracked for tail-beat actions on it); the tail-beat "
+                "model moves by waypoints"
             )
         if min(self.pool) <= 2 * self.spawn_wall_margin:
             raise ValueError(

@@ -191,6 +191,7 @@ class TeamMeasures:
     def __init__(self, env: PursuitEnv) -> None:
         self.env = env
         self.P = env.n_pursuers
+        self.team = env.team("pursuer")  # whose actions' CPG commands the energy counts
         self.dt = float(env.cfg.dt)
         E = env.num_envs
         self.prev_psi = env.pose[:, : self.P, 2].detach().cpu().double().clone()
@@ -204,7 +205,7 @@ class TeamMeasures:
         step, before any reset); ``live`` [E] bool: the slots still in their episode."""
         live = live.cpu()
         acts = info["actions"][:, : self.P]
-        f, _ = self.env.model.cpg_command(acts, discrete=self.env.discrete)
+        f, _ = self.team.commands(acts)
         self.energy += torch.where(live, (f.cpu() ** 2).sum(-1) * self.dt, 0.0)
         psi = info["pose"][:, : self.P, 2].detach().cpu().double()
         omega = wrap_angle(psi - self.prev_psi) / self.dt  # [E, P] rad/s

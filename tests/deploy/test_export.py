@@ -74,9 +74,10 @@ def test_manifest_describes_layout_actions_model_and_limits(runs, kind):
     assert m["normalisation"]["kind"] == "none" and m["normalisation"]["inside_graph"]
     grid = m["action"]["grid"]
     assert len(grid) == team.model.n_discrete
-    f, b = team.model.cpg_command(torch.arange(len(grid)), team.limits, discrete=True)
-    assert [g["f_hz"] for g in grid] == pytest.approx(f.tolist())
-    assert [g["b_rad"] for g in grid] == pytest.approx(b.tolist())
+    per_agent = torch.arange(len(grid))[:, None].expand(-1, team.n_agents)
+    f, b = team.model.cpg_command(per_agent, team.limits, discrete=True)  # [K, n]
+    assert [g["f_hz"] for g in grid] == pytest.approx(f[:, 0].tolist())
+    assert [g["b_rad"] for g in grid] == pytest.approx(b[:, -1].tolist())
     assert m["dt_s"] == scenario.dt and m["model"]["name"] == scenario.model
     assert m["limits"]["f_range_hz"] == [0.5, 1.2]
     assert len(m["limits"]["agents"]) == team.n_agents

@@ -66,10 +66,16 @@ def test_robot_side_matches_load_policy_without_shoal(runs, kind, tmp_path):
     else:
         np.testing.assert_allclose(got["actions"], want, atol=1e-5)
     # the commands: the motion model's own map of those actions
-    model = make_env(scenario).team(name).model
-    f, b = model.cpg_command(torch.as_tensor(want), discrete=manifest["team"]["discrete"])
-    np.testing.assert_allclose(got["commands"][..., 0], f.numpy(), atol=1e-6)
-    np.testing.assert_allclose(got["commands"][..., 1], b.numpy(), atol=1e-6)
+    spec = make_env(scenario).team(name)
+    f, b = spec.model.cpg_command(
+        torch.as_tensor(want), spec.limits, discrete=manifest["team"]["discrete"]
+    )
+    # an affine rule is exact; a tabulated one (the tail-beat waypoints through F_s's inverse)
+    # is within the error the manifest states for it
+    rule = manifest["action"].get("command_rule", {})
+    tol = rule.get("max_error", {"f_hz": 0.0, "b_rad": 0.0})
+    np.testing.assert_allclose(got["commands"][..., 0], f.numpy(), atol=1e-6 + 2 * tol["f_hz"])
+    np.testing.assert_allclose(got["commands"][..., 1], b.numpy(), atol=1e-6 + 2 * tol["b_rad"])
 
 
 def test_robot_side_refuses_another_version(runs, tmp_path):

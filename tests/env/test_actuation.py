@@ -151,7 +151,7 @@ def test_the_default_scenario_draws_nothing_for_the_actuation():
         ({"randomize_turn": [0.0, 1.0]}, "randomize_turn"),
         ({"randomize_lag_s": [0.0, 9.0]}, "randomize_lag_s"),
         ({"command_lag_s": -0.1}, "command_lag_s"),
-        ({"model": "tailbeat", "command_lag_s": 0.2}, "data-driven model only"),
+        ({"model": "tailbeat", "command_lag_s": 0.2}, "data-driven robot only"),
     ],
 )
 def test_bad_actuation_settings_are_refused(over, needle):

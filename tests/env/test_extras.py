@@ -46,6 +46,15 @@ def _torchrl() -> None:
     check_env_specs(trl.make_torchrl_env("p2", num_envs=4, seed=0, max_steps=5))
 
 
+def _benchmarl() -> None:
+    bm = importlib.import_module("shoal.env.benchmarl")
+    importlib.import_module("benchmarl.experiment").Experiment  # noqa: B018
+    task = bm.ShoalTask.P2.get_from_yaml()
+    importlib.import_module("torchrl.envs.utils").check_env_specs(
+        task.get_env_fun(num_envs=2, continuous_actions=True, seed=0, device="cpu")()
+    )
+
+
 def _deploy() -> None:
     importlib.import_module("onnx").helper  # noqa: B018
     importlib.import_module("onnxruntime").InferenceSession  # noqa: B018
@@ -80,6 +89,7 @@ def _dev() -> None:
 ENTRY_POINTS: dict[str, Callable[[], None]] = {
     "bench": _bench,
     "torchrl": _torchrl,
+    "benchmarl": _benchmarl,
     "deploy": _deploy,
     "ray": _ray,
     "vision": _vision,

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from shoal.config import load_scenario
+from shoal.make import make_env
 from shoal.policies.evaders import stationary
 from shoal.robot.dynamics import DEFAULT_WEIGHTS, default_forward_model
 from shoal.robot.motion import (
@@ -15,7 +16,9 @@ from shoal.robot.motion import (
     DataDrivenModel,
     ModelChoice,
     TailBeatModel,
+    TrackedTailBeatModel,
     build_model,
+    wrap_angle,
 )
 from shoal.robot.spec import Agility, Limits
 
@@ -171,13 +174,55 @@ def test_cpg_command_of_the_datadriven_grid_is_the_table():
     assert fc.tolist() == pytest.approx([1.2]) and bc.tolist() == pytest.approx([-math.pi / 6])
 
 
-def test_cpg_command_of_the_tailbeat_model():
-    model = TailBeatModel()
-    f, bias = model.cpg_command(torch.tensor([[0.5, 0.0], [-3.0, 1.0]]))
-    assert f.tolist() == [0.8, 0.8]  # nominal tail-beat frequency
-    assert bias.tolist() == [0.25, -0.5]  # 0.5 rad per unit of the (clamped) dpsi action
-    f, bias = model.cpg_command(torch.tensor([0, 7, 14]), discrete=True)
-    assert bias.tolist() == [-0.5, 0.0, 0.5]
+def _waypoint_actions(n: int, seed: int = 0) -> torch.Tensor:
+    """Tail-beat actions [n, 3, 2] whose waypoints F_s can swim in one step (|dpsi| <= 0.39
+    rad, dd at most about 0.3 m: omega = 2 dpsi / dt and v = dd / dt within its range)."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.rand(n, 3, 2, generator=g) * 2 - 1
+    a[..., 0] *= 0.5
+    a[..., 1] = -1 + 0.5 * torch.rand(n, 3, generator=g)
+    return a
+
+
+def test_tracked_model_swims_the_tailbeat_waypoint():
+    """P1's action through the one-decision tracker and F_s's inverse: the data-driven robot
+    ends (noise-free) on the tail-beat kinematics' waypoint, heading psi + 2 dpsi."""
+    model = TrackedTailBeatModel(dt=1.0)
+    a = _waypoint_actions(256)
+    pose = torch.zeros(256, 3, 3)
+    pose[..., 2] = torch.linspace(-3.0, 3.0, 256)[:, None]
+    waypoint = model.waypoints.step(pose, a, LIMITS)
+    new = model.step(pose, a, LIMITS, noise=False)
+    err = (new[..., :2] - waypoint[..., :2]).norm(dim=-1)
+    # within the inverse of F_s's resolution (its table over the command box)
+    assert err.median() < 0.005 and err.max() < 0.04  # m
+    dpsi, _ = model.waypoints.native(a, LIMITS)
+    turn = wrap_angle(new[..., 2] - pose[..., 2])
+    assert (turn - 2 * dpsi).abs().max() < 0.06  # rad (the same resolution)
+    # a request beyond F_s's range saturates: the robot never outruns the model
+    far = model.step(pose, torch.ones(256, 3, 2), LIMITS, noise=False)
+    assert ((far[..., :2] - pose[..., :2]).norm(dim=-1) <= model.max_step_length(LIMITS)).all()
+
+
+def test_cpg_command_of_a_tailbeat_action_is_the_tracked_command():
+    """Deploying a tail-beat team sends the (f, b) that makes an F_s fish swim each waypoint;
+    the same command the tracked model plays, for grid indices and continuous actions."""
+    tb, tracked = TailBeatModel(dt=1.0), TrackedTailBeatModel(dt=1.0)
+    a = _waypoint_actions(64, seed=1)
+    f, b = tb.cpg_command(a, LIMITS)
+    f2, b2 = tracked.cpg_command(a, LIMITS)
+    assert torch.equal(f, f2) and torch.equal(b, b2) and f.dtype == torch.float64
+    robot = DataDrivenModel(dt=1.0, sigma_v=0.0, sigma_omega=0.0)
+    pose = torch.zeros(64, 3, 3)
+    moved = robot.step(pose, robot.command_to_action(f.float(), torch.rad2deg(b).float()), LIMITS)
+    waypoint = tb.step(pose, a, LIMITS)
+    err = (moved[..., :2] - waypoint[..., :2]).norm(dim=-1)
+    assert err.median() < 0.005 and err.max() < 0.04  # m
+    idx = torch.tensor([[0, 7, 14]])  # dpsi -1, 0, +1 at the shortest .. longest step
+    fi, bi = tb.cpg_command(idx, LIMITS, discrete=True)
+    assert bi[0, 0] * bi[0, 2] < 0 and abs(float(bi[0, 1])) < abs(float(bi[0, 0]))
+    with pytest.raises(ValueError, match="limits"):
+        tb.cpg_command(a)
 
 
 def test_build_model_from_scenarios(tmp_path):
@@ -198,3 +243,20 @@ def test_build_model_from_scenarios(tmp_path):
     assert build_model(ModelChoice("datadriven", 0.5)).sigma_v == 0.0
     with pytest.raises(ValueError, match="unknown motion model 'nope'"):
         build_model(ModelChoice("nope", 1.0))
+
+
+def test_a_p1_scenario_on_the_tracked_model():
+    """``model: tracked`` on p1: the tracked model with the scenario's dt and noise; the env
+    steps it (the data-driven robot's noise and lag apply), and the tail-beat kinematics
+    still refuse a lag."""
+    p1 = load_scenario("p1")
+    tracked = build_model(p1.replace(model="tracked"))
+    assert isinstance(tracked, TrackedTailBeatModel) and tracked.dt == p1.dt == 1.0
+    assert tracked.robot.sigma_v == p1.sigma_v and tracked.n_discrete == 15
+    env = make_env("p1", num_envs=8, evader="flee", model="tracked", command_lag_s=0.3)
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(env.sample_actions())
+    assert torch.isfinite(env.pose).all()
+    with pytest.raises(ValueError, match="data-driven robot only"):
+        load_scenario("p1", {"command_lag_s": 0.3})

@@ -12,10 +12,12 @@ import torch
 from PIL import Image, ImageSequence
 
 import shoal.viz
+from shoal.config import ScenarioConfig
 from shoal.evaluate import Trajectory, run_episodes
 from shoal.make import make_env
 from shoal.policies import make_pursuers
-from shoal.robot.spec import PROTOTYPE
+from shoal.robot.motion import TailBeatModel
+from shoal.robot.spec import PROTOTYPE, Limits
 from shoal.viz import (
     EVADER_COLOR,
     animate_episode,
@@ -183,12 +185,16 @@ def test_tail_commands_per_model():
     traj.actions = torch.full((4, 4), 7 * 1 + 3, dtype=torch.long)  # f = 0.8 Hz, b = 0 deg
     f, off = tail_commands(traj)
     assert np.allclose(f, 0.8) and np.allclose(off, 0.0)
+    # a tail-beat action's command: its waypoint through the tracker and F_s's inverse
     tb = synthetic_trajectory(4, model="tailbeat")
-    tb.actions = torch.tensor([0.5, 0.0]).expand(4, 4, 2)
+    tb.actions = torch.tensor([0.5, -0.5]).expand(4, 4, 2)
     f, off = tail_commands(tb)
-    assert np.allclose(f, 0.8) and np.allclose(off, 0.25)
-    tb.actions = torch.zeros(4, 4, dtype=torch.long)  # dpsi = -1 x bound
-    assert np.allclose(tail_commands(tb)[1], -0.5)
+    limits = Limits.of_scenario(ScenarioConfig(), tb.n_pursuers)
+    want_f, want_b = TailBeatModel(dt=tb.dt).cpg_command(tb.actions, limits)
+    assert np.allclose(f, want_f.numpy()) and np.allclose(off, want_b.numpy())
+    assert (off[:, 0] > 0).all() and (0.5 <= f).all() and (f <= 1.2).all()  # a left turn
+    tb.actions = torch.zeros(4, 4, dtype=torch.long)  # dpsi = -1 x bound: a right turn
+    assert (tail_commands(tb)[1] < 0).all()
     tb.model = "nope"
     with pytest.raises(ValueError, match="unknown motion model"):
         tail_commands(tb)

@@ -145,14 +145,30 @@ def observation_layout(team: Team, scenario: ScenarioConfig) -> dict[str, Any]:
     }
 
 
+def _team_commands(team: Team, actions: torch.Tensor, discrete: bool) -> torch.Tensor:
+    """Commands (f Hz, b rad) [K, 2] float64 of actions [K] (grid indices) or [K, A], the
+    same for every agent of the team (a command that depends on the robot's limits, as the
+    tracked model's does, is computed for each agent and must agree across them)."""
+    n = team.n_agents
+    per_agent = actions[:, None].expand(actions.shape[0], n, *actions.shape[1:])
+    f, b = team.model.cpg_command(per_agent, team.limits, discrete=discrete)  # [K, n] each
+    fb = torch.stack([f, b], -1).double()
+    if not torch.allclose(fb, fb[:, :1].expand_as(fb), atol=1e-9):
+        raise ExportError(
+            f"{team.model.name}: the team's agents have different limits, so one action "
+            "maps to different commands; policy.json holds one map per team"
+        )
+    return fb[:, 0]
+
+
 def action_encoding(team: Team) -> dict[str, Any]:
     """The action encoding and its command (f Hz, b rad) through ``model.cpg_command``."""
     model = team.model
     idx = torch.arange(model.n_discrete)
-    f, b = model.cpg_command(idx, team.limits, discrete=True)
+    fb = _team_commands(team, idx, discrete=True)
     grid = [
         {"index": int(k), "f_hz": float(fk), "b_rad": float(bk), "b_deg": math.degrees(bk)}
-        for k, fk, bk in zip(idx.tolist(), f.tolist(), b.tolist(), strict=True)
+        for k, (fk, bk) in zip(idx.tolist(), fb.tolist(), strict=True)
     ]
     if model.name == "datadriven":
         rule = (
@@ -160,10 +176,11 @@ def action_encoding(team: Team) -> dict[str, Any]:
             "b_rad = radians(b_deg) on the wire (DataDrivenModel.action_to_command)"
         )
         grid_rule = "index k = 7 i + j over f_hz = F_GRID_HZ[i], b_deg = B_GRID_DEG[j]"
-    else:
+    else:  # tailbeat, tracked: P1's waypoints driven through the tracker and F_s's inverse
         rule = (
-            "f_hz = 0.8 (TAILBEAT_CPG_FREQ_HZ); b_rad = 0.5 clip(a_dpsi, -1, 1) "
-            "(TailBeatModel.cpg_command: the CPG set-point of a tail-beat action)"
+            "the tail-beat waypoint (dpsi, dd) of the action, v = dd / dt and omega = 2 dpsi / dt "
+            "(motion.step_arc_velocity), then the inverse of F_s per robot "
+            "(TrackedTailBeatModel.cpg_command); not affine: command_rule is a table"
         )
         grid_rule = "index k = 3 i + j over dpsi in {-1, -1/2, 0, 1/2, 1} x dd in {min, mid, max}"
     out: dict[str, Any] = {
@@ -181,37 +198,71 @@ def action_encoding(team: Team) -> dict[str, Any]:
     return out
 
 
-def command_rule(team: Team) -> dict[str, Any]:
-    """The continuous action -> command map as numbers: each of f_hz and b_rad is
-    ``offset + sum_k gain[k] * clip(a[k], -1, 1)`` (both motion models' maps are affine in the
-    clipped action), read off ``model.cpg_command`` and checked on random actions.
+TABLE_POINTS = 41  # per action axis of a tabulated command rule (steps of 0.05)
 
-    Raises ExportError if the model's map is not affine (a robot computer could not apply
-    it from these numbers).
+
+def command_rule(team: Team) -> dict[str, Any]:
+    """The continuous action -> command map as numbers a robot computer can apply.
+
+    Affine maps (both CPG models'): each of f_hz and b_rad is ``offset + sum_k gain[k] *
+    clip(a[k], -1, 1)``, read off ``model.cpg_command`` and checked on random actions. A map
+    that is not affine (the tracked model's, through the inverse of F_s) is tabulated instead:
+    f_hz and b_rad at every point of a ``TABLE_POINTS`` x ``TABLE_POINTS`` grid over the clipped
+    box (``axis`` values for a0 and a1), interpolated bilinearly; the table's largest error on
+    random actions against the exact map is stated (``max_error``).
     """
     model = team.model
     A = model.action_dim
     zero = torch.zeros(1, A)
-    f0, b0 = (v.item() for v in model.cpg_command(zero, team.limits))
+    f0, b0 = _team_commands(team, zero, discrete=False)[0].tolist()
     gains_f, gains_b = [], []
     for k in range(A):
         e = torch.zeros(1, A)
         e[0, k] = 1.0
-        fk, bk = (v.item() for v in model.cpg_command(e, team.limits))
+        fk, bk = _team_commands(team, e, discrete=False)[0].tolist()
         gains_f.append(fk - f0)
         gains_b.append(bk - b0)
     probe = torch.rand(64, A, generator=torch.Generator().manual_seed(0)) * 2.4 - 1.2
-    f, b = model.cpg_command(probe, team.limits)
+    exact = _team_commands(team, probe, discrete=False)
     clipped = probe.clamp(-1.0, 1.0).double()
     f_lin = f0 + clipped @ torch.tensor(gains_f, dtype=torch.float64)
     b_lin = b0 + clipped @ torch.tensor(gains_b, dtype=torch.float64)
-    if not (torch.allclose(f, f_lin, atol=1e-6) and torch.allclose(b, b_lin, atol=1e-6)):
-        raise ExportError(f"{model.name}: its action -> command map is not affine")
+    if torch.allclose(exact, torch.stack([f_lin, b_lin], -1), atol=1e-6):
+        return {
+            "form": "offset + sum_k gain[k] * clip(action[k], -1, 1)",
+            "f_hz": {"offset": f0, "gain": gains_f},
+            "b_rad": {"offset": b0, "gain": gains_b},
+        }
+    if A != 2:
+        raise ExportError(f"{model.name}: its action -> command map is neither affine nor 2-d")
+    axis = torch.linspace(-1.0, 1.0, TABLE_POINTS)
+    pts = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
+    table = _team_commands(team, pts, discrete=False).reshape(TABLE_POINTS, TABLE_POINTS, 2)
+    approx = bilinear(axis.double(), table, clipped)
     return {
-        "form": "offset + sum_k gain[k] * clip(action[k], -1, 1)",
-        "f_hz": {"offset": f0, "gain": gains_f},
-        "b_rad": {"offset": b0, "gain": gains_b},
+        "form": "table: bilinear interpolation over clip(action, -1, 1)",
+        "axis": axis.tolist(),
+        "f_hz": table[..., 0].tolist(),
+        "b_rad": table[..., 1].tolist(),
+        "max_error": {
+            "f_hz": float((approx[:, 0] - exact[:, 0]).abs().max()),
+            "b_rad": float((approx[:, 1] - exact[:, 1]).abs().max()),
+        },
     }
+
+
+def bilinear(axis: torch.Tensor, table: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    """Bilinear interpolation: axis [K] (increasing), table [K, K, C] at (axis[i], axis[j]),
+    points a [M, 2] within the axis' range -> [M, C]."""
+    K = axis.shape[0]
+    pos = (a - axis[0]) / (axis[-1] - axis[0]) * (K - 1)
+    i0 = pos.floor().long().clamp(0, K - 2)
+    t = (pos - i0).clamp(0.0, 1.0)
+    i, j = i0[:, 0], i0[:, 1]
+    ti, tj = t[:, :1], t[:, 1:]
+    top = table[i, j] * (1 - tj) + table[i, j + 1] * tj
+    bottom = table[i + 1, j] * (1 - tj) + table[i + 1, j + 1] * tj
+    return top * (1 - ti) + bottom * ti
 
 
 def conventions(team: Team, scenario: ScenarioConfig) -> dict[str, Any]:
@@ -521,6 +572,7 @@ __all__ = [
     "PARITY_TOLERANCE",
     "action_encoding",
     "check_manifest",
+    "bilinear",
     "command_rule",
     "conventions",
     "export_run",

@@ -241,6 +241,7 @@ class Runtime:
         self.scenario = manifest_scenario(self.manifest)
         env = PursuitEnv(self.scenario, num_envs=1)
         self.team: Team = env.team(self.manifest["team"]["name"])
+        self.team.prepare_commands()  # not on the first decision: its pose would wait
         self.n_agents = env.n_agents
         if len(cfg.robots) != self.n_agents:
             raise ValueError(
@@ -473,7 +474,7 @@ class Runtime:
         obs = observe(self.scenario, pose)[self.team.name]
         actions = self.backend(obs.numpy())
         a = torch.as_tensor(actions[0])
-        f, b = self.team.model.cpg_command(a, self.team.limits, discrete=not a.is_floating_point())
+        f, b = self.team.commands(a)
         lo, hi = self.cfg.f_range_hz
         return actions, f.clamp(lo, hi), b.clamp(-self.cfg.b_max_rad, self.cfg.b_max_rad)
 

@@ -21,7 +21,10 @@ watchdog (``ROBOT_WATCHDOG_S``, 0.4 s). Poses are clamped to the pool.
 Episode. The first normal command starts the episode. A step ("round") starts when the
 runtime's next decision arrives (or 1.2 dt after the last one if none comes): the capture is
 judged then, on the poses of that instant (the env's rule: once per decision step), the
-world's team decides, and the step counter advances; ``max_steps`` ends it. Spawns are
+world's team decides, and the step counter advances; ``max_steps`` ends it. The capture is
+also judged on every pose the tracker publishes: the runtime judges it on those poses and
+stops its robots at once, so a contact it sees between two rounds ends the episode here
+too. Spawns are
 those of ``PursuitEnv.reset(seed)`` for env slot ``episode`` of a batch of ``batch`` (so
 episode i of a dry-run starts where episode i of ``shoal eval --seed S --episodes batch``
 starts).
@@ -65,7 +68,7 @@ from shoal.deploy.wire import (
     encode_poses,
 )
 from shoal.make import make_env
-from shoal.robot.motion import DataDrivenModel, lagged_unicycle, unicycle
+from shoal.robot.motion import DataDrivenModel, TrackedTailBeatModel, lagged_unicycle, unicycle
 
 # A command (or a step) held this many decision periods without the next one renews: late
 # decisions (jitter) extend the step they follow instead of splitting it.
@@ -211,12 +214,15 @@ class VirtualRobots:
         self.limits = env.limits
         self.team = env.team(commanded)
         self.opp_team = env.team(opp)
+        self.opp_team.prepare_commands()  # before the episode: the first round would wait
         self.opp_policy = env.policies[opp]
         self.opp_holds = env.holds_position[opp]
         self.commanded = [
             self.ids[k] for k in range(self.team.first, self.team.first + self.team.n_agents)
         ]
         model = env.model
+        if isinstance(model, TrackedTailBeatModel):
+            model = model.robot  # the data-driven fish the tracked model drives
         self.model = (
             model
             if isinstance(model, DataDrivenModel)
@@ -493,9 +499,7 @@ class VirtualRobots:
         obs = self._observe(pose)
         with torch.no_grad():
             action = torch.as_tensor(self.opp_policy(obs[self.opp_team.name]))
-        f, b = self.opp_team.model.cpg_command(
-            action[0], self.opp_team.limits, discrete=self.opp_team.discrete
-        )
+        f, b = self.opp_team.commands(action[0])
         sl = self.opp_team.agents
         self.f[sl], self.b[sl] = f, b
         self.stopped[sl] = False
@@ -538,6 +542,12 @@ class VirtualRobots:
 
     def _publish(self, now: float) -> None:
         pose = self.poses_at(now)
+        if self.done_t is None and self.round_t is not None and self._captured(pose):
+            # the tracker shows the contact: the runtime, judging on these poses, stops its
+            # robots now, so the pool's episode ends here too (not at a round that the
+            # runtime's capture stop would never start)
+            self._end(now, "capture")
+            pose = self.poses_at(now)
         fault = self.plan.kind if self.fault_t is not None and now >= self.fault_t else "none"
         robots = [RobotPose(rid, *map(float, pose[self.slot[rid]])) for rid in self.ids]
         seen = robots if self.camera is None else self.camera(now, pose, list(self.ids))

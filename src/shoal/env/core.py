@@ -16,10 +16,18 @@ Action space (per robot, each team the same)
 | continuous | [E, P, 2] float | [-1, 1]^2, mapped linearly onto the model's command box;    |
 |            |                 | out-of-range values are clamped                             |
 | discrete   | [E, P] long     | index into the model's grid (28 for datadriven: k = 7i + j  |
-|            |                 | over f x b; 15 for tailbeat: k = 3i + j over dpsi x dd)     |
+|            |                 | over f x b; 15 for tailbeat/tracked: k = 3i + j, dpsi x dd) |
 
 ``datadriven`` (P2): a = (f, b) with f in [0.5, 1.2] Hz, b in [-30, 30] deg;
-``tailbeat`` (P1): a = (dpsi, dd) with |dpsi| <= min(pi/4, omega_max dt), dd in [dd_min, v_max dt].
+``tailbeat`` (P1): a = (dpsi, dd) with |dpsi| <= min(pi/4, omega_max dt), dd in [dd_min, v_max dt];
+``tracked``: the tail-beat action as a waypoint driven onto the data-driven robot.
+
+Engine and task
+---------------
+This module is the engine: it moves the robots, keeps them in the pool, holds every piece
+of state and the random streams, and resets finished envs. The game played with them (spawns,
+observations, capture, rewards, the episode's end) is the task, :class:`shoal.env.task.PursuitTask`
+(``env.task``), one object per scenario record.
 
 Observation space
 -----------------
@@ -78,21 +86,15 @@ import numpy as np
 import torch
 
 from shoal.config import ScenarioConfig, from_dict, load_scenario, to_dict
-from shoal.env.observations import (
-    LocalLayout,
-    global_observations,
-    global_state,
-    local_observations,
-)
-from shoal.env.rewards import RewardConfig, compute_rewards
+from shoal.env.observations import LocalLayout, global_state
+from shoal.env.task import PursuitTask
 from shoal.robot.motion import (
-    DataDrivenModel,
-    TailBeatModel,
+    MotionModel,
     build_model,
     lagged_unicycle,
     unicycle,
 )
-from shoal.robot.spec import Agility, Limits
+from shoal.robot.spec import Limits
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
 TEAMS = ("pursuer", "evader")
@@ -119,7 +121,7 @@ class Team:
     n_slots: int  # local observations: number of slots; global: other robots
     state_dim: int
     discrete: bool
-    model: TailBeatModel | DataDrivenModel
+    model: MotionModel
     limits: Limits  # [n_agents]
     pool: tuple[float, float]
     dt: float
@@ -139,6 +141,17 @@ class Team:
     def n_actions(self) -> int:
         """Discrete: grid size; continuous: action dimension."""
         return self.model.n_discrete if self.discrete else self.model.action_dim
+
+    def commands(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(f Hz, b rad) [..., n] float64 that the robots' CPGs play for this team's actions
+        [..., n] (grid indices) or [..., n, A]: ``model.cpg_command`` with the team's limits."""
+        return self.model.cpg_command(actions, self.limits, discrete=self.discrete)
+
+    def prepare_commands(self) -> None:
+        """Build what :meth:`commands` caches (the tail-beat and tracked models' table of the
+        inverse of F_s: about a second) now, before the first decision of a session."""
+        probe = torch.zeros((self.n_agents, *self.action_shape))
+        self.commands(probe.long() if self.discrete else probe)
 
     def success(self, terminated: torch.Tensor, truncated: torch.Tensor) -> torch.Tensor:
         """This team's win [E] bool for finished episodes: capture (pursuers), escape (evader)."""
@@ -172,7 +185,6 @@ class PursuitEnv:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.base_cfg = cfg
         self.cfg = cfg
-        self._reward, self._reward_of = RewardConfig.of(cfg), cfg  # the task's reward record
         self.num_envs = num_envs
         self.device = check_device(device)
         self.n_pursuers = cfg.n_pursuers
@@ -180,6 +192,7 @@ class PursuitEnv:
         self.model = build_model(cfg)
         self.discrete = cfg.actions == "discrete"
         self.half = torch.tensor(cfg.pool, device=self.device) / 2
+        self._task = PursuitTask(cfg, self.half)  # spawns, observations, capture, rewards
         self.gen = torch.Generator(device=self.device)
         self.sample_gen = torch.Generator(device=self.device)
         # one generator per team for the policies the env holds (scripted policies draw
@@ -213,20 +226,7 @@ class PursuitEnv:
         self.policy_gens["pursuer"].manual_seed(c + 1)
 
     def _set_limits(self) -> None:
-        c = self.cfg
-        pursuer = Agility(
-            c.pursuer_omega_max,
-            c.pursuer_dd_min,
-            c.pursuer_speed_factor,
-            c.pursuer_yaw_factor,
-        )
-        evader = Agility(
-            c.evader_omega_max,
-            c.evader_dd_min,
-            c.evader_speed_factor,
-            c.evader_yaw_factor,
-        )
-        self.limits = Limits.from_agilities([pursuer] * self.n_pursuers + [evader], self.device)
+        self.limits = Limits.of_scenario(self.cfg, self.n_pursuers, self.device)
 
     def set_task(self, **changes: Any) -> None:
         """Change task parameters (scenario fields) of the running env, e.g. the curriculum's
@@ -386,42 +386,21 @@ class PursuitEnv:
             if callable(hook):
                 hook(mask)
 
-    def _spawn(self, n: int) -> torch.Tensor:
-        """Spawn poses [n, N, 3]: inside the pool away from walls, evader far from pursuers."""
-        c = self.cfg
-        P = self.n_pursuers
-        g = self.gen
-        span = self.half - c.spawn_wall_margin
-        scale = torch.cat([span, span.new_full((1,), torch.pi)])  # x, y, psi
-        pose = torch.rand(n, self.n_agents, 3, generator=g, device=self.device)
-        pose.mul_(2).sub_(1).mul_(scale)
-        # evader: 32 candidates, keep the first far enough from every pursuer (masking the
-        # good ones with +inf makes argmax pick the first of them). Envs with no good
-        # candidate redraw their whole configuration, so the separation rule always holds
-        # where it can be met (16 rounds; then the farthest candidate is kept).
-        k = 32
-        cand = torch.rand(n, k, 2, generator=g, device=self.device).mul_(2).sub_(1).mul_(span)
-        for _ in range(16):
-            dist = torch.cdist(cand, pose[:, :P, :2], compute_mode="donot_use_mm_for_euclid_dist")
-            dmin = dist.amin(-1)  # [n, k]
-            bad = ~(dmin >= c.spawn_min_separation).any(1)
-            nb = int(bad.sum())
-            if nb == 0:
-                break
-            redraw = torch.rand(nb, self.n_agents, 3, generator=g, device=self.device)
-            pose[bad] = redraw.mul_(2).sub_(1).mul_(scale)
-            again = torch.rand(nb, k, 2, generator=g, device=self.device)
-            cand[bad] = again.mul_(2).sub_(1).mul_(span)
-        first = dmin.masked_fill_(dmin >= c.spawn_min_separation, float("inf")).argmax(1)
-        pose[:, P, :2] = cand[torch.arange(n, device=self.device), first]
-        return pose
+    @property
+    def task(self) -> PursuitTask:
+        """The scenario's task (:mod:`shoal.env.task`: spawns, observations, capture,
+        rewards, the episode's end), rebuilt when the task changes (a curriculum stage,
+        :meth:`set_task`, a loaded state)."""
+        if self._task.cfg is not self.cfg:
+            self._task = PursuitTask(self.cfg, self.half)
+        return self._task
 
     def _reset_envs(self, mask: torch.Tensor) -> None:
         idx = mask.nonzero().view(-1)
         n = idx.shape[0]
         if n == 0:
             return
-        self.pose.index_copy_(0, idx, self._spawn(n))
+        self.pose.index_copy_(0, idx, self.task.spawn(n, self.gen))
         self.steps.masked_fill_(mask, 0)
         c = self.cfg
         if c.has_actuation_dynamics:
@@ -448,12 +427,8 @@ class PursuitEnv:
         return out
 
     def _observe(self, pose: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        pose = self.pose if pose is None else pose
-        if self.cfg.observation == "global":
-            return global_observations(pose, self.n_pursuers)
-        return local_observations(
-            pose, self.n_pursuers, self.cfg.sensing_range, self.cfg.mask_evader
-        )
+        """The task's observations of ``pose`` [E, N, 3] (default: the current poses)."""
+        return self.task.observe(self.pose if pose is None else pose)
 
     def observations(self) -> dict[str, torch.Tensor]:
         """Current observations {"pursuer": [E, P, Dp], "evader": [E, 1, De]}."""
@@ -575,19 +550,12 @@ class PursuitEnv:
         x.clamp_(-hx, hx)
         y.clamp_(-hy, hy)
         self.pose = new
-        c = self.cfg
-        obs = self._observe()
-        dx = new[:, :P, 0] - new[:, P:, 0]
-        dy = new[:, :P, 1] - new[:, P:, 1]
-        d_pe = torch.mul(dx, dx).addcmul_(dy, dy).sqrt_()  # [E, P], m
-        captured = (d_pe <= c.capture_radius).any(1)
-        if self._reward_of is not c:  # the task changed (curriculum, set_task, a load)
-            self._reward, self._reward_of = RewardConfig.of(c), c
-        rewards = compute_rewards(self._reward, xy, d_pe, captured, left, P)
+        task = self.task
+        obs = task.observe(new)
+        captured, d_pe = task.capture(new)
+        rewards = task.rewards(xy, d_pe, captured, left)
         self.steps += 1
-        terminated = captured
-        done = captured | (self.steps >= c.max_steps)
-        truncated = done ^ captured  # max_steps reached without capture
+        terminated, truncated, done = task.episode_end(captured, self.steps)
         info: dict[str, Any] = {
             "captured": captured,
             "steps": self.steps.clone(),
@@ -599,9 +567,9 @@ class PursuitEnv:
         n = idx.shape[0]
         if n:
             info["final_state"] = self.state()
-            spawn = self._spawn(n)
+            spawn = task.spawn(n, self.gen)
             self.steps.masked_fill_(done, 0)
-            fresh = self._observe(spawn)  # only the envs that reset
+            fresh = task.observe(spawn)  # only the envs that reset
             if n == self.num_envs:
                 self.pose.copy_(spawn)
                 info["final_observation"] = obs

@@ -16,7 +16,7 @@ models never produce a motion outside their limits, whatever the action.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar, Protocol
 
 import torch
@@ -35,13 +35,7 @@ B_GRID_DEG = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
 
 INVERSE_WEIGHTS = (1.0 / 0.35, 1.0 / 1.2)  # (s/m, s/rad): the metric of "closest achievable"
 
-# The tail-beat kinematics has no CPG of its own; a CPG drawing (or driving) such a robot plays
-# this frequency (the one at which P1 measured the tail amplitude, PROTOTYPE) and an offset
-# proportional to the heading change.
-TAILBEAT_CPG_FREQ_HZ = 0.8
-TAILBEAT_CPG_OFFSET_GAIN = 0.5  # rad of tail offset per unit of the dpsi action in [-1, 1]
-
-MODEL_NAMES = ("datadriven", "tailbeat")
+MODEL_NAMES = ("datadriven", "tailbeat", "tracked")
 
 
 def wrap_angle(a: torch.Tensor) -> torch.Tensor:
@@ -212,6 +206,7 @@ class TailBeatModel:
 
     dt: float = 1.0
     v_max: float = PROTOTYPE.max_speed
+    _executor: TrackedTailBeatModel | None = field(default=None, init=False, repr=False)
     name: ClassVar[str] = "tailbeat"
     n_discrete: ClassVar[int] = 15
     action_dim: ClassVar[int] = 2
@@ -291,14 +286,14 @@ class TailBeatModel:
     def cpg_command(
         self, action: torch.Tensor, limits: Limits | None = None, discrete: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Action [..., 2] (continuous) or [...] (grid index) -> (f Hz, bias rad) [...] float64.
-
-        f = TAILBEAT_CPG_FREQ_HZ (0.8 Hz) and bias = TAILBEAT_CPG_OFFSET_GAIN (0.5 rad) x a_dpsi,
-        a_dpsi the clamped dpsi action in [-1, 1]; ``limits`` are not needed.
-        """
-        a = self.discrete_to_continuous(action) if discrete else action
-        a0 = a[..., 0].clamp(-1.0, 1.0).double()
-        return torch.full_like(a0, TAILBEAT_CPG_FREQ_HZ), TAILBEAT_CPG_OFFSET_GAIN * a0
+        """Tail-beat action [..., N, 2] (continuous) or [..., N] (grid index) -> (f Hz, bias
+        rad) [..., N] float64: the CPG command that makes a fish of the shipped F_s swim the
+        action's waypoint, through the one-decision tracker and the inverse of F_s
+        (:class:`TrackedTailBeatModel`, P1's way of driving its waypoints). ``limits`` are
+        required (the waypoint's bounds and the inverse are per robot)."""
+        if self._executor is None:
+            self._executor = TrackedTailBeatModel(dt=self.dt, sigma_v=0.0, sigma_omega=0.0)
+        return self._executor.cpg_command(action, limits, discrete)
 
 
 # --------------------------------------------------------------------------------------------
@@ -550,11 +545,136 @@ class DataDrivenModel:
 
 
 # --------------------------------------------------------------------------------------------
+# P1's waypoint actions on the data-driven robot
+# --------------------------------------------------------------------------------------------
+
+
+def step_arc_velocity(
+    dpsi: torch.Tensor, dd: torch.Tensor, dt: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The one-decision tracker: (v m/s, omega rad/s) [...] that carry a robot to the
+    waypoint of a tail-beat step, dd m ahead at bearing dpsi rad in its own frame, in dt s.
+
+    The data-driven model integrates the unicycle with the midpoint heading (the chord of
+    the arc at psi + omega dt / 2, of length v dt), so the constant command::
+
+        v = dd / dt,   omega = 2 dpsi / dt
+
+    lands exactly on the waypoint p + dd [cos(psi + dpsi), sin(psi + dpsi)] (noise-free and
+    within F_s's range), ending with heading psi + 2 dpsi. It is the backstepping law
+    (:func:`shoal.robot.tracker.backstepping`) on the reference arc through the waypoint at
+    the decision instant: that reference starts at the robot, so the errors are zero and the
+    law returns its feedforward (v_r, omega_r). The result depends on the action only (the
+    waypoint is
+    relative to the robot), so base station and simulator compute the same command.
+    """
+    return dd / dt, 2.0 * dpsi / dt
+
+
+@dataclass
+class TrackedTailBeatModel:
+    """P1's tail-beat actions driving the data-driven robot (scenario ``model: tracked``).
+
+    The policy acts as on :class:`~shoal.robot.motion.TailBeatModel` (the same continuous box,
+    the same 15-point grid, the same per-robot bounds from ``omega_max``, ``dd_min`` and the
+    speed factor); each action is a waypoint that :func:`step_arc_velocity` turns into a
+    requested (v, omega), and the inverse of F_s (``DataDrivenModel.velocity_to_action``,
+    per robot's speed and yaw factors) into the CPG command (f Hz, b) that the data-driven
+    model then executes, with its noise and, when the scenario sets one, its command lag. So
+    a P1 team trains and is evaluated on the robot it will drive, and the runtime sends the
+    same (f, b) (``cpg_command``) that the simulation played. Requests beyond F_s's range
+    saturate (its top speed, about 0.34 m/s, is below P1's 0.58 m/s).
+    """
+
+    dt: float = 1.0
+    sigma_v: float = 0.02
+    sigma_omega: float = 0.05
+    forward: ForwardModel | None = None
+    name: ClassVar[str] = "tracked"
+    n_discrete: ClassVar[int] = TailBeatModel.n_discrete
+    action_dim: ClassVar[int] = TailBeatModel.action_dim
+    fast_indices: ClassVar[tuple[int, ...]] = TailBeatModel.fast_indices
+
+    def __post_init__(self) -> None:
+        self.waypoints = TailBeatModel(dt=self.dt)
+        self.robot = DataDrivenModel(
+            dt=self.dt, sigma_v=self.sigma_v, sigma_omega=self.sigma_omega, forward=self.forward
+        )
+
+    def robot_action(self, action: torch.Tensor, limits: Limits) -> torch.Tensor:
+        """Tail-beat action [..., N, 2] (continuous) or [..., N] (grid index) -> the
+        data-driven robot's continuous action [..., N, 2] that executes its waypoint."""
+        if not action.is_floating_point():
+            action = self.waypoints.discrete_to_continuous(action)
+        dpsi, dd = self.waypoints.native(action, limits)
+        v, omega = step_arc_velocity(dpsi, dd, self.dt)
+        return self.robot.velocity_to_action(v, omega, limits, discrete=False)
+
+    def step(
+        self,
+        pose: torch.Tensor,
+        action: torch.Tensor,
+        limits: Limits,
+        generator: torch.Generator | None = None,
+        noise: bool = True,
+    ) -> torch.Tensor:
+        """pose [..., N, 3], tail-beat action -> next pose [..., N, 3] of the data-driven robot."""
+        return self.robot.step(pose, self.robot_action(action, limits), limits, generator, noise)
+
+    def noisy_velocities(
+        self,
+        action: torch.Tensor,
+        limits: Limits,
+        generator: torch.Generator | None = None,
+        noise: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(v m/s, omega rad/s) [..., N] the robot swims for a tail-beat action (the command
+        lag and domain randomisation act on these, as for the data-driven model)."""
+        return self.robot.noisy_velocities(
+            self.robot_action(action, limits), limits, generator, noise
+        )
+
+    def velocity_to_action(
+        self, v: torch.Tensor, omega: torch.Tensor, limits: Limits, discrete: bool = False
+    ) -> torch.Tensor:
+        """Requested (v, omega) [..., N] -> the tail-beat action whose waypoint asks for it
+        (dd = v dt, dpsi = omega dt / 2: :func:`step_arc_velocity` inverted)."""
+        return self.waypoints.velocity_to_action(v, 0.5 * omega, limits, discrete=discrete)
+
+    def grid_action(self, index: torch.Tensor, discrete: bool) -> torch.Tensor:
+        """Grid index [...] -> the env action for that grid point (index or [..., 2])."""
+        return self.waypoints.grid_action(index, discrete)
+
+    def hold_index(self) -> int:
+        """The tail-beat grid's tightest turn at the shortest step."""
+        return self.waypoints.hold_index()
+
+    def max_step_length(self, limits: Limits) -> torch.Tensor:
+        """Largest displacement of one step, [N] m: the data-driven robot's."""
+        return self.robot.max_step_length(limits)
+
+    def max_step_length_nominal(self) -> float:
+        """Largest noise-free step of a robot with speed factor 1, m."""
+        return self.robot.max_step_length_nominal()
+
+    def cpg_command(
+        self, action: torch.Tensor, limits: Limits | None = None, discrete: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Tail-beat action [..., N, 2] or grid index [..., N] -> (f Hz, bias rad) [..., N]
+        float64: the command the simulation plays for it. ``limits`` are required (the
+        waypoint's bounds and the inverse of F_s are per robot)."""
+        if limits is None:
+            raise ValueError("the tracked model's command depends on each robot's limits")
+        act = action.long() if discrete else action
+        return self.robot.cpg_command(self.robot_action(act, limits), limits, discrete=False)
+
+
+# --------------------------------------------------------------------------------------------
 # name -> model
 # --------------------------------------------------------------------------------------------
 
 
-def build_model(cfg: ModelSettings) -> TailBeatModel | DataDrivenModel:
+def build_model(cfg: ModelSettings) -> MotionModel:
     """The motion model a scenario names (``cfg.model``), with its dt, noise and F_s weights.
 
     Raises ValueError on a name outside :data:`MODEL_NAMES`.
@@ -566,5 +686,10 @@ def build_model(cfg: ModelSettings) -> TailBeatModel | DataDrivenModel:
         return DataDrivenModel(
             dt=cfg.dt, sigma_v=cfg.sigma_v, sigma_omega=cfg.sigma_omega, forward=fwd
         )
-    expected = " or ".join(repr(n) for n in MODEL_NAMES)
+    if cfg.model == "tracked":
+        fwd = ForwardModel.load(cfg.dynamics_weights) if cfg.dynamics_weights else None
+        return TrackedTailBeatModel(
+            dt=cfg.dt, sigma_v=cfg.sigma_v, sigma_omega=cfg.sigma_omega, forward=fwd
+        )
+    expected = ", ".join(repr(n) for n in MODEL_NAMES)
     raise ValueError(f"unknown motion model {cfg.model!r} (expected {expected})")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -85,3 +86,22 @@ class Limits:
             )
 
         return Limits(col("omega_max"), col("dd_min"), col("speed_factor"), col("yaw_factor"))
+
+    @staticmethod
+    def of_scenario(
+        cfg: Any, n_pursuers: int | None = None, device: str | torch.device = "cpu"
+    ) -> Limits:
+        """[P + 1] limits of a scenario's team (``cfg``: a ScenarioConfig or anything with its
+        ``pursuer_*`` / ``evader_*`` agility fields): P pursuers (default ``cfg.n_pursuers``),
+        then the evader."""
+
+        def agility(team: str) -> Agility:
+            return Agility(
+                getattr(cfg, f"{team}_omega_max"),
+                getattr(cfg, f"{team}_dd_min"),
+                getattr(cfg, f"{team}_speed_factor"),
+                getattr(cfg, f"{team}_yaw_factor"),
+            )
+
+        P = cfg.n_pursuers if n_pursuers is None else n_pursuers
+        return Limits.from_agilities([agility("pursuer")] * P + [agility("evader")], device)

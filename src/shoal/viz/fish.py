@@ -13,8 +13,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from shoal.config import ScenarioConfig
 from shoal.robot.cpg import CPG, CPGParams
 from shoal.robot.motion import ModelChoice, build_model
+from shoal.robot.spec import Limits
 from shoal.viz.common import TrajectoryLike, check_trajectory
 from shoal.viz.drawing import (
     EVADER_COLOR,
@@ -45,7 +47,10 @@ def tail_commands(traj: TrajectoryLike) -> tuple[np.ndarray, np.ndarray]:
     check_trajectory(traj)
     a = torch.as_tensor(traj.actions).detach().cpu()
     model = build_model(ModelChoice(traj.model, traj.dt))
-    f, offset = model.cpg_command(a, discrete=not a.is_floating_point())
+    # a record keeps no agility: the default scenario's robots (the tail-beat waypoints'
+    # bounds, which its commands depend on)
+    limits = Limits.of_scenario(ScenarioConfig(), traj.n_pursuers)
+    f, offset = model.cpg_command(a, limits, discrete=not a.is_floating_point())
     return f.numpy(), offset.numpy()
 
 

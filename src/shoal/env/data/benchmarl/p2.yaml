@@ -1,0 +1,4 @@
+# BenchMARL task config for shoal's p2 scenario (shoal.env.benchmarl.ShoalTask.P2).
+# evader: the opponent (a scripted or shipped evader name, or `agent` for a learning group);
+# any other key is a scenario field override.
+evader: flee
