@@ -8,9 +8,11 @@ import json
 import math
 import shutil
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
+import shoal.bench as bench
 from shoal.bench import (
     FULL,
     P2_EVADERS,
@@ -28,6 +30,7 @@ from shoal.config import load_experiment, load_scenario
 from shoal.logs import read_metrics
 from shoal.report import P2_REPORTED, RESULT_FIELDS, marl_eval_data, t_interval, write_outputs
 from shoal.train.runner import Runner
+from shoal.train.selfplay import Interrupted
 
 # real cells in seconds: 24 episodes of 30 steps, a wide capture radius so that some
 # episodes end in a capture, learners small enough to update within the budget
@@ -451,3 +454,52 @@ def test_cli_bad_input_is_one_line(tmp_path, capsys, args, message):
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and message in err
     assert not (tmp_path / "cells").exists()
+
+
+def test_an_interrupted_cell_stops_the_driver_before_another_cell_starts(monkeypatch):
+    """A cell interrupted in its worker (SIGTERM to that worker, or Ctrl-C) stops the driver;
+    no queued cell starts after it (a pool fed every cell at once started the next one, and
+    waited for it, hours at the full budget)."""
+    started: list[str] = []
+    in_flight: list[int] = []  # cells handed to the pool and not finished, at each hand-over
+
+    class Pool(ThreadPoolExecutor):  # the local backend's pool, in threads
+        def __init__(self, max_workers, mp_context=None, max_tasks_per_child=None):
+            super().__init__(max_workers=max_workers)
+            self.handed = []
+
+        def submit(self, fn, *args):
+            self.handed = [f for f in self.handed if not f.done()]
+            fut = super().submit(fn, *args)
+            self.handed.append(fut)
+            in_flight.append(len(self.handed))
+            return fut
+
+    def fake_cell(cell, root):
+        started.append(cell.key)
+        if cell.key == "mhsa-s0":
+            raise Interrupted(f"{root}/{cell.key}")
+        return {"key": cell.key}
+
+    monkeypatch.setattr(bench, "ProcessPoolExecutor", Pool)
+    monkeypatch.setattr(bench, "run_cell", fake_cell)
+    cells = plan("p2-table", 2, TINY, methods=TWO)
+    seen = []
+
+    def done(cell, record, exc):
+        seen.append(cell.key)
+        if isinstance(exc, Interrupted):
+            raise Interrupted(cell.key)
+
+    with pytest.raises(Interrupted, match="saved their checkpoints"):
+        bench._run_local(cells, "/tmp/unused", 1, done)
+    assert started == ["mhsa-s0"] and seen == ["mhsa-s0"]
+    # a process pool moves a submitted cell to a worker's queue at once, out of reach of an
+    # interrupt: so cells are handed over only while a worker is free
+    assert max(in_flight) == 1
+    # without an interrupt every cell runs, at most `jobs` at a time
+    started.clear()
+    monkeypatch.setattr(bench, "run_cell", lambda cell, root: started.append(cell.key) or {})
+    in_flight.clear()
+    bench._run_local(cells, "/tmp/unused", 2, lambda *a: None)
+    assert sorted(started) == sorted(c.key for c in cells) and max(in_flight) <= 2

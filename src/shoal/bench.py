@@ -45,9 +45,10 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from contextlib import contextmanager
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import contextmanager, suppress
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -503,20 +504,41 @@ def _one_thread_env() -> Any:
 def _run_local(
     todo: list[Cell], root: str, jobs: int, done: Callable[[Cell, Any, BaseException | None], None]
 ) -> None:
+    """Run ``todo`` in fresh spawned processes, ``jobs`` at a time.
+
+    A cell is handed to the pool only when a worker is free (a pool fed every cell at once
+    would start a queued one that an interrupt can no longer cancel). When a cell is
+    interrupted (Ctrl-C, or SIGTERM to the driver or to one worker), the other running cells
+    are sent SIGTERM too, so each saves its checkpoint and stops, and the driver stops."""
     ctx = multiprocessing.get_context("spawn")
+    cells = iter(todo)
     with (
         _one_thread_env(),
         ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool,
     ):
-        futures = {pool.submit(run_cell, c, root): c for c in todo}
+        running: dict[Any, Cell] = {}
+
+        def submit_next() -> None:
+            cell = next(cells, None)
+            if cell is not None:
+                running[pool.submit(run_cell, cell, root)] = cell
+
         try:
-            for fut in as_completed(futures):
-                exc = fut.exception()
-                done(futures[fut], None if exc else fut.result(), exc)
+            for _ in range(jobs):
+                submit_next()
+            while running:
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    cell = running.pop(fut)
+                    exc = fut.exception()
+                    done(cell, None if exc else fut.result(), exc)
+                    submit_next()
         except (KeyboardInterrupt, Interrupted):
-            # a Ctrl-C reaches the cells too: each running one saves its checkpoint and stops
-            for fut in futures:
-                fut.cancel()
+            # the running cells save their checkpoints and stop (a terminal's Ctrl-C reached
+            # them already; a SIGTERM to one worker did not reach the others)
+            for child in multiprocessing.active_children():
+                with suppress(OSError):
+                    os.kill(child.pid, signal.SIGTERM)
             raise Interrupted(f"{root} (the running cells saved their checkpoints)") from None
 
 

@@ -196,3 +196,28 @@ def test_a_session_log_is_never_overwritten(runs, tmp_path, capsys):
     assert hashlib.sha256(earlier.read_bytes()).hexdigest() == digest
     os.close(master)
     os.close(slave)
+
+
+@pytest.mark.parametrize(
+    ("kind", "fields", "message"),
+    [
+        ("decision", {"step": 0, "poses": [[0.0, 0.0, 0.0], [1.0, 2.0]], "commands": []},
+         r"decision record 0 at poses/1: .* is too short"),
+        ("pose", {"seq": 0, "t_s": 0.0}, r"pose record 1: 'robots' is a required property"),
+        ("frame", {"id": 1, "seq": 0, "f": "fast", "b": 0.0, "flags": 0},
+         r"frame record 0 at f: 'fast' is not of type 'number'"),
+    ],
+)  # fmt: skip
+def test_a_record_that_breaks_its_schema_is_named_on_load(tmp_path, kind, fields, message):
+    """Each record is checked against its kind's schema when a log is read: one DataError
+    naming the file, the record and the field (not a traceback later, in replay or the fit)."""
+    path = tmp_path / "bad.jsonl"
+    with SessionLog(path, {"role": "deploy", "robots": {"1": 0}}) as log:
+        log.write("pose", 0.0, seq=0, t_s=0.0, robots=[[1, 0.0, 0.0, 0.0, 1.0]])
+        log.write(kind, 0.5, **fields)
+    with pytest.raises(DataError, match=f"{path.name}: {message}"):
+        read_session_log(path)
+    good = tmp_path / "good.jsonl"
+    with SessionLog(good, {"role": "deploy", "robots": {"1": 0}}) as log:
+        log.write("pose", 0.0, seq=0, t_s=0.0, robots=[[1, 0.0, 0.0, 0.0, 1.0]])
+    assert len(read_session_log(good).of("pose")) == 1

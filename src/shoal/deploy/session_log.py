@@ -60,18 +60,42 @@ KEEPALIVE_FLAG = 4  # shoal.deploy.wire.Flags.KEEPALIVE (the wire layer sits abo
 LOG_FORMATS = ("jsonl", "mcap")  # the file suffixes a session log can be written as
 MCAP_TOPIC = "/shoal/{kind}"
 _NUMBER = {"type": "number"}
-_ROWS = {"type": "array", "items": {"type": "array", "items": _NUMBER}}
-MCAP_SCHEMAS: dict[str, dict[str, Any]] = {  # kind -> the JSON Schema of its messages
-    "header": {"required": ["format", "version", "role"]},
-    "pose": {"required": ["seq", "t_s", "robots"], "properties": {"robots": _ROWS}},
+
+
+def _rows(width: int) -> dict[str, Any]:
+    """JSON Schema of a list of rows of ``width`` numbers."""
+    row = {"type": "array", "items": _NUMBER, "minItems": width, "maxItems": width}
+    return {"type": "array", "items": row}
+
+
+# kind -> the JSON Schema of its records (version VERSION): checked on every record when a log
+# is read (read_session_log), and the schema of each MCAP channel and live-view topic
+MCAP_SCHEMAS: dict[str, dict[str, Any]] = {
+    "header": {
+        # what a reader needs beyond these (scenario, robots, ...) it checks itself, naming it
+        "required": ["format", "version", "role"],
+        "properties": {
+            "scenario": {"type": "object"},
+            "robots": {"type": "object", "additionalProperties": {"type": "integer"}},
+            "n_pursuers": {"type": "integer", "minimum": 1},
+            "pool": {"type": "array", "items": _NUMBER, "minItems": 2, "maxItems": 2},
+            "capture_radius": _NUMBER,
+            "dt": {"type": "number", "exclusiveMinimum": 0},
+        },
+    },
+    "pose": {
+        "required": ["seq", "t_s", "robots"],
+        "properties": {"t_s": _NUMBER, "robots": _rows(5)},  # [id, x, y, heading, quality]
+    },
     "frame": {
         "required": ["id", "seq", "f", "b", "flags"],
-        "properties": {"f": _NUMBER, "b": _NUMBER},
+        "properties": {"id": {"type": "integer"}, "f": _NUMBER, "b": _NUMBER},
     },
     "dropped": {"required": []},
     "decision": {
         "required": ["step", "poses", "commands"],
-        "properties": {"poses": _ROWS, "commands": _ROWS},
+        # poses [x, y, psi] in agent order; commands [id, f, b, flags]
+        "properties": {"step": {"type": "integer"}, "poses": _rows(3), "commands": _rows(4)},
     },
     "event": {"required": ["what"], "properties": {"what": {"type": "string"}}},
     "footer": {"required": []},
@@ -192,8 +216,34 @@ def read_session_log(path: str | Path) -> Session:
         raise DataError(f"{path}: not a shoal session log (no {FORMAT} header)")
     if headers[0].get("version") != VERSION:
         raise DataError(f"{path}: session log version {headers[0].get('version')}, reads {VERSION}")
+    check_records(path, records)
     footers = records.get("footer", [])
     return Session(path, headers[0], footers[-1] if footers else None, dict(records))
+
+
+def check_records(path: Path, records: dict[str, list[dict[str, Any]]]) -> None:
+    """Every record against its kind's schema (:data:`MCAP_SCHEMAS`); the first one that
+    breaks it raises DataError naming the file, the record (kind and its number among that
+    kind's records) and the field. Without the deploy extra's jsonschema only the required
+    fields are checked."""
+    try:
+        from jsonschema import Draft202012Validator  # noqa: PLC0415 - the deploy extra
+    except ImportError:
+        Draft202012Validator = None  # noqa: N806
+    for kind, recs in records.items():
+        schema = record_schema(kind)
+        validator = None if Draft202012Validator is None else Draft202012Validator(schema)
+        for n, rec in enumerate(recs):
+            if validator is None:
+                missing = [k for k in schema["required"] if k not in rec]
+                if missing:
+                    raise DataError(f"{path}: {kind} record {n}: no {missing[0]!r}")
+                continue
+            error = next(iter(validator.iter_errors(rec)), None)
+            if error is not None:
+                where = "/".join(str(p) for p in error.absolute_path)
+                field = f" at {where}" if where else ""
+                raise DataError(f"{path}: {kind} record {n}{field}: {error.message}")
 
 
 def record_schema(kind: str) -> dict[str, Any]:
