@@ -4,6 +4,7 @@ what the runtime needs; bad folders are clear errors."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -122,3 +123,23 @@ def test_make_env_for_builds_the_env_a_run_was_trained_for(runs):
     env.step({"pursuer": act})
     bigger = make_env_for(team, num_envs=1, n_pursuers=4)
     assert bigger.n_pursuers == 4 and bigger.discrete
+
+
+def test_a_policy_json_that_breaks_its_schema_is_refused_on_load(runs, tmp_path):
+    """policy.json is checked against its schema when an export folder is read (deploy,
+    dry-run, the torch backend): one ExportError naming the file and the field, before any
+    folder is made or socket opened."""
+    _, exported = runs["discrete"]
+    folder = tmp_path / "edited"
+    shutil.copytree(exported.out_dir, folder)
+    manifest = json.loads((folder / "policy.json").read_text())
+    del manifest["scenario"]
+    (folder / "policy.json").write_text(json.dumps(manifest))
+    with pytest.raises(ExportError, match=r"edited/policy.json: breaks its schema .*'scenario'"):
+        read_manifest(folder)
+    manifest["scenario"] = {}
+    manifest["dt_s"] = -0.5
+    (folder / "policy.json").write_text(json.dumps(manifest))
+    with pytest.raises(ExportError, match=r"at dt_s: -0.5 is less than or equal"):
+        read_manifest(folder)
+    assert read_manifest(exported.out_dir)["version"] == 2

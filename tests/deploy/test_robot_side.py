@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from shoal.deploy.export import ExportError, check_manifest, manifest_scenario
+from shoal.deploy.export import ExportError, bilinear, check_manifest, manifest_scenario
 from shoal.deploy.runtime import observe
 from shoal.make import make_env
 from shoal.policies.learned import load_policy
@@ -70,12 +70,19 @@ def test_robot_side_matches_load_policy_without_shoal(runs, kind, tmp_path):
     f, b = spec.model.cpg_command(
         torch.as_tensor(want), spec.limits, discrete=manifest["team"]["discrete"]
     )
-    # an affine rule is exact; a tabulated one (the tail-beat waypoints through F_s's inverse)
-    # is within the error the manifest states for it
     rule = manifest["action"].get("command_rule", {})
-    tol = rule.get("max_error", {"f_hz": 0.0, "b_rad": 0.0})
-    np.testing.assert_allclose(got["commands"][..., 0], f.numpy(), atol=1e-6 + 2 * tol["f_hz"])
-    np.testing.assert_allclose(got["commands"][..., 1], b.numpy(), atol=1e-6 + 2 * tol["b_rad"])
+    exact = np.stack([f.numpy(), b.numpy()], -1)
+    if "axis" not in rule:  # an affine rule (or the grid): exactly the motion model's map
+        np.testing.assert_allclose(got["commands"], exact, atol=1e-6)
+        return
+    # a tabulated rule (tail-beat waypoints through F_s's inverse): exactly the table's
+    # interpolation, and close to the exact map except near the inverse's switches
+    table = torch.tensor(np.stack([rule["f_hz"], rule["b_rad"]], -1), dtype=torch.float64)
+    flat = torch.as_tensor(want, dtype=torch.float64).reshape(-1, 2).clamp(-1, 1)
+    interp = bilinear(torch.tensor(rule["axis"], dtype=torch.float64), table, flat)
+    np.testing.assert_allclose(got["commands"].reshape(-1, 2), interp.numpy(), atol=1e-6)
+    err = np.abs(got["commands"] - exact).reshape(-1, 2)
+    assert np.median(err[:, 0]) < 0.01 and np.median(err[:, 1]) < 0.01  # Hz, rad
 
 
 def test_robot_side_refuses_another_version(runs, tmp_path):

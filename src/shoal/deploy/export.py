@@ -208,8 +208,8 @@ def command_rule(team: Team) -> dict[str, Any]:
     clip(a[k], -1, 1)``, read off ``model.cpg_command`` and checked on random actions. A map
     that is not affine (the tracked model's, through the inverse of F_s) is tabulated instead:
     f_hz and b_rad at every point of a ``TABLE_POINTS`` x ``TABLE_POINTS`` grid over the clipped
-    box (``axis`` values for a0 and a1), interpolated bilinearly; the table's largest error on
-    random actions against the exact map is stated (``max_error``).
+    box (``axis`` values for a0 and a1), interpolated bilinearly; the table's median and
+    largest error on 1000 random actions against the exact map are stated.
     """
     model = team.model
     A = model.action_dim
@@ -238,16 +238,19 @@ def command_rule(team: Team) -> dict[str, Any]:
     axis = torch.linspace(-1.0, 1.0, TABLE_POINTS)
     pts = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
     table = _team_commands(team, pts, discrete=False).reshape(TABLE_POINTS, TABLE_POINTS, 2)
-    approx = bilinear(axis.double(), table, clipped)
+    # the table's error on 1000 random actions: small almost everywhere, up to the jump where
+    # the inverse of F_s switches between commands (interpolation blends the two sides)
+    check = torch.rand(1000, A, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    err = (
+        bilinear(axis.double(), table, check.double()) - _team_commands(team, check, False)
+    ).abs()
     return {
         "form": "table: bilinear interpolation over clip(action, -1, 1)",
         "axis": axis.tolist(),
         "f_hz": table[..., 0].tolist(),
         "b_rad": table[..., 1].tolist(),
-        "max_error": {
-            "f_hz": float((approx[:, 0] - exact[:, 0]).abs().max()),
-            "b_rad": float((approx[:, 1] - exact[:, 1]).abs().max()),
-        },
+        "median_error": {"f_hz": float(err[:, 0].median()), "b_rad": float(err[:, 1].median())},
+        "max_error": {"f_hz": float(err[:, 0].max()), "b_rad": float(err[:, 1].max())},
     }
 
 
@@ -548,6 +551,15 @@ def read_manifest(export_dir: str | Path) -> dict[str, Any]:
             f"{path}: format version {manifest.get('version')}, this shoal reads "
             f"{', '.join(map(str, READABLE_VERSIONS))}"
         )
+    if manifest["version"] == FORMAT_VERSION:  # the current format has its schema: checked on load
+        try:
+            check_manifest(manifest)
+        except ExportError as exc:
+            raise ExportError(f"{path}: {str(exc).removeprefix('policy.json ')}") from None
+    else:  # an older format: at least what loading it reads
+        missing = [k for k in ("scenario", "team", "onnx", "torch") if k not in manifest]
+        if missing:
+            raise ExportError(f"{path}: no {missing[0]!r} (format version {manifest['version']})")
     return manifest
 
 
