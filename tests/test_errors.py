@@ -136,6 +136,7 @@ CLI_CASES = [
     C("train p2_mhsa algo.params.gamma=2", "algo.params.gamma: 2.0", id="algo-gamma-2"),
     C("train p2_mhsa algo.params.heads=3", "divisible by heads (3)", id="algo-heads-3"),
     C("train p1_maddpg algo.params.tau=0", "algo.params.tau: 0.0", id="maddpg-tau-0"),
+    C("train p1_maddpg seed=100000000000000000000000000000", "seed: 1000", id="seed-30-digits"),
     C("train p2_mhsa algo.name=nope", "unknown algorithm 'nope'", id="algo-unknown"),
     C("train p2_mhsa seed=-1", "seed: -1 is out of range; allowed: >= 0", id="train-seed-neg"),
     C("train p2_mhsa eval.episodes=0", "eval.episodes: 0", id="eval-episodes-0"),

@@ -77,6 +77,7 @@ POSITIVE = Range(0.0, lo_open=True)
 NON_NEGATIVE = Range(0.0)
 AT_LEAST_ONE = Range(1.0)
 UNIT = Range(0.0, 1.0)  # a fraction or a probability
+SEED = Range(0.0, float(2**53))  # what every RNG takes, and the command line's integer bound
 
 
 def _numbers(key: str, value: Any) -> list[tuple[str, int | float]]:
@@ -632,7 +633,7 @@ class EvalSection(Record):
 class ExperimentConfig(Record):
     """One training run: seed, scenario (with overrides), opponent, learner, train, eval."""
 
-    RANGES: ClassVar[dict[str, Range]] = {"seed": NON_NEGATIVE}
+    RANGES: ClassVar[dict[str, Range]] = {"seed": SEED}
 
     name: str = "p2_mhsa"
     seed: int = 0
