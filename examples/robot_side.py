@@ -3,7 +3,7 @@
     python examples/robot_side.py EXPORT_DIR                     # a demo decision
     python examples/robot_side.py EXPORT_DIR --poses poses.npy --out actions.npz
 
-``EXPORT_DIR`` is a ``shoal export RUN --out EXPORT_DIR`` folder (policy.json version 2 and
+``EXPORT_DIR`` is a ``shoal export RUN --out EXPORT_DIR`` folder (policy.json version 3 and
 actor.onnx). Everything this file does is read from policy.json's ``conventions``,
 ``observation`` and ``action`` sections (docs/deploy.md, "A robot-side policy"): it builds
 the team's observations from the robots' poses, runs the ONNX graph, and turns its actions
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-READS_VERSION = 2
+READS_VERSION = 3
 
 
 def load(export_dir: str | Path) -> tuple[dict, ort.InferenceSession]:

@@ -138,7 +138,7 @@ CLI_CASES = [
     C("train p1_maddpg algo.params.tau=0", "algo.params.tau: 0.0", id="maddpg-tau-0"),
     C("train p1_maddpg seed=100000000000000000000000000000", "seed: 1000", id="seed-30-digits"),
     C("train p2_mhsa algo.name=nope", "unknown algorithm 'nope'", id="algo-unknown"),
-    C("train p2_mhsa seed=-1", "seed: -1 is out of range; allowed: >= 0", id="train-seed-neg"),
+    C("train p2_mhsa seed=-1", "seed: -1 is out of range; allowed: in [0, ", id="train-seed-neg"),
     C("train p2_mhsa eval.episodes=0", "eval.episodes: 0", id="eval-episodes-0"),
     C(
         "train p2_mhsa scenario_overrides.capture_radius=.nan",

@@ -48,6 +48,7 @@ import os
 import signal
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager, suppress
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -520,8 +521,13 @@ def _run_local(
 
         def submit_next() -> None:
             cell = next(cells, None)
-            if cell is not None:
+            if cell is None:
+                return
+            try:
                 running[pool.submit(run_cell, cell, root)] = cell
+            except BrokenProcessPool as exc:  # a worker died (OOM kill, crash): none can run
+                for rest in (cell, *cells):
+                    done(rest, None, exc)
 
         try:
             for _ in range(jobs):
@@ -536,9 +542,9 @@ def _run_local(
         except (KeyboardInterrupt, Interrupted):
             # the running cells save their checkpoints and stop (a terminal's Ctrl-C reached
             # them already; a SIGTERM to one worker did not reach the others)
-            for child in multiprocessing.active_children():
+            for worker in list(getattr(pool, "_processes", None) or {}):
                 with suppress(OSError):
-                    os.kill(child.pid, signal.SIGTERM)
+                    os.kill(worker, signal.SIGTERM)  # the pool's own worker processes only
             raise Interrupted(f"{root} (the running cells saved their checkpoints)") from None
 
 

@@ -142,4 +142,4 @@ def test_a_policy_json_that_breaks_its_schema_is_refused_on_load(runs, tmp_path)
     (folder / "policy.json").write_text(json.dumps(manifest))
     with pytest.raises(ExportError, match=r"at dt_s: -0.5 is less than or equal"):
         read_manifest(folder)
-    assert read_manifest(exported.out_dir)["version"] == 2
+    assert read_manifest(exported.out_dir)["version"] == 3

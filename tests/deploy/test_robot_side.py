@@ -91,12 +91,12 @@ def test_robot_side_refuses_another_version(runs, tmp_path):
     folder.mkdir()
     for f in exported.out_dir.iterdir():
         (folder / f.name).write_bytes(f.read_bytes())
-    text = (folder / "policy.json").read_text().replace('"version": 2', '"version": 1', 1)
+    text = (folder / "policy.json").read_text().replace('"version": 3', '"version": 1', 1)
     (folder / "policy.json").write_text(text)
     done = subprocess.run(
         [sys.executable, "-c", NO_SHOAL, str(folder)], capture_output=True, text=True, timeout=120
     )
-    assert done.returncode != 0 and "this file reads shoal-policy version 2" in done.stderr
+    assert done.returncode != 0 and "this file reads shoal-policy version 3" in done.stderr
 
 
 def test_manifest_schema_states_the_conventions(runs):
@@ -111,7 +111,7 @@ def test_manifest_schema_states_the_conventions(runs):
     ] == pytest.approx(0.35)
     for broken, where in [
         ({k: v for k, v in manifest.items() if k != "conventions"}, "(top level)"),
-        ({**manifest, "version": 3}, "version"),
+        ({**manifest, "version": 4}, "version"),
         (
             {**manifest, "action": {**manifest["action"], "command_rule": None}},
             "action/command_rule",

@@ -253,10 +253,16 @@ def test_a_p1_scenario_on_the_tracked_model():
     tracked = build_model(p1.replace(model="tracked"))
     assert isinstance(tracked, TrackedTailBeatModel) and tracked.dt == p1.dt == 1.0
     assert tracked.robot.sigma_v == p1.sigma_v and tracked.n_discrete == 15
-    env = make_env("p1", num_envs=8, evader="flee", model="tracked", command_lag_s=0.3)
-    env.reset(seed=0)
-    for _ in range(5):
-        env.step(env.sample_actions())
-    assert torch.isfinite(env.pose).all()
+    # from rest, a lagged fish covers less ground in its first step than an instant one
+    moved = []
+    for lag in (0.0, 0.5):
+        env = make_env("p1", num_envs=64, evader="flee", model="tracked", command_lag_s=lag)
+        env.reset(seed=0)
+        start = env.pose[:, :2, :2].clone()
+        straight = torch.zeros(64, 2, 2)
+        straight[..., 1] = 1.0  # dpsi 0, the longest step
+        env.step(straight)
+        moved.append((env.pose[:, :2, :2] - start).norm(dim=-1).mean())
+    assert moved[1] < 0.8 * moved[0] and moved[0] > 0.25  # m (F_s's top speed, 1 s)
     with pytest.raises(ValueError, match="data-driven robot only"):
         load_scenario("p1", {"command_lag_s": 0.3})

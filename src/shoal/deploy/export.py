@@ -33,6 +33,7 @@ import math
 import warnings
 from dataclasses import dataclass
 from importlib import resources
+from importlib.util import find_spec
 from pathlib import Path
 from typing import Any
 
@@ -53,8 +54,10 @@ FORMAT = "shoal-policy"
 # 2: policy.json states its conventions and the continuous command rule as numbers, checked
 # against the shipped JSON Schema (deploy/data/policy.schema.json) at export; version 1
 # folders (without them) still load
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+# 3: a continuous command rule may be a table (the tail-beat and tracked models' waypoints
+# through the inverse of F_s); 2 read as before
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 SCHEMA_FILE = Path(str(resources.files("shoal.deploy") / "data" / "policy.schema.json"))
 ONNX_FILE = "actor.onnx"
 TORCH_FILE = "actor.pt"
@@ -551,12 +554,12 @@ def read_manifest(export_dir: str | Path) -> dict[str, Any]:
             f"{path}: format version {manifest.get('version')}, this shoal reads "
             f"{', '.join(map(str, READABLE_VERSIONS))}"
         )
-    if manifest["version"] == FORMAT_VERSION:  # the current format has its schema: checked on load
-        try:
+    if manifest["version"] == FORMAT_VERSION and find_spec("jsonschema") is not None:
+        try:  # the current format has its schema (the deploy extra's jsonschema checks it)
             check_manifest(manifest)
         except ExportError as exc:
             raise ExportError(f"{path}: {str(exc).removeprefix('policy.json ')}") from None
-    else:  # an older format: at least what loading it reads
+    else:  # an older format, or no jsonschema: at least what loading it reads
         missing = [k for k in ("scenario", "team", "onnx", "torch") if k not in manifest]
         if missing:
             raise ExportError(f"{path}: no {missing[0]!r} (format version {manifest['version']})")

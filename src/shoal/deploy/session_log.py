@@ -224,26 +224,66 @@ def read_session_log(path: str | Path) -> Session:
 def check_records(path: Path, records: dict[str, list[dict[str, Any]]]) -> None:
     """Every record against its kind's schema (:data:`MCAP_SCHEMAS`); the first one that
     breaks it raises DataError naming the file, the record (kind and its number among that
-    kind's records) and the field. Without the deploy extra's jsonschema only the required
-    fields are checked."""
-    try:
-        from jsonschema import Draft202012Validator  # noqa: PLC0415 - the deploy extra
-    except ImportError:
-        Draft202012Validator = None  # noqa: N806
+    kind's records) and the field.
+
+    The schemas use a small part of JSON Schema (required, type, items, minItems, maxItems,
+    minimum, exclusiveMinimum, additionalProperties), checked here directly: a log holds tens
+    of thousands of pose records, and a general validator made reading one about 9x slower.
+    """
     for kind, recs in records.items():
         schema = record_schema(kind)
-        validator = None if Draft202012Validator is None else Draft202012Validator(schema)
         for n, rec in enumerate(recs):
-            if validator is None:
-                missing = [k for k in schema["required"] if k not in rec]
-                if missing:
-                    raise DataError(f"{path}: {kind} record {n}: no {missing[0]!r}")
-                continue
-            error = next(iter(validator.iter_errors(rec)), None)
-            if error is not None:
-                where = "/".join(str(p) for p in error.absolute_path)
+            problem = _violation(schema, rec, "")
+            if problem is not None:
+                where, message = problem
                 field = f" at {where}" if where else ""
-                raise DataError(f"{path}: {kind} record {n}{field}: {error.message}")
+                raise DataError(f"{path}: {kind} record {n}{field}: {message}")
+
+
+_TYPES: dict[str, Callable[[Any], bool]] = {
+    "number": lambda v: isinstance(v, int | float) and not isinstance(v, bool),
+    "integer": lambda v: isinstance(v, int) and not isinstance(v, bool),
+    "string": lambda v: isinstance(v, str),
+    "object": lambda v: isinstance(v, dict),
+    "array": lambda v: isinstance(v, list),
+}
+
+
+def _violation(schema: dict[str, Any], value: Any, where: str) -> tuple[str, str] | None:
+    """(path, message) of the first rule of ``schema`` that ``value`` breaks, or None."""
+    kind = schema.get("type")
+    if kind is not None and not _TYPES[kind](value):
+        return where, f"{value!r} is not of type {kind!r}"
+    if "const" in schema and value != schema["const"]:
+        return where, f"{schema['const']!r} was expected"
+    if "minimum" in schema and value < schema["minimum"]:
+        return where, f"{value!r} is less than the minimum of {schema['minimum']!r}"
+    if "exclusiveMinimum" in schema and value <= schema["exclusiveMinimum"]:
+        return where, f"{value!r} is less than or equal to {schema['exclusiveMinimum']!r}"
+    if isinstance(value, dict):
+        for key in schema.get("required", ()):
+            if key not in value:
+                return where, f"{key!r} is a required property"
+        props = schema.get("properties", {})
+        extra = schema.get("additionalProperties")
+        for key, sub in value.items():
+            rule = props.get(key, extra if isinstance(extra, dict) else None)
+            if rule is not None:
+                problem = _violation(rule, sub, f"{where}/{key}".lstrip("/"))
+                if problem is not None:
+                    return problem
+    if isinstance(value, list):
+        if len(value) < schema.get("minItems", 0):
+            return where, f"{value!r} is too short"
+        if len(value) > schema.get("maxItems", len(value)):
+            return where, f"{value!r} is too long"
+        items = schema.get("items")
+        if items is not None:
+            for k, sub in enumerate(value):
+                problem = _violation(items, sub, f"{where}/{k}".lstrip("/"))
+                if problem is not None:
+                    return problem
+    return None
 
 
 def record_schema(kind: str) -> dict[str, Any]:

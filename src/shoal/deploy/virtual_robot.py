@@ -22,9 +22,12 @@ Episode. The first normal command starts the episode. A step ("round") starts wh
 runtime's next decision arrives (or 1.2 dt after the last one if none comes): the capture is
 judged then, on the poses of that instant (the env's rule: once per decision step), the
 world's team decides, and the step counter advances; ``max_steps`` ends it. The capture is
-also judged on every pose the tracker publishes: the runtime judges it on those poses and
-stops its robots at once, so a contact it sees between two rounds ends the episode here
-too. Spawns are
+also judged on every pose the virtual tracker publishes (the pool's rule: contact ends it):
+the runtime judges capture at its decisions on the latest published poses and then stops its
+robots without another decision, so the round that would have judged it never starts (such
+episodes used to run on to ``max_steps``). A contact in mid-step counts that step. So a dry
+run can count a pass-by between two decisions that the env, judging once per step, misses.
+Spawns are
 those of ``PursuitEnv.reset(seed)`` for env slot ``episode`` of a batch of ``batch`` (so
 episode i of a dry-run starts where episode i of ``shoal eval --seed S --episodes batch``
 starts).
@@ -543,9 +546,9 @@ class VirtualRobots:
     def _publish(self, now: float) -> None:
         pose = self.poses_at(now)
         if self.done_t is None and self.round_t is not None and self._captured(pose):
-            # the tracker shows the contact: the runtime, judging on these poses, stops its
-            # robots now, so the pool's episode ends here too (not at a round that the
-            # runtime's capture stop would never start)
+            # the tracker shows the contact; the runtime, judging its next decision on these
+            # poses, stops its robots instead of deciding, so no round would judge it
+            self.steps += 1  # the step in progress
             self._end(now, "capture")
             pose = self.poses_at(now)
         fault = self.plan.kind if self.fault_t is not None and now >= self.fault_t else "none"

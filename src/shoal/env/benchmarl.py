@@ -63,6 +63,12 @@ class ShoalTaskClass(TaskClass):
     ) -> Callable[[], EnvBase]:
         """A function that builds the batched TorchRL env of ``num_envs`` envs."""
         config = copy.deepcopy(self.config)
+        reserved = sorted({"actions", "seed", "num_envs", "device"} & set(config))
+        if reserved:  # BenchMARL sets these itself (continuous_actions, seed, num_envs, device)
+            raise ValueError(
+                f"shoal task {self.name}: remove {reserved[0]!r} from the task config; "
+                "BenchMARL's experiment sets it"
+            )
         actions = "continuous" if continuous_actions else "discrete"
         scenario = self.name.lower()
         return lambda: make_torchrl_env(

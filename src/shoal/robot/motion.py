@@ -206,7 +206,10 @@ class TailBeatModel:
 
     dt: float = 1.0
     v_max: float = PROTOTYPE.max_speed
-    _executor: TrackedTailBeatModel | None = field(default=None, init=False, repr=False)
+    forward: ForwardModel | None = None  # the F_s its commands are inverted through (shipped)
+    _executor: TrackedTailBeatModel | None = field(
+        default=None, init=False, repr=False, compare=False
+    )
     name: ClassVar[str] = "tailbeat"
     n_discrete: ClassVar[int] = 15
     action_dim: ClassVar[int] = 2
@@ -292,7 +295,9 @@ class TailBeatModel:
         (:class:`TrackedTailBeatModel`, P1's way of driving its waypoints). ``limits`` are
         required (the waypoint's bounds and the inverse are per robot)."""
         if self._executor is None:
-            self._executor = TrackedTailBeatModel(dt=self.dt, sigma_v=0.0, sigma_omega=0.0)
+            self._executor = TrackedTailBeatModel(
+                dt=self.dt, sigma_v=0.0, sigma_omega=0.0, forward=self.forward
+            )
         return self._executor.cpg_command(action, limits, discrete)
 
 
@@ -680,7 +685,8 @@ def build_model(cfg: ModelSettings) -> MotionModel:
     Raises ValueError on a name outside :data:`MODEL_NAMES`.
     """
     if cfg.model == "tailbeat":
-        return TailBeatModel(dt=cfg.dt)
+        fwd = ForwardModel.load(cfg.dynamics_weights) if cfg.dynamics_weights else None
+        return TailBeatModel(dt=cfg.dt, forward=fwd)
     if cfg.model == "datadriven":
         fwd = ForwardModel.load(cfg.dynamics_weights) if cfg.dynamics_weights else None
         return DataDrivenModel(
