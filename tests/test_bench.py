@@ -503,3 +503,27 @@ def test_an_interrupted_cell_stops_the_driver_before_another_cell_starts(monkeyp
     in_flight.clear()
     bench._run_local(cells, "/tmp/unused", 2, lambda *a: None)
     assert sorted(started) == sorted(c.key for c in cells) and max(in_flight) <= 2
+
+
+def test_a_broken_pool_marks_the_remaining_cells_failed(monkeypatch):
+    """A worker that dies outright breaks the process pool: every cell not yet run is
+    reported failed (the driver's 'N cell(s) failed' error), not a traceback."""
+
+    class Broken(ThreadPoolExecutor):
+        def __init__(self, max_workers, mp_context=None, max_tasks_per_child=None):
+            super().__init__(max_workers=max_workers)
+            self.calls = 0
+
+        def submit(self, fn, *args):
+            self.calls += 1
+            if self.calls > 1:
+                raise bench.BrokenProcessPool("a worker died")
+            return super().submit(fn, *args)
+
+    monkeypatch.setattr(bench, "ProcessPoolExecutor", Broken)
+    monkeypatch.setattr(bench, "run_cell", lambda cell, root: {})
+    cells = plan("p2-table", 2, TINY, methods=TWO)
+    seen = []
+    bench._run_local(cells, "/tmp/unused", 1, lambda c, r, e: seen.append((c.key, type(e))))
+    assert [k for k, _ in seen] == [c.key for c in cells]
+    assert seen[0][1] is type(None) and {t for _, t in seen[1:]} == {bench.BrokenProcessPool}
