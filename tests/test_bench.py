@@ -6,8 +6,11 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import shutil
+import signal
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
@@ -527,3 +530,36 @@ def test_a_broken_pool_marks_the_remaining_cells_failed(monkeypatch):
     bench._run_local(cells, "/tmp/unused", 1, lambda c, r, e: seen.append((c.key, type(e))))
     assert [k for k, _ in seen] == [c.key for c in cells]
     assert seen[0][1] is type(None) and {t for _, t in seen[1:]} == {bench.BrokenProcessPool}
+
+
+def test_sigterm_to_the_driver_stops_it_like_ctrl_c(monkeypatch):
+    """SIGTERM to the driver (``kill PID``, a batch system's stop) interrupts the run: the
+    running cells are told to save and stop, no further cell starts, and the driver raises
+    Interrupted. Its default action killed the driver alone and left the workers orphaned."""
+    started: list[str] = []
+    ours: list[int] = []  # the handler before the run: reached only if the driver's is missing
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: ours.append(signum))
+
+    class Pool(ThreadPoolExecutor):
+        def __init__(self, max_workers, mp_context=None, max_tasks_per_child=None):
+            super().__init__(max_workers=max_workers)
+
+    def fake_cell(cell, root):
+        started.append(cell.key)
+        os.kill(os.getpid(), signal.SIGTERM)  # delivered to the driver's main thread
+        time.sleep(0.2)
+        return {"key": cell.key}
+
+    monkeypatch.setattr(bench, "ProcessPoolExecutor", Pool)
+    monkeypatch.setattr(bench, "run_cell", fake_cell)
+    cells = plan("p2-table", 2, TINY, methods=TWO)
+    try:
+        with pytest.raises(Interrupted, match="saved their checkpoints"):
+            bench._run_local(cells, "/tmp/unused", 1, lambda *a: None)
+        assert started == [cells[0].key] and ours == []
+        # the driver's handler is gone after the run: ours is back
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        assert ours == [signal.SIGTERM]
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -46,6 +46,7 @@ import json
 import multiprocessing
 import os
 import signal
+import threading
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -487,6 +488,25 @@ def _plain(data: Any) -> Any:
 
 
 @contextmanager
+def _sigterm_as_interrupt() -> Any:
+    """In the main thread, SIGTERM to the driver acts as Ctrl-C while the cells run (its
+    default action killed the driver at once and left the workers training, orphaned);
+    the previous handler is restored after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+@contextmanager
 def _one_thread_env() -> Any:
     """OMP/MKL at one thread in the processes spawned inside (restored after)."""
     keys = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -514,6 +534,7 @@ def _run_local(
     ctx = multiprocessing.get_context("spawn")
     cells = iter(todo)
     with (
+        _sigterm_as_interrupt(),
         _one_thread_env(),
         ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool,
     ):
@@ -575,14 +596,15 @@ def _run_ray(
     task = ray.remote(num_cpus=1, max_calls=1)(run_cell)
     pending = {task.remote(c, root): c for c in todo}
     try:
-        while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            for ref in ready:
-                cell = pending.pop(ref)
-                try:
-                    done(cell, ray.get(ref), None)
-                except ray.exceptions.RayTaskError as exc:
-                    done(cell, None, exc.as_instanceof_cause())
+        with _sigterm_as_interrupt():
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                for ref in ready:
+                    cell = pending.pop(ref)
+                    try:
+                        done(cell, ray.get(ref), None)
+                    except ray.exceptions.RayTaskError as exc:
+                        done(cell, None, exc.as_instanceof_cause())
     except (KeyboardInterrupt, Interrupted):
         for ref in pending:
             ray.cancel(ref)  # a KeyboardInterrupt in the task: the cell checkpoints and stops
