@@ -83,7 +83,7 @@ def measure(
     scenario_name = "p2" if scripted else trained.cfg.scenario
     nominal = load_scenario(scenario_name, overrides)
     out: dict[str, dict[str, float | None]] = {}
-    for name, fields in perturbations(nominal.evader_speed_factor).items():
+    for name, fields in perturbations(nominal.robots.evader.speed_factor).items():
         scenario = load_scenario(scenario_name, {**overrides, **fields})
         factory = env_factory(scenario, {}, "cpu", evader=evader, pursuers=None)
         if scripted:

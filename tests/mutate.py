@@ -133,7 +133,7 @@ MUTATIONS = [
     Mutation(
         "spawns that break the separation rule are never redrawn",
         "env/task.py",
-        "bad = ~(dmin >= c.spawn_min_separation).any(1)",
+        "bad = ~(dmin >= c.spawn.min_separation).any(1)",
         "bad = dmin[:, 0] != dmin[:, 0]",
     ),
     Mutation(
@@ -153,6 +153,18 @@ MUTATIONS = [
         "policies/mixture.py",
         'won = captured.cpu() if self.team == "pursuer" else ~captured.cpu()',
         'won = ~captured.cpu() if self.team == "pursuer" else captured.cpu()',
+    ),
+    Mutation(
+        "a scenario group given in part loses the rest of its defaults",
+        "config.py",
+        "data = {**data, f.name: deep_merge(to_dict(f.default), data[f.name])}",
+        "data = dict(data)",
+    ),
+    Mutation(
+        "an evader's flat agility key lands on the pursuers",
+        "config.py",
+        'keys[f"{f.name}_{g.name}"] = ("robots", f.name, g.name)',
+        'keys[f"{f.name}_{g.name}"] = ("robots", "pursuer", g.name)',
     ),
     Mutation(
         "prioritized pool never told of finished episodes",

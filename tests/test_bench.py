@@ -90,8 +90,8 @@ def test_p2_table_plan_follows_p2s_protocol():
         assert cfg.scenario_overrides["actions"] == "discrete"
         flagship = load_experiment("p2_mhsa")  # the same reward as the flagship's
         assert (
-            load_scenario(cfg.scenario, cfg.scenario_overrides).distance_term
-            == load_scenario(flagship.scenario, flagship.scenario_overrides).distance_term
+            load_scenario(cfg.scenario, cfg.scenario_overrides).reward.distance_term
+            == load_scenario(flagship.scenario, flagship.scenario_overrides).reward.distance_term
         )
         assert cfg.train.total_episodes == 300 and cfg.train.time_limit_s is None
     assert all(c.evaders == P2_EVADERS and c.n_pursuers == 3 for c in cells)

@@ -166,11 +166,11 @@ CLI_CASES = [
     C("simulate dt=.nan", "dt: nan is not a finite number; allowed: > 0", id="sim-dt-nan"),
     C("simulate dt=.inf", "dt: inf is not a finite number; allowed: > 0", id="sim-dt-inf"),
     C("simulate alpha=.nan", "alpha: nan is not a finite number; allowed: >= 0", id="sim-alpha"),
-    C("simulate spawn_min_separation=.nan", "spawn_min_separation: nan", id="sim-spawn-nan"),
+    C("simulate spawn_min_separation=.nan", "(spawn_min_separation): nan", id="sim-spawn-nan"),
     C("simulate pool=[5,.nan]", "pool[1]: nan is not a finite number", id="sim-pool-nan"),
     C("simulate sigma_v=-1", "sigma_v: -1.0 is out of range; allowed: >= 0", id="sim-sigma"),
     C("simulate boundary_weight=-0.5", "boundary_weight: -0.5", id="sim-boundary-weight"),
-    C("simulate pursuer_speed_factor=0", "pursuer_speed_factor: 0.0", id="sim-speed-factor"),
+    C("simulate pursuer_speed_factor=0", "(pursuer_speed_factor): 0.0", id="sim-speed-factor"),
     C("simulate n_pursuers=0", "n_pursuers: 0 is out of range; allowed: in [1, 16]", id="sim-n"),
     C("simulate max_steps=1.5", "max_steps: expected an integer, got 1.5", id="sim-max-steps"),
     C("simulate a=1 a=2", "override 'a' given twice", id="sim-override-twice"),
@@ -457,7 +457,7 @@ API_CASES = [
     C(
         lambda c: make_env("p2", spawn_min_separation=float("nan")),
         ConfigError,
-        "spawn_min_separation: nan is not a finite number; allowed: >= 0",
+        "spawn.min_separation (spawn_min_separation): nan is not a finite number; allowed: >= 0",
         id="api-spawn-separation-nan",
     ),
     C(

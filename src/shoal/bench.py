@@ -329,7 +329,7 @@ def plan(
             "evader": list(QUICK_POOL) if budget.name == "quick" else protocol.evader,
             "train.opponent_sampling": protocol.train.opponent_sampling,
             "train.pfsp_floor": protocol.train.pfsp_floor,
-            "scenario_overrides.distance_term": flagship_scenario.distance_term,
+            "scenario_overrides.distance_term": flagship_scenario.reward.distance_term,
             "train.total_episodes": protocol.train.total_episodes,
         }
         ref = load_experiment(PROTOCOL_CONFIG, budget.overrides.get("p2", {}))

@@ -12,7 +12,7 @@ with a safe loader that also refuses duplicate keys, and an empty file is an err
 
 from __future__ import annotations
 
-import dataclasses
+import difflib
 import math
 import re
 import types
@@ -289,22 +289,39 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "<config>", pref
     """Build dataclass ``cls`` from ``data``; unknown keys fail naming the allowed ones."""
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping at {prefix or 'top level'}")
+    tree = getattr(cls, "tree", None)  # a record that reads an older, flat layout
+    if tree is not None:
+        data = tree(data, source)
     hints = typing.get_type_hints(cls)
     names = [f.name for f in fields(cls) if f.init]
     unknown = [k for k in data if k not in names]
     if unknown:
+        flat = getattr(cls, "FLAT_KEYS", {})  # the older layout's keys, also read
+        close = difflib.get_close_matches(str(unknown[0]), [*names, *flat], n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        also = f" (or a flat key: {', '.join(flat)})" if flat else ""
         raise ConfigError(
-            f"{source}: unknown key {prefix + str(unknown[0])!r}; allowed keys: {', '.join(names)}"
+            f"{source}: unknown key {prefix + str(unknown[0])!r}{hint}; allowed keys: "
+            f"{', '.join(names)}{also}"
         )
+    for f in fields(cls):  # a group given in part keeps the rest of its default record
+        if f.name in data and isinstance(data[f.name], dict) and is_dataclass(f.default):
+            data = {**data, f.name: deep_merge(to_dict(f.default), data[f.name])}
     kwargs = {k: _coerce(v, hints[k], f"{prefix}{k}", source) for k, v in data.items()}
     try:
         obj = cls(**kwargs)
         check_fields(obj)  # a Record checked itself; this covers any other record too
     except FieldError as exc:
-        raise ConfigError(f"{source}: {prefix}{exc.key}: {exc.detail}") from None
+        raise ConfigError(f"{source}: {_label(prefix + exc.key)}: {exc.detail}") from None
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{source}: {prefix.rstrip('.') or cls.__name__}: {exc}") from exc
     return obj
+
+
+def _label(path: str) -> str:
+    """A dotted key as messages name it: with its flat name where it has one."""
+    flat = FLAT_NAMES.get(path)
+    return f"{path} ({flat})" if flat and not path.endswith(f".{flat}") else path
 
 
 def to_dict(obj: Any) -> Any:
@@ -380,101 +397,66 @@ class CurriculumConfig(Record):
 
 
 @dataclass(frozen=True)
-class ScenarioConfig(Record):
-    """A pursuit scenario (docs/environment.md). Units: m, s, rad; ``*_factor`` are multipliers.
+class Agility(Record):
+    """One team's motion limits (a scenario's ``robots.pursuer`` / ``robots.evader``).
 
-    The field defaults are the default scenario, p2: the one source of its figures
-    (configs/p2.yaml names it and adds its curriculum; other scenarios list what differs).
-    ``pursuer_*`` / ``evader_*`` build each team's :class:`shoal.robot.spec.Agility`; P1's
-    turning-radius figures are carried by ``*_dd_min`` (docs/robot.md). Every float is finite;
-    ``RANGES`` gives the allowed values of the numbers.
+    P1 also rates each team with a turning radius and ties it to the minimum step; here
+    ``dd_min`` (with ``omega_max``) carries that figure, there is no separate field
+    (docs/robot.md). :class:`shoal.robot.spec.Limits` stacks one per robot into tensors.
+
+    Attributes:
+        omega_max: yaw-rate bound of the tail-beat kinematics, rad/s.
+        dd_min: minimum step length of the tail-beat kinematics, m.
+        speed_factor: multiplier on the forward speed (data-driven v; tail-beat top step).
+        yaw_factor: multiplier on the data-driven model's yaw rate omega.
     """
 
     RANGES: ClassVar[dict[str, Range]] = {
-        "version": AT_LEAST_ONE,
-        "n_pursuers": Range(1, 16),
-        "dt": POSITIVE,
-        "max_steps": AT_LEAST_ONE,
-        "pool": POSITIVE,
-        "capture_radius": POSITIVE,
-        "sensing_range": POSITIVE,
-        "spawn_min_separation": NON_NEGATIVE,
-        "spawn_wall_margin": NON_NEGATIVE,
+        "omega_max": POSITIVE,
+        "dd_min": POSITIVE,
+        "speed_factor": POSITIVE,
+        "yaw_factor": POSITIVE,
+    }
+
+    omega_max: float
+    dd_min: float
+    speed_factor: float = 1.0
+    yaw_factor: float = 1.0
+
+
+@dataclass(frozen=True)
+class RobotsConfig(Record):
+    """The robots of both teams: the motion model, its noise, each team's agility and the
+    sim-to-real actuation (docs/environment.md, "Command lag and domain randomisation").
+
+    ``command_lag_s`` (s; 0: at once, the papers' model): a new command's (v, omega) is reached
+    through a first-order lag of this time constant; per episode every robot may draw its own
+    speed and turn multipliers and lag from the ``randomize_*`` [low, high] ranges (uniform;
+    (1, 1) and None: no randomisation); ``actuation_team`` says whose robots: "all", or only
+    the "pursuer" or the "evader" team's (the others as the papers' model). Data-driven model
+    only (``datadriven``, or ``tracked`` for tail-beat actions on it).
+    """
+
+    RANGES: ClassVar[dict[str, Range]] = {
         "sigma_v": NON_NEGATIVE,
         "sigma_omega": NON_NEGATIVE,
-        **{
-            f"{team}_{name}": POSITIVE
-            for team in ("pursuer", "evader")
-            for name in ("speed_factor", "yaw_factor", "omega_max", "dd_min")
-        },
-        "capture_bonus": NON_NEGATIVE,
-        "alpha": NON_NEGATIVE,
-        "beta": NON_NEGATIVE,
-        "boundary_weight": NON_NEGATIVE,
-        "time_penalty": NON_NEGATIVE,
-        "area_radius": POSITIVE,
-        "area_soft_radius": POSITIVE,
         "command_lag_s": Range(0.0, 5.0),
     }
 
-    name: str = "p2"
-    version: int = 1
-    n_pursuers: int = 3
     model: Literal["datadriven", "tailbeat", "tracked"] = "datadriven"
-    actions: Literal["continuous", "discrete"] = "continuous"
-    observation: Literal["local", "global"] = "local"
-    reward: Literal["p1", "p2"] = "p2"
-    dt: float = 0.5
-    max_steps: int = 120
-    pool: tuple[float, float] = (5.0, 4.0)
-    capture_radius: float = 0.3
-    sensing_range: float = 2.5
-    mask_evader: bool = False
-    spawn_min_separation: float = 2.0
-    spawn_wall_margin: float = 0.4
-    sigma_v: float = 0.02
-    sigma_omega: float = 0.05
     dynamics_weights: str | None = None  # path to fitted F_s weights; None = shipped
-    pursuer_speed_factor: float = 1.0
-    pursuer_yaw_factor: float = 1.0
-    pursuer_omega_max: float = 0.9
-    pursuer_dd_min: float = 0.15
-    evader_speed_factor: float = 1.2
-    evader_yaw_factor: float = 1.33
-    evader_omega_max: float = 1.2
-    evader_dd_min: float = 0.20
-    # rewards (docs/environment.md, "Rewards"): p1 uses capture_bonus 100, alpha 0.1, beta 10;
-    # p2 capture 10, alpha 0.15
-    capture_bonus: float = 10.0
-    capture_bonus_shared: bool = False
-    alpha: float = 0.15
-    beta: float = 10.0
-    # Multiplier on the p2 boundary term r_sub (and on beta for p1). 1.0 is the paper's
-    # reward; the flagship training config lowers it (docs/learning.md says why).
-    boundary_weight: float = 1.0
-    # Per decision step: subtracted from every pursuer, added to the evader. 0.0 is the
-    # papers' reward; a positive value pays the pursuers for shorter captures.
-    time_penalty: float = 0.0
-    # Whose distance a pursuer's -alpha d_ie term uses: "own" (the papers') or "nearest" (the
-    # team's nearest pursuer's, shared, so the others may cut the evader off; rewards.py).
-    distance_term: Literal["own", "nearest"] = "own"
-    area_radius: float = 2.0  # P2's operational area |p| < 2 m
-    area_soft_radius: float = 1.5
-    # Sim-to-real (docs/environment.md, "Command lag and domain randomisation"), data-driven
-    # model only: a new command's (v, omega) is reached through a first-order lag of this
-    # time constant (s; 0: at once, the papers' model), and per episode every robot of every
-    # env may draw its own speed and turn multipliers and lag from these [low, high] ranges
-    # (uniform; (1, 1) and None: no randomisation); ``actuation_team`` says whose robots:
-    # "all", or only the "pursuer" or the "evader" team's (the others as the papers' model).
+    sigma_v: float = 0.02  # m/s, noise on the data-driven model's v
+    sigma_omega: float = 0.05  # rad/s, noise on its omega
+    pursuer: Agility = Agility(omega_max=0.9, dd_min=0.15)
+    evader: Agility = Agility(omega_max=1.2, dd_min=0.20, speed_factor=1.2, yaw_factor=1.33)
     command_lag_s: float = 0.0
     actuation_team: Literal["all", "pursuer", "evader"] = "all"
     randomize_speed: tuple[float, float] = (1.0, 1.0)
     randomize_turn: tuple[float, float] = (1.0, 1.0)
     randomize_lag_s: tuple[float, float] | None = None
-    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
 
     def __post_init__(self) -> None:
-        super().__post_init__()  # every number finite and in RANGES
+        super().__post_init__()
         for key in ("randomize_speed", "randomize_turn", "randomize_lag_s"):
             span = getattr(self, key)
             if span is None:
@@ -490,11 +472,6 @@ class ScenarioConfig(Record):
                 "command_lag_s and randomize_* apply to the data-driven robot only "
                 "(model: datadriven, or tracked for tail-beat actions on it); the tail-beat "
                 "model moves by waypoints"
-            )
-        if min(self.pool) <= 2 * self.spawn_wall_margin:
-            raise ValueError(
-                f"pool {list(self.pool)} too small for spawn_wall_margin "
-                f"{self.spawn_wall_margin}: each side must exceed twice the margin"
             )
 
     @property
@@ -512,9 +489,205 @@ class ScenarioConfig(Record):
         randomised robots."""
         return self.command_lag_s > 0 or self.randomized
 
+
+@dataclass(frozen=True)
+class RewardConfig(Record):
+    """The reward's preset, terms and weights (docs/environment.md, "Rewards").
+
+    ``kind`` "p1" or "p2" (the YAML shorthand ``reward: p2`` sets it); ``capture_bonus`` paid
+    on capture (p2: to each pursuer within the capture radius, or to all with
+    ``capture_bonus_shared``); ``alpha`` the weight of the d_ie distance term; ``beta`` p1's
+    penalty for a move that would leave the pool; ``area_soft_radius`` / ``area_radius`` p2's
+    operational area (m): its boundary term's ramp and wall; ``boundary_weight`` scales the
+    boundary term (p2's r_sub, p1's beta), 1.0 the paper's (the flagship training config lowers
+    it; docs/learning.md says why); ``time_penalty`` taken from every pursuer and given to the
+    evader every decision step (0.0 the papers'; a positive value pays for shorter captures);
+    ``distance_term`` whose distance a pursuer's term uses: ``own`` (the papers') or
+    ``nearest`` (the team's nearest pursuer's, shared, so the others may cut the evader off).
+    p1 uses capture_bonus 100, alpha 0.1, beta 10; p2 capture 10, alpha 0.15 (the defaults).
+    A new term is one field here (with its range) and its line in
+    :func:`shoal.env.rewards.compute_rewards`.
+    """
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "capture_bonus": NON_NEGATIVE,
+        "alpha": NON_NEGATIVE,
+        "beta": NON_NEGATIVE,
+        "boundary_weight": NON_NEGATIVE,
+        "time_penalty": NON_NEGATIVE,
+        "area_radius": POSITIVE,
+        "area_soft_radius": POSITIVE,
+    }
+
+    kind: Literal["p1", "p2"] = "p2"
+    capture_bonus: float = 10.0
+    capture_bonus_shared: bool = False
+    alpha: float = 0.15
+    beta: float = 10.0
+    boundary_weight: float = 1.0
+    time_penalty: float = 0.0
+    distance_term: Literal["own", "nearest"] = "own"
+    area_radius: float = 2.0  # P2's operational area |p| < 2 m
+    area_soft_radius: float = 1.5
+
+
+@dataclass(frozen=True)
+class SpawnConfig(Record):
+    """Where episodes start: every pair of robots at least ``min_separation`` (m) apart, every
+    robot at least ``wall_margin`` (m) from the walls (redrawn until it holds)."""
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "min_separation": NON_NEGATIVE,
+        "wall_margin": NON_NEGATIVE,
+    }
+
+    min_separation: float = 2.0
+    wall_margin: float = 0.4
+
+
+@dataclass(frozen=True)
+class ScenarioConfig(Record):
+    """A pursuit scenario (docs/environment.md). Units: m, s, rad; ``*_factor`` are multipliers.
+
+    The task's own figures at the top, then one record per group: ``robots``
+    (:class:`RobotsConfig`, with each team's :class:`Agility`), ``reward``
+    (:class:`RewardConfig`), ``spawn`` (:class:`SpawnConfig`), ``curriculum``. The flat keys of
+    earlier versions are read too (``capture_bonus: 12`` is ``reward: {capture_bonus: 12}``,
+    ``evader_speed_factor`` is ``robots.evader.speed_factor``, ``spawn_min_separation`` is
+    ``spawn.min_separation``, ``reward: p1`` is ``reward: {kind: p1}``; :data:`FLAT_KEYS`), and
+    :meth:`replace` takes them. The field defaults are the default scenario, p2: the one source
+    of its figures (configs/p2.yaml names it and adds its curriculum; other scenarios list what
+    differs). Every float is finite; ``RANGES`` gives the allowed values of the numbers.
+    """
+
+    FLAT_KEYS: ClassVar[dict[str, tuple[str, ...]]]  # set below, with the records it names
+    RANGES: ClassVar[dict[str, Range]] = {
+        "version": AT_LEAST_ONE,
+        "n_pursuers": Range(1, 16),
+        "dt": POSITIVE,
+        "max_steps": AT_LEAST_ONE,
+        "pool": POSITIVE,
+        "capture_radius": POSITIVE,
+        "sensing_range": POSITIVE,
+    }
+
+    name: str = "p2"
+    version: int = 1
+    n_pursuers: int = 3
+    actions: Literal["continuous", "discrete"] = "continuous"
+    observation: Literal["local", "global"] = "local"
+    dt: float = 0.5  # s per decision step
+    max_steps: int = 120
+    pool: tuple[float, float] = (5.0, 4.0)  # the pool's width and height (m)
+    capture_radius: float = 0.3
+    sensing_range: float = 2.5
+    mask_evader: bool = False
+    robots: RobotsConfig = RobotsConfig()
+    reward: RewardConfig = RewardConfig()
+    spawn: SpawnConfig = SpawnConfig()
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()  # every number finite and in RANGES
+        if min(self.pool) <= 2 * self.spawn.wall_margin:
+            raise ValueError(
+                f"pool {list(self.pool)} too small for spawn.wall_margin "
+                f"{self.spawn.wall_margin}: each side must exceed twice the margin"
+            )
+
+    def __getattr__(self, name: str) -> Any:
+        # only reached for a missing attribute: name the new home of a flat key
+        path = FLAT_KEYS.get(name)
+        if path is not None:
+            raise AttributeError(
+                f"ScenarioConfig has no attribute {name!r}: it is scenario.{'.'.join(path)}"
+            )
+        raise AttributeError(f"ScenarioConfig has no attribute {name!r}")
+
+    def value(self, key: str) -> Any:
+        """The value of a key, flat (``evader_speed_factor``, :data:`FLAT_KEYS`) or dotted
+        (``robots.evader.speed_factor``)."""
+        path = FLAT_KEYS.get(key, tuple(key.split(".")))
+        node: Any = self
+        for part in path:
+            node = getattr(node, part)
+        return node
+
+    @classmethod
+    def tree(cls, data: dict[str, Any], source: str = "<scenario>") -> dict[str, Any]:
+        """Scenario data with every flat key moved into its group (:data:`FLAT_KEYS`), so that
+        layers merge key by key; ConfigError if one field is given both ways."""
+        return scenario_tree(data, source)
+
     def replace(self, **changes: Any) -> ScenarioConfig:
-        """A copy with ``changes`` applied (validated again)."""
-        return dataclasses.replace(self, **changes)
+        """A copy with ``changes`` applied (validated again); flat keys and whole groups are
+        both accepted (``capture_radius=0.4``, ``evader_speed_factor=1.0``,
+        ``reward=RewardConfig(...)``)."""
+        tree = scenario_tree({k: to_dict(v) for k, v in changes.items()}, "replace()")
+        if not tree:
+            return self
+        return from_dict(ScenarioConfig, deep_merge(to_dict(self), tree), f"scenario {self.name}")
+
+
+def _flat_keys() -> dict[str, tuple[str, ...]]:
+    keys: dict[str, tuple[str, ...]] = {}
+    for f in fields(RobotsConfig):
+        if f.name in ("pursuer", "evader"):
+            for g in fields(Agility):
+                keys[f"{f.name}_{g.name}"] = ("robots", f.name, g.name)
+        else:
+            keys[f.name] = ("robots", f.name)
+    keys.update({f.name: ("reward", f.name) for f in fields(RewardConfig) if f.name != "kind"})
+    keys.update({f"spawn_{f.name}": ("spawn", f.name) for f in fields(SpawnConfig)})
+    return keys
+
+
+# The flat scenario keys of earlier versions and where each lives now (a path of fields).
+FLAT_KEYS: dict[str, tuple[str, ...]] = _flat_keys()
+ScenarioConfig.FLAT_KEYS = FLAT_KEYS  # from_dict names them beside the record's own keys
+FLAT_NAMES = {".".join(path): key for key, path in FLAT_KEYS.items()}
+
+
+def scenario_tree(data: dict[str, Any], source: str = "<scenario>") -> dict[str, Any]:
+    """A copy of scenario data (YAML or overrides, dotted keys already nested) with each flat
+    key of :data:`FLAT_KEYS` moved into its group; ConfigError if one field is given twice
+    (flat and in its group) with two values."""
+    out: dict[str, Any] = {}
+
+    def put(path: tuple[str, ...], value: Any, key: str) -> None:
+        node = out
+        for i, p in enumerate(path[:-1]):
+            child = node.setdefault(p, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"{source}: {'.'.join(path[: i + 1])} is not a section")
+            node = child
+        last = path[-1]
+        if isinstance(value, dict) and isinstance(node.get(last), dict):
+            for k, v in value.items():
+                put((*path, k), v, f"{key}.{k}")
+            return
+        if last in node and node[last] != value:
+            raise ConfigError(
+                f"{source}: {'.'.join(path)} given twice ({node[last]!r} and {key}={value!r}); "
+                "give it once"
+            )
+        node[last] = value
+
+    for key, value in data.items():
+        if key == "reward" and not isinstance(value, dict):  # `reward: p1`, the preset's name
+            put(("reward", "kind"), value, key)
+        elif key in FLAT_KEYS:
+            put(FLAT_KEYS[key], value, key)
+        elif key == "robots" and isinstance(value, dict):
+            for k, v in value.items():  # robots.pursuer_speed_factor: the team's flat key too
+                path = FLAT_KEYS.get(k)
+                if path is not None and path[0] == "robots" and len(path) == 3:
+                    put(path, v, f"robots.{k}")
+                else:
+                    put(("robots", k), v, f"robots.{k}")
+        else:
+            put((key,), value, key)
+    return out
 
 
 def scenario_names() -> list[str]:
@@ -545,8 +718,9 @@ def load_scenario(
                 load_yaml(Path(str(path)), f"configs/{text}.yaml"),
                 f"configs/{text}.yaml",
             )
+    data = scenario_tree(data, source)
     if overrides:
-        data = deep_merge(data, nest(overrides))
+        data = deep_merge(data, scenario_tree(nest(overrides), "overrides"))
         source = f"{source} (with overrides)"
     return from_dict(ScenarioConfig, data, source)
 

@@ -156,7 +156,7 @@ def run_episodes(
                     env.n_pursuers,
                     tuple(env.cfg.pool),
                     env.cfg.capture_radius,
-                    env.cfg.model,
+                    env.cfg.robots.model,
                 )
             successes += int(succ.sum())
             steps_sum += int(steps[succ].sum())

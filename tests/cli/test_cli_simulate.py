@@ -76,7 +76,7 @@ def test_simulate_is_deterministic_and_no_gif_skips_the_animation(tmp_path):
 @pytest.mark.parametrize(
     "extra,needle",
     [
-        (["n_pursuer=2"], "unknown key 'n_pursuer'; allowed keys: "),
+        (["n_pursuer=2"], "unknown key 'n_pursuer' (did you mean 'n_pursuers'?); allowed keys: "),
         (["n_pursuers"], "expected key=value"),
         (["n_pursuers=two"], "n_pursuers: expected an integer"),
         (["--pursuers", "chase"], "unknown pursuer team 'chase'; choose one of"),

@@ -79,7 +79,7 @@ def test_manifest_describes_layout_actions_model_and_limits(runs, kind):
     f, b = team.model.cpg_command(per_agent, team.limits, discrete=True)  # [K, n]
     assert [g["f_hz"] for g in grid] == pytest.approx(f[:, 0].tolist())
     assert [g["b_rad"] for g in grid] == pytest.approx(b[:, -1].tolist())
-    assert m["dt_s"] == scenario.dt and m["model"]["name"] == scenario.model
+    assert m["dt_s"] == scenario.dt and m["model"]["name"] == scenario.robots.model
     assert m["limits"]["f_range_hz"] == [0.5, 1.2]
     assert len(m["limits"]["agents"]) == team.n_agents
     actor = load_exported_actor(exported.out_dir)

@@ -33,8 +33,8 @@ def test_lag_and_noise_are_recovered_from_one_dry_run_log(tmp_path, lag_s):
     else:
         assert abs(est["lag_s"] - lag_s) <= 0.2 * lag_s
     scen = load_scenario("p2")
-    assert abs(est["sigma_v"] - scen.sigma_v) <= 0.3 * scen.sigma_v
-    assert abs(est["sigma_omega"] - scen.sigma_omega) <= 0.3 * scen.sigma_omega
+    assert abs(est["sigma_v"] - scen.robots.sigma_v) <= 0.3 * scen.robots.sigma_v
+    assert abs(est["sigma_omega"] - scen.robots.sigma_omega) <= 0.3 * scen.robots.sigma_omega
     lo, hi = est["sigma_v_ci"]
     assert lo <= est["sigma_v"] <= hi and est["intervals"] >= 10
 

@@ -140,7 +140,7 @@ def test_the_default_scenario_draws_nothing_for_the_actuation():
     # no lag, no ranges: the env's random stream is the papers' model's (runs reproduce)
     plain = make_env("p2", num_envs=4, evader="flee")
     plain.reset(seed=1)
-    assert not plain.cfg.has_actuation_dynamics
+    assert not plain.cfg.robots.has_actuation_dynamics
     assert torch.equal(plain.actuation[..., :2], torch.ones(4, 4, 2))
 
 

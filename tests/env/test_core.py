@@ -13,10 +13,10 @@ from dataclasses import fields, replace
 import pytest
 import torch
 
-from shoal.config import ConfigError, load_scenario
+from shoal.config import ConfigError, RewardConfig, load_scenario
 from shoal.env.core import PursuitEnv
 from shoal.env.observations import LocalLayout, global_state
-from shoal.env.rewards import RewardConfig, boundary_term, compute_rewards
+from shoal.env.rewards import boundary_term, compute_rewards
 from shoal.make import make_env
 from shoal.train.curriculum import STAGE_FIELDS, Curriculum, apply_stage, stages_of
 
@@ -47,14 +47,15 @@ def test_make_env_defaults_p2():
     env = make_env("p2", num_envs=5)
     assert (env.n_pursuers, env.n_agents, env.num_envs) == (3, 4, 5)
     c = env.cfg
-    assert (c.model, c.observation, c.reward, c.actions) == (
+    assert (c.robots.model, c.observation, c.reward.kind, c.actions) == (
         "datadriven",
         "local",
         "p2",
         "continuous",
     )
     assert (c.max_steps, c.dt, c.capture_radius, c.sensing_range) == (120, 0.5, 0.3, 2.5)
-    assert (c.evader_speed_factor, c.evader_yaw_factor, c.spawn_min_separation) == (1.2, 1.33, 2.0)
+    assert (c.robots.evader.speed_factor, c.robots.evader.yaw_factor) == (1.2, 1.33)
+    assert c.spawn.min_separation == 2.0
     obs, info = env.reset(seed=0)
     # local: 4 self + 6 evader + (P-1) x (5 + 1 mask); the evader sees all P pursuers
     assert env.obs_dim("pursuer") == LocalLayout(2).dim == 22
@@ -70,8 +71,18 @@ def test_make_env_defaults_p2():
 def test_make_env_defaults_p1():
     env = make_env("p1", num_envs=2)
     c = env.cfg
-    assert (env.n_pursuers, c.model, c.observation, c.reward) == (2, "tailbeat", "global", "p1")
-    assert (c.max_steps, c.dt, c.evader_speed_factor, c.capture_bonus) == (60, 1.0, 1.0, 100.0)
+    assert (env.n_pursuers, c.robots.model, c.observation, c.reward.kind) == (
+        2,
+        "tailbeat",
+        "global",
+        "p1",
+    )
+    assert (c.max_steps, c.dt, c.robots.evader.speed_factor, c.reward.capture_bonus) == (
+        60,
+        1.0,
+        1.0,
+        100.0,
+    )
     obs, _ = env.reset(seed=0)
     assert env.obs_dim("pursuer") == env.obs_dim("evader") == 3 + 2 * 2
     assert obs["pursuer"].shape == (2, 2, 7)
@@ -137,7 +148,7 @@ def test_spawn_inside_the_pool_away_from_the_walls_over_4096_envs():
         env = make_env(scenario, num_envs=4096)
         env.reset(seed=seed)
         pose = env.pose
-        margin = env.cfg.spawn_wall_margin  # 0.4 m
+        margin = env.cfg.spawn.wall_margin  # 0.4 m
         assert (pose[..., :2].abs() <= HALF - margin + 1e-6).all()
         assert (pose[..., 2].abs() <= math.pi).all()
         # headings and positions are spread over the pool, not constant
@@ -150,7 +161,7 @@ def test_spawn_separation_over_4096_envs(scenario):
     env.reset(seed=0)
     P = env.n_pursuers
     d = (env.pose[:, :P, :2] - env.pose[:, P:, :2]).norm(dim=-1)
-    assert d.min() >= env.cfg.spawn_min_separation - 1e-6
+    assert d.min() >= env.cfg.spawn.min_separation - 1e-6
 
 
 def test_spawn_separation_holds_where_it_is_feasible():
@@ -248,9 +259,8 @@ def test_p2_boundary_term_values():
     assert torch.allclose(boundary_term(pos), expect, atol=1e-6)
 
 
-P2_REWARD = RewardConfig(
-    "p2", capture_radius=0.3, capture_bonus=10.0, distance_weight=0.15, leave_penalty=10.0
-)
+P2_REWARD = RewardConfig("p2", capture_bonus=10.0, alpha=0.15, beta=10.0)
+R_C = 0.3  # the capture radius, m
 
 
 def test_p2_rewards_on_hand_placed_positions():
@@ -258,19 +268,19 @@ def test_p2_rewards_on_hand_placed_positions():
     pos = torch.tensor([[[1.0, 0.0], [0.0, 1.75], [-2.2, 0.0], [0.0, 0.0]]])
     d = pos[:, :3].norm(dim=-1)
     stay = torch.zeros(1, 4, dtype=torch.bool)  # nobody left the pool
-    r = compute_rewards(P2_REWARD, pos, d, torch.tensor([False]), stay, 3)
+    r = compute_rewards(P2_REWARD, R_C, pos, d, torch.tensor([False]), stay, 3)
     expect = [-0.15, -0.15 * 1.75 - 0.5, -0.15 * 2.2 - math.exp(0.4), 0.15 * 1.0]
     assert torch.allclose(r[0], torch.tensor(expect), atol=1e-5)
     # capture: only the pursuer within R_c gets the bonus in p2
     pos[0, 0] = torch.tensor([0.2, 0.0])
     d = pos[:, :3].norm(dim=-1)
-    r = compute_rewards(P2_REWARD, pos, d, torch.tensor([True]), stay, 3)
+    r = compute_rewards(P2_REWARD, R_C, pos, d, torch.tensor([True]), stay, 3)
     assert r[0, 0].item() == pytest.approx(10 - 0.15 * 0.2, abs=1e-5)
     assert r[0, 1].item() == pytest.approx(expect[1], abs=1e-5)
     assert r[0, 3].item() == pytest.approx(-10 + 0.15 * 0.2, abs=1e-5)
     # the time term: taken from every pursuer, given to the evader, every step
     timed = compute_rewards(
-        replace(P2_REWARD, time_penalty=0.25), pos, d, torch.tensor([True]), stay, 3
+        replace(P2_REWARD, time_penalty=0.25), R_C, pos, d, torch.tensor([True]), stay, 3
     )
     torch.testing.assert_close(timed - r, torch.tensor([[-0.25, -0.25, -0.25, 0.25]]))
 
@@ -286,7 +296,7 @@ def test_p2_nearest_distance_term_is_the_teams():
     )
     d = pos[:, :3].norm(dim=-1)
     stay = torch.zeros(2, 4, dtype=torch.bool)
-    args = (pos, d, torch.tensor([False, False]), stay, 3)
+    args = (R_C, pos, d, torch.tensor([False, False]), stay, 3)
     own = compute_rewards(P2_REWARD, *args)
     near = compute_rewards(replace(P2_REWARD, distance_term="nearest"), *args)
     # every pursuer's distance term becomes -0.15 * 0.5; boundary terms and the evader stay
@@ -298,21 +308,20 @@ def test_p2_nearest_distance_term_is_the_teams():
 
 def test_the_reward_record_is_the_scenarios():
     c = load_scenario("p2", {"alpha": 0.2, "beta": 3.0, "capture_radius": 0.5})
-    r = RewardConfig.of(c)
-    assert (r.preset, r.distance_weight, r.leave_penalty, r.capture_radius) == ("p2", 0.2, 3.0, 0.5)
-    assert (r.soft_radius, r.hard_radius) == (c.area_soft_radius, c.area_radius)
-    # every field of the record is read from the scenario (none left at its default)
-    defaults = RewardConfig()
-    odd = load_scenario(
-        "p1",
-        {
-            "capture_bonus": 7.0, "capture_bonus_shared": True, "alpha": 0.3, "beta": 2.0,
-            "area_soft_radius": 1.2, "area_radius": 1.9, "boundary_weight": 0.4,
-            "time_penalty": 0.1, "distance_term": "nearest", "capture_radius": 0.45,
-        },
-    )  # fmt: skip
-    got = RewardConfig.of(odd)
-    assert all(getattr(got, f.name) != getattr(defaults, f.name) for f in fields(RewardConfig))
+    env = PursuitEnv(c, num_envs=1)
+    assert env.task.reward is env.cfg.reward
+    assert (env.cfg.reward.kind, env.cfg.reward.alpha, env.cfg.reward.beta) == ("p2", 0.2, 3.0)
+    # every field of the record can be set by its flat key (none left at its default) and
+    # the flat keys give the same record as the group
+    flat = {
+        "reward": "p1", "capture_bonus": 7.0, "capture_bonus_shared": True, "alpha": 0.3,
+        "beta": 2.0, "area_soft_radius": 1.2, "area_radius": 1.9, "boundary_weight": 0.4,
+        "time_penalty": 0.1, "distance_term": "nearest",
+    }  # fmt: skip
+    got = load_scenario("p2", flat).reward
+    assert all(getattr(got, f.name) != getattr(RewardConfig(), f.name) for f in fields(got))
+    grouped = {"kind": "p1", **{k: v for k, v in flat.items() if k != "reward"}}
+    assert load_scenario("p2", {"reward": grouped}).reward == got
 
 
 def test_capture_is_exactly_a_pursuer_within_the_capture_radius():
@@ -508,18 +517,26 @@ def test_apply_stage_sets_task_and_limits():
     assert stages[0].name == "wide-net" and stages[-1].name == "full"
     apply_stage(env, 0)
     c = env.cfg
-    assert (c.capture_radius, c.evader_speed_factor, c.evader_yaw_factor) == (0.6, 0.6, 1.0)
-    assert c.spawn_min_separation == 1.0
+    assert (c.capture_radius, c.robots.evader.speed_factor, c.robots.evader.yaw_factor) == (
+        0.6,
+        0.6,
+        1.0,
+    )
+    assert c.spawn.min_separation == 1.0
     assert env.limits.speed_factor.tolist() == pytest.approx([1.0, 1.0, 1.0, 0.6])
     assert env.limits.yaw_factor.tolist() == pytest.approx([1.0, 1.0, 1.0, 1.0])
     for k, st in enumerate(stages):
         apply_stage(env, k)
         for f in STAGE_FIELDS:
-            want = getattr(st, f) if getattr(st, f) is not None else getattr(env.base_cfg, f)
-            assert getattr(env.cfg, f) == want, (st.name, f)
+            want = getattr(st, f) if getattr(st, f) is not None else env.base_cfg.value(f)
+            assert env.cfg.value(f) == want, (st.name, f)
     apply_stage(env, -1)  # the full task: the scenario's own values again
     c = env.cfg
-    assert (c.capture_radius, c.evader_speed_factor, c.evader_yaw_factor) == (0.3, 1.2, 1.33)
+    assert (c.capture_radius, c.robots.evader.speed_factor, c.robots.evader.yaw_factor) == (
+        0.3,
+        1.2,
+        1.33,
+    )
     assert env.limits.speed_factor.tolist() == pytest.approx([1.0, 1.0, 1.0, 1.2])
     with pytest.raises(ValueError, match="out of range"):
         apply_stage(env, len(stages))

@@ -227,22 +227,22 @@ def test_cpg_command_of_a_tailbeat_action_is_the_tracked_command():
 
 def test_build_model_from_scenarios(tmp_path):
     p1, p2 = load_scenario("p1"), load_scenario("p2")
-    tb, dd = build_model(p1), build_model(p2)
+    tb, dd = build_model(p1.robots, p1.dt), build_model(p2.robots, p2.dt)
     assert isinstance(tb, TailBeatModel) and tb.dt == 1.0
     assert isinstance(dd, DataDrivenModel)
-    assert (dd.dt, dd.sigma_v, dd.sigma_omega) == (p2.dt, p2.sigma_v, p2.sigma_omega)
+    assert (dd.dt, dd.sigma_v, dd.sigma_omega) == (p2.dt, p2.robots.sigma_v, p2.robots.sigma_omega)
     assert dd.forward is default_forward_model()
     # other F_s weights: the file is loaded
     blob = torch.load(str(DEFAULT_WEIGHTS), weights_only=True)
     path = tmp_path / "w.pt"
     torch.save(blob, path)
-    own = build_model(p2.replace(dynamics_weights=str(path)))
+    own = build_model(p2.replace(dynamics_weights=str(path)).robots, p2.dt)
     assert own.forward is not default_forward_model()
     torch.testing.assert_close(own.forward(0.8, 0.0), dd.forward(0.8, 0.0))
     # a recorded trajectory keeps only the name and dt: noise-free
-    assert build_model(ModelChoice("datadriven", 0.5)).sigma_v == 0.0
+    assert build_model(ModelChoice("datadriven"), 0.5).sigma_v == 0.0
     with pytest.raises(ValueError, match="unknown motion model 'nope'"):
-        build_model(ModelChoice("nope", 1.0))
+        build_model(ModelChoice("nope"), 1.0)
 
 
 def test_a_p1_scenario_on_the_tracked_model():
@@ -250,9 +250,9 @@ def test_a_p1_scenario_on_the_tracked_model():
     steps it (the data-driven robot's noise and lag apply), and the tail-beat kinematics
     still refuse a lag."""
     p1 = load_scenario("p1")
-    tracked = build_model(p1.replace(model="tracked"))
+    tracked = build_model(p1.replace(model="tracked").robots, p1.dt)
     assert isinstance(tracked, TrackedTailBeatModel) and tracked.dt == p1.dt == 1.0
-    assert tracked.robot.sigma_v == p1.sigma_v and tracked.n_discrete == 15
+    assert tracked.robot.sigma_v == p1.robots.sigma_v and tracked.n_discrete == 15
     # from rest, a lagged fish covers less ground in its first step than an instant one
     moved = []
     for lag in (0.0, 0.5):

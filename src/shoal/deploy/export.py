@@ -335,9 +335,9 @@ def motion_and_limits(team: Team, scenario: ScenarioConfig) -> dict[str, Any]:
         "model": {
             "name": team.model.name,
             "dt_s": scenario.dt,
-            "sigma_v_m_s": scenario.sigma_v,
-            "sigma_omega_rad_s": scenario.sigma_omega,
-            "dynamics_weights": scenario.dynamics_weights,
+            "sigma_v_m_s": scenario.robots.sigma_v,
+            "sigma_omega_rad_s": scenario.robots.sigma_omega,
+            "dynamics_weights": scenario.robots.dynamics_weights,
         },
         "limits": {
             "f_range_hz": list(F_RANGE_HZ),

@@ -227,9 +227,8 @@ def _robot_scales(
     session's scenario's, else the shipped one) and its stated factors give for the same
     commands, with a percentile bootstrap interval over its intervals."""
     scen = session.header.get("scenario")
-    model = build_model(
-        from_dict(ScenarioConfig, scen, "session header") if scen else ScenarioConfig()
-    )
+    scenario = from_dict(ScenarioConfig, scen, "session header") if scen else ScenarioConfig()
+    model = build_model(scenario.robots, scenario.dt)
     f = torch.tensor([iv.key[0] for iv in ivs], dtype=torch.float32)
     b = torch.rad2deg(torch.tensor([iv.key[1] for iv in ivs], dtype=torch.float32))
     with torch.no_grad():

@@ -230,7 +230,7 @@ class VirtualRobots:
             model
             if isinstance(model, DataDrivenModel)
             else DataDrivenModel(
-                dt=self.dt, sigma_v=scenario.sigma_v, sigma_omega=scenario.sigma_omega
+                dt=self.dt, sigma_v=scenario.robots.sigma_v, sigma_omega=scenario.robots.sigma_omega
             )
         )
         self.gen = torch.Generator().manual_seed(seed * 1_000_003 + episode)

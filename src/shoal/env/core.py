@@ -189,7 +189,7 @@ class PursuitEnv:
         self.device = check_device(device)
         self.n_pursuers = cfg.n_pursuers
         self.n_agents = cfg.n_pursuers + 1
-        self.model = build_model(cfg)
+        self.model = build_model(cfg.robots, cfg.dt)
         self.discrete = cfg.actions == "discrete"
         self.half = torch.tensor(cfg.pool, device=self.device) / 2
         self._task = PursuitTask(cfg, self.half)  # spawns, observations, capture, rewards
@@ -232,8 +232,7 @@ class PursuitEnv:
         """Change task parameters (scenario fields) of the running env, e.g. the curriculum's
         capture radius or evader agility. Agility applies at once, spawn rules at the next
         reset of each env. Unknown fields or bad values raise ``ValueError``."""
-        data = {**to_dict(self.cfg), **changes}
-        self.cfg = from_dict(ScenarioConfig, data, f"scenario {self.base_cfg.name} (task)")
+        self.cfg = self.cfg.replace(**changes)
         self._set_limits()
 
     def set_policy(self, team: str, policy: Policy | None, holds_position: bool = False) -> None:
@@ -403,7 +402,7 @@ class PursuitEnv:
         self.pose.index_copy_(0, idx, self.task.spawn(n, self.gen))
         self.steps.masked_fill_(mask, 0)
         c = self.cfg
-        if c.has_actuation_dynamics:
+        if c.robots.has_actuation_dynamics:
             self.velocity.index_fill_(0, idx, 0.0)  # every robot starts an episode at rest
             self.actuation.index_copy_(0, idx, self._draw_actuation(n))
 
@@ -413,16 +412,17 @@ class PursuitEnv:
         is set and ``draw``), else (1, 1, command_lag_s); robots outside ``actuation_team``
         get (1, 1, 0)."""
         c = self.cfg
-        lag = c.randomize_lag_s or (c.command_lag_s, c.command_lag_s)
-        lo = torch.tensor([c.randomize_speed[0], c.randomize_turn[0], lag[0]], device=self.device)
-        hi = torch.tensor([c.randomize_speed[1], c.randomize_turn[1], lag[1]], device=self.device)
+        r = c.robots
+        lag = r.randomize_lag_s or (r.command_lag_s, r.command_lag_s)
+        lo = torch.tensor([r.randomize_speed[0], r.randomize_turn[0], lag[0]], device=self.device)
+        hi = torch.tensor([r.randomize_speed[1], r.randomize_turn[1], lag[1]], device=self.device)
         out = lo.expand(n, self.n_agents, 3).clone()
-        if c.randomized and draw:
+        if r.randomized and draw:
             u = torch.rand(n, self.n_agents, 3, generator=self.gen, device=self.device)
             out = lo + u * (hi - lo)
-        if c.actuation_team != "all":
+        if r.actuation_team != "all":
             P = self.n_pursuers
-            others = slice(P, None) if c.actuation_team == "pursuer" else slice(0, P)
+            others = slice(P, None) if r.actuation_team == "pursuer" else slice(0, P)
             out[:, others] = torch.tensor([1.0, 1.0, 0.0], device=self.device)
         return out
 
@@ -534,7 +534,7 @@ class PursuitEnv:
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
         act = self._joint_actions({} if actions is None else actions)
-        if self.cfg.has_actuation_dynamics:
+        if self.cfg.robots.has_actuation_dynamics:
             new = self._actuated_step(act)
         else:  # the papers' instant command response
             new = self.model.step(self.pose, act, self.limits, self.gen)  # a fresh tensor

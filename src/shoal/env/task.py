@@ -5,14 +5,14 @@ and the random streams, and resets finished envs. The task (this module) is ever
 scenario defines about the game played with them:
 
 * ``spawn(n, gen)``: the poses of n new episodes [n, N, 3] (inside the pool, away from the
-  walls, the evader at least ``spawn_min_separation`` from every pursuer where that is
+  walls, the evader at least ``spawn.min_separation`` from every pursuer where that is
   possible);
 * ``observe(pose)``: the observations {"pursuer": [E, P, Dp], "evader": [E, 1, De]}
   (:mod:`shoal.env.observations`, the code the deployment runtime calls too);
 * ``capture(pose)``: which envs ended in a capture [E] and the pursuer-evader distances
   [E, P] m;
-* ``rewards(xy, d_pe, captured, left)``: [E, N] through :class:`~shoal.env.rewards.RewardConfig`
-  (:func:`~shoal.env.rewards.compute_rewards`);
+* ``rewards(xy, d_pe, captured, left)``: [E, N] under the scenario's ``reward`` record
+  (:class:`~shoal.config.RewardConfig`, :func:`~shoal.env.rewards.compute_rewards`);
 * ``episode_end(captured, steps)``: (terminated, truncated, done) [E] (capture, ``max_steps``).
 
 One :class:`PursuitTask` per scenario record: the engine builds a new one when its task
@@ -26,7 +26,7 @@ import torch
 
 from shoal.config import ScenarioConfig
 from shoal.env.observations import global_observations, local_observations
-from shoal.env.rewards import RewardConfig, compute_rewards
+from shoal.env.rewards import compute_rewards
 
 __all__ = ["PursuitTask"]
 
@@ -42,14 +42,14 @@ class PursuitTask:
         self.n_pursuers = cfg.n_pursuers
         self.n_agents = cfg.n_pursuers + 1
         self.half = half
-        self.reward = RewardConfig.of(cfg)
+        self.reward = cfg.reward
 
     def spawn(self, n: int, gen: torch.Generator) -> torch.Tensor:
         """Spawn poses [n, N, 3]: inside the pool away from walls, evader far from pursuers."""
         c = self.cfg
         P = self.n_pursuers
         device = self.half.device
-        span = self.half - c.spawn_wall_margin
+        span = self.half - c.spawn.wall_margin
         scale = torch.cat([span, span.new_full((1,), torch.pi)])  # x, y, psi
         pose = torch.rand(n, self.n_agents, 3, generator=gen, device=device)
         pose.mul_(2).sub_(1).mul_(scale)
@@ -62,7 +62,7 @@ class PursuitTask:
         for _ in range(16):
             dist = torch.cdist(cand, pose[:, :P, :2], compute_mode="donot_use_mm_for_euclid_dist")
             dmin = dist.amin(-1)  # [n, k]
-            bad = ~(dmin >= c.spawn_min_separation).any(1)
+            bad = ~(dmin >= c.spawn.min_separation).any(1)
             nb = int(bad.sum())
             if nb == 0:
                 break
@@ -70,7 +70,7 @@ class PursuitTask:
             pose[bad] = redraw.mul_(2).sub_(1).mul_(scale)
             again = torch.rand(nb, k, 2, generator=gen, device=device)
             cand[bad] = again.mul_(2).sub_(1).mul_(span)
-        first = dmin.masked_fill_(dmin >= c.spawn_min_separation, float("inf")).argmax(1)
+        first = dmin.masked_fill_(dmin >= c.spawn.min_separation, float("inf")).argmax(1)
         pose[:, P, :2] = cand[torch.arange(n, device=device), first]
         return pose
 
@@ -96,7 +96,9 @@ class PursuitTask:
     ) -> torch.Tensor:
         """Rewards [E, N] of the step that reached positions xy [E, N, 2] (m), with the
         distances d_pe [E, P], captures [E] and the robots that hit a wall ``left`` [E, N]."""
-        return compute_rewards(self.reward, xy, d_pe, captured, left, self.n_pursuers)
+        return compute_rewards(
+            self.reward, self.cfg.capture_radius, xy, d_pe, captured, left, self.n_pursuers
+        )
 
     def episode_end(
         self, captured: torch.Tensor, steps: torch.Tensor

@@ -149,15 +149,12 @@ class MotionModel(Protocol):
 
 
 class ModelSettings(Protocol):
-    """The fields :func:`build_model` reads; a :class:`shoal.config.ScenarioConfig` has them."""
+    """The fields :func:`build_model` reads; a scenario's ``robots`` record
+    (:class:`shoal.config.RobotsConfig`) has them."""
 
     @property
     def model(self) -> str:
         """The motion model's name, one of :data:`MODEL_NAMES`."""
-
-    @property
-    def dt(self) -> float:
-        """Decision step, s."""
 
     @property
     def sigma_v(self) -> float:
@@ -175,10 +172,9 @@ class ModelSettings(Protocol):
 @dataclass(frozen=True)
 class ModelChoice:
     """:class:`ModelSettings` for a caller without a scenario (e.g. a recorded trajectory,
-    which keeps only the model's name and dt): noise-free, with the shipped F_s."""
+    which keeps only the model's name): noise-free, with the shipped F_s."""
 
     model: str
-    dt: float
     sigma_v: float = 0.0
     sigma_omega: float = 0.0
     dynamics_weights: str | None = None
@@ -679,23 +675,22 @@ class TrackedTailBeatModel:
 # --------------------------------------------------------------------------------------------
 
 
-def build_model(cfg: ModelSettings) -> MotionModel:
-    """The motion model a scenario names (``cfg.model``), with its dt, noise and F_s weights.
+def build_model(cfg: ModelSettings, dt: float) -> MotionModel:
+    """The motion model ``cfg`` names (``cfg.model``; a scenario's ``robots``), with its noise
+    and F_s weights, stepping ``dt`` s per decision.
 
     Raises ValueError on a name outside :data:`MODEL_NAMES`.
     """
     if cfg.model == "tailbeat":
         fwd = ForwardModel.load(cfg.dynamics_weights) if cfg.dynamics_weights else None
-        return TailBeatModel(dt=cfg.dt, forward=fwd)
+        return TailBeatModel(dt=dt, forward=fwd)
     if cfg.model == "datadriven":
         fwd = ForwardModel.load(cfg.dynamics_weights) if cfg.dynamics_weights else None
-        return DataDrivenModel(
-            dt=cfg.dt, sigma_v=cfg.sigma_v, sigma_omega=cfg.sigma_omega, forward=fwd
-        )
+        return DataDrivenModel(dt=dt, sigma_v=cfg.sigma_v, sigma_omega=cfg.sigma_omega, forward=fwd)
     if cfg.model == "tracked":
         fwd = ForwardModel.load(cfg.dynamics_weights) if cfg.dynamics_weights else None
         return TrackedTailBeatModel(
-            dt=cfg.dt, sigma_v=cfg.sigma_v, sigma_omega=cfg.sigma_omega, forward=fwd
+            dt=dt, sigma_v=cfg.sigma_v, sigma_omega=cfg.sigma_omega, forward=fwd
         )
     expected = ", ".join(repr(n) for n in MODEL_NAMES)
     raise ValueError(f"unknown motion model {cfg.model!r} (expected {expected})")

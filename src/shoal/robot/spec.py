@@ -1,4 +1,4 @@
-"""The robotic shark's physical figures and per-team agility, in one place.
+"""The robotic shark's physical figures, and per-team agility as tensors.
 
 Every other module reads the prototype's numbers from :data:`PROTOTYPE`; nothing else
 hard-codes them. Units are SI (m, kg, s, rad) unless a field name says otherwise.
@@ -6,11 +6,12 @@ hard-codes them. Units are SI (m, kg, s, rad) unless a field name says otherwise
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
 import torch
+
+from shoal.config import Agility
 
 
 @dataclass(frozen=True)
@@ -35,32 +36,6 @@ class RobotSpec:
 
 
 PROTOTYPE = RobotSpec()
-
-
-@dataclass(frozen=True)
-class Agility:
-    """Per-team motion limits; a scenario's ``pursuer_*`` / ``evader_*`` fields build them.
-
-    P1 also rates each team with a turning radius and ties it to the minimum step; here
-    ``dd_min`` (with ``omega_max``) carries that figure, there is no separate field (docs/robot.md).
-
-    Attributes:
-        omega_max: yaw-rate bound of the tail-beat kinematics, rad/s.
-        dd_min: minimum step length of the tail-beat kinematics, m.
-        speed_factor: multiplier on the forward speed (data-driven v; tail-beat top step).
-        yaw_factor: multiplier on the data-driven model's yaw rate omega.
-    """
-
-    omega_max: float
-    dd_min: float
-    speed_factor: float = 1.0
-    yaw_factor: float = 1.0
-
-    def __post_init__(self) -> None:
-        for name in ("omega_max", "dd_min", "speed_factor", "yaw_factor"):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value <= 0:
-                raise ValueError(f"Agility.{name} must be a positive finite number, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -91,17 +66,9 @@ class Limits:
     def of_scenario(
         cfg: Any, n_pursuers: int | None = None, device: str | torch.device = "cpu"
     ) -> Limits:
-        """[P + 1] limits of a scenario's team (``cfg``: a ScenarioConfig or anything with its
-        ``pursuer_*`` / ``evader_*`` agility fields): P pursuers (default ``cfg.n_pursuers``),
-        then the evader."""
-
-        def agility(team: str) -> Agility:
-            return Agility(
-                getattr(cfg, f"{team}_omega_max"),
-                getattr(cfg, f"{team}_dd_min"),
-                getattr(cfg, f"{team}_speed_factor"),
-                getattr(cfg, f"{team}_yaw_factor"),
-            )
-
+        """[P + 1] limits of a scenario's teams (``cfg``: a ScenarioConfig, whose
+        ``robots.pursuer`` / ``robots.evader`` are the teams' :class:`Agility`): P pursuers
+        (default ``cfg.n_pursuers``), then the evader."""
+        team = cfg.robots
         P = cfg.n_pursuers if n_pursuers is None else n_pursuers
-        return Limits.from_agilities([agility("pursuer")] * P + [agility("evader")], device)
+        return Limits.from_agilities([team.pursuer] * P + [team.evader], device)

@@ -25,7 +25,7 @@ STAGE_FIELDS = (
 
 def stages_of(cfg: ScenarioConfig) -> list[StageConfig]:
     """All stages, the last one being the full task (the scenario's own values)."""
-    full = StageConfig(name="full", **{k: getattr(cfg, k) for k in STAGE_FIELDS})
+    full = StageConfig(name="full", **{k: cfg.value(k) for k in STAGE_FIELDS})
     return [*cfg.curriculum.stages, full]
 
 
@@ -40,7 +40,7 @@ def apply_stage(env: PursuitEnv, stage: int) -> None:
         raise ValueError(f"stage {stage} out of range 0..{len(stages) - 1}")
     st = stages[stage]
     changes = {
-        k: getattr(st, k) if getattr(st, k) is not None else getattr(env.base_cfg, k)
+        k: getattr(st, k) if getattr(st, k) is not None else env.base_cfg.value(k)
         for k in STAGE_FIELDS
     }
     env.set_task(**changes)

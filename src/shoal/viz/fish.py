@@ -46,7 +46,7 @@ def tail_commands(traj: TrajectoryLike) -> tuple[np.ndarray, np.ndarray]:
     """
     check_trajectory(traj)
     a = torch.as_tensor(traj.actions).detach().cpu()
-    model = build_model(ModelChoice(traj.model, traj.dt))
+    model = build_model(ModelChoice(traj.model), traj.dt)
     # a record keeps no agility: the default scenario's robots (the tail-beat waypoints'
     # bounds, which its commands depend on)
     limits = Limits.of_scenario(ScenarioConfig(), traj.n_pursuers)
