@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 
 from shoal.config import ScenarioConfig
 from shoal.env.core import Policy, PursuitEnv
+from shoal.episode import Trajectory
 from shoal.make import PolicySpec, make_env, resolve_policy
 from shoal.robot.motion import wrap_angle
 
@@ -44,20 +45,6 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return (max(0.0, centre - half), min(1.0, centre + half))
-
-
-@dataclass
-class Trajectory:
-    """One recorded episode: poses [T+1, N, 3] (m, m, rad), actions [T, N, ...], dt s."""
-
-    poses: torch.Tensor
-    actions: torch.Tensor
-    captured: bool
-    dt: float
-    n_pursuers: int
-    pool: tuple[float, float]
-    capture_radius: float
-    model: str
 
 
 @dataclass

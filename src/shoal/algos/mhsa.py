@@ -314,10 +314,22 @@ class MARLMHSA(ReplayLearner):
         else:
             adv = self.baseline_advantage(batch.obs, a.detach())
             actor_loss = (logp * (c.alpha * logp - adv).detach()).mean()
+        return self.finish_update(critic_loss, actor_loss, q, logp, attn_reg=reg.item())
+
+    def finish_update(
+        self,
+        critic_loss: torch.Tensor,
+        actor_loss: torch.Tensor,
+        q: torch.Tensor,
+        logp: torch.Tensor,
+        **extra: float,
+    ) -> dict[str, float]:
+        """The actor's step on ``actor_loss``, the soft target updates and the update's
+        losses (``q`` [B, N] the critic's values, ``logp`` the actions' log-probabilities)."""
+        c = self.cfg
         gradient_step(
             self.actor_opt, actor_loss, self.actor.parameters(), c.grad_clip, foreach=True
         )
-
         soft_update(self.target_critic, self.critic, c.tau)
         soft_update(self.target_actor, self.actor, c.tau)
         self.updates += 1
@@ -326,5 +338,5 @@ class MARLMHSA(ReplayLearner):
             "actor_loss": actor_loss.item(),
             "q_mean": q.mean().item(),
             "entropy": -logp.mean().item(),
-            "attn_reg": reg.item(),
+            **extra,
         }

@@ -42,7 +42,7 @@ from torch.nn import functional as F
 from shoal.algos.base import Capabilities
 from shoal.algos.buffers import Batch
 from shoal.algos.mhsa import MARLMHSA, AttentionSettings
-from shoal.algos.nets import gradient_step, one_hot_or_value, soft_update
+from shoal.algos.nets import gradient_step, one_hot_or_value
 from shoal.env.core import Team
 from shoal.policies.actors import ObsEncoder, mlp
 
@@ -151,16 +151,4 @@ class MARLMHSAP2(MARLMHSA):
         with torch.no_grad():
             q_pi = self.critic(batch.obs, a.detach())
         actor_loss = -(logp * q_pi).mean()
-        gradient_step(
-            self.actor_opt, actor_loss, self.actor.parameters(), c.grad_clip, foreach=True
-        )
-
-        soft_update(self.target_critic, self.critic, c.tau)
-        soft_update(self.target_actor, self.actor, c.tau)
-        self.updates += 1
-        return {
-            "critic_loss": critic_loss.item(),
-            "actor_loss": actor_loss.item(),
-            "q_mean": q.mean().item(),
-            "entropy": -logp.mean().item(),
-        }
+        return self.finish_update(critic_loss, actor_loss, q, logp)

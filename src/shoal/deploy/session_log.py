@@ -28,7 +28,7 @@ Messages go to the file unchunked and flushed one by one, so a crash loses at mo
 being written; :func:`read_session_log` reads either file, and an MCAP file cut short up to
 its last whole message.
 
-:func:`trajectory_from_log` turns a log into a :class:`SessionTrajectory` that the project's
+:func:`trajectory_from_log` turns a log into a :class:`~shoal.episode.Trajectory` that the project's
 pictures draw (``shoal replay``); :func:`trials_from_logs` turns logged commands and the
 velocities differenced from the logged poses into :class:`shoal.robot.fit.Trials`, the
 input of the F_s fit (``shoal fit-dynamics --from-log``).
@@ -50,6 +50,7 @@ from typing import IO, Any
 import numpy as np
 import torch
 
+from shoal.episode import Trajectory
 from shoal.robot.dynamics import B_RANGE_DEG, F_RANGE_HZ
 from shoal.robot.fit import MIN_ROWS, SANE, DataError, Trials
 from shoal.robot.motion import DataDrivenModel
@@ -350,26 +351,6 @@ def _mcap_records(path: Path) -> list[Any]:
 # -- replay ----------------------------------------------------------------------------------
 
 
-@dataclass
-class SessionTrajectory:
-    """A session as a trajectory the pictures draw (:class:`shoal.viz.common.TrajectoryLike`).
-
-    poses [T+1, N, 3] at the decisions (agent-slot order) and the last logged pose; actions
-    [T, N, 2] the commands as data-driven actions (f, b through ``command_to_action``; a
-    stopped or untracked robot's is f = 0.5 Hz, b = 0: the slowest CPG), so the fish drawing
-    plays the logged (f, b); ``model`` is therefore ``datadriven`` whatever the scenario.
-    """
-
-    poses: torch.Tensor
-    actions: torch.Tensor
-    captured: bool
-    dt: float
-    n_pursuers: int
-    pool: tuple[float, float]
-    capture_radius: float
-    model: str = "datadriven"
-
-
 def _slot_poses(rec: dict[str, Any], slots: dict[int, int], last: np.ndarray) -> np.ndarray:
     out = last.copy()
     for rid, x, y, psi, *_ in rec["robots"]:
@@ -378,8 +359,13 @@ def _slot_poses(rec: dict[str, Any], slots: dict[int, int], last: np.ndarray) ->
     return out
 
 
-def trajectory_from_log(session: Session) -> SessionTrajectory:
-    """The decisions of a session as a :class:`SessionTrajectory`; DataError if it has none."""
+def trajectory_from_log(session: Session) -> Trajectory:
+    """The decisions of a session as a :class:`~shoal.episode.Trajectory`; DataError if it
+    has none. Its poses are at the decisions (agent-slot order) and the last logged pose; its
+    actions the commands as data-driven actions (f, b through ``command_to_action``; a
+    stopped or untracked robot's is f = 0.5 Hz, b = 0: the slowest CPG), so the fish drawing
+    plays the logged (f, b); its ``model`` is therefore ``datadriven`` whatever the
+    scenario."""
     h = session.header
     slots = {int(k): int(v) for k, v in h["robots"].items()}
     N = len(slots)
@@ -402,7 +388,7 @@ def trajectory_from_log(session: Session) -> SessionTrajectory:
                 )
                 actions[k, slots[int(rid)]] = a
     captured = any(e["what"] == "captured" for e in session.of("event"))
-    return SessionTrajectory(
+    return Trajectory(
         torch.as_tensor(np.stack(poses), dtype=torch.float32),
         actions,
         captured,
@@ -410,6 +396,7 @@ def trajectory_from_log(session: Session) -> SessionTrajectory:
         int(h["n_pursuers"]),
         tuple(h["pool"]),
         float(h["capture_radius"]),
+        "datadriven",
     )
 
 
@@ -611,7 +598,6 @@ __all__ = [
     "LogSamples",
     "Session",
     "SessionLog",
-    "SessionTrajectory",
     "read_session_log",
     "samples_from_log",
     "trajectory_from_log",

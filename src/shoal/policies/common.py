@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
 from shoal.env.core import Team
@@ -58,6 +60,18 @@ def random_actions(
             0, ctx.model.n_discrete, (n_envs, ctx.n_agents), generator=generator, device=device
         )
     return torch.rand(n_envs, ctx.n_agents, 2, generator=generator, device=device) * 2 - 1
+
+
+def random(
+    ctx: Team, generator: torch.Generator | None = None
+) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The ``random`` policy of either team: uniformly random valid actions
+    (:func:`random_actions`) for observations [E, n, D]."""
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        return random_actions(ctx, obs.shape[0], generator, obs.device)
+
+    return act
 
 
 def wall_distances(xy: torch.Tensor, pool: tuple[float, float]) -> torch.Tensor:

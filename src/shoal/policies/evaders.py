@@ -14,7 +14,7 @@ from shoal.env.observations import decode_rows
 from shoal.policies.common import (
     _half_pool,
     decode,
-    random_actions,
+    random,
     steer_rows,
     wall_distances,
 )
@@ -34,17 +34,6 @@ def stationary(
     def act(obs: torch.Tensor) -> torch.Tensor:
         idx = torch.full(obs.shape[:2], index, dtype=torch.long, device=obs.device)
         return ctx.model.grid_action(idx, ctx.discrete)
-
-    return act
-
-
-def random(
-    ctx: Team, generator: torch.Generator | None = None
-) -> Callable[[torch.Tensor], torch.Tensor]:
-    """Uniformly random valid actions."""
-
-    def act(obs: torch.Tensor) -> torch.Tensor:
-        return random_actions(ctx, obs.shape[0], generator, obs.device)
 
     return act
 

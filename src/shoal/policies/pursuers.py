@@ -16,7 +16,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from shoal.env.core import Team
-from shoal.policies.common import decode, random_actions, steer
+from shoal.policies.common import decode, random, steer
 
 
 def team_positions(
@@ -24,17 +24,6 @@ def team_positions(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Own poses [E, P, 3], evader xy [E, P, 2] and teammates' xy [E, P, K, 2] with mask."""
     return decode(ctx, obs)
-
-
-def random(
-    ctx: Team, generator: torch.Generator | None = None
-) -> Callable[[torch.Tensor], torch.Tensor]:
-    """Uniformly random valid actions."""
-
-    def act(obs: torch.Tensor) -> torch.Tensor:
-        return random_actions(ctx, obs.shape[0], generator, obs.device)
-
-    return act
 
 
 def pure_pursuit(

@@ -12,7 +12,7 @@
 * :func:`render_frame` - one frame of poses [N, 3] as an RGB array [H, W, 3] (what the
   PettingZoo adapter's ``render()`` returns); :class:`FrameRenderer` for many frames.
 * :func:`fish_shape` and the tail's CPG angles (``fish.py``); the shared record protocol
-  :class:`TrajectoryLike`, checks, arena and canvas helpers (``common.py``).
+  :class:`Trajectory`, checks, arena and canvas helpers (``common.py``).
 
 viz reads an episode record by its fields only; it imports shoal.robot (whose
 :mod:`shoal.viz.drawing` holds the arena, the fish outline and the frame renderer, so that
@@ -22,7 +22,7 @@ matplotlib's Agg canvas. Units are SI: m, rad, s, Hz.
 """
 
 from shoal.viz.animation import animate_episode, frame_times
-from shoal.viz.common import TrajectoryLike
+from shoal.viz.common import Trajectory
 from shoal.viz.curves import plot_crossplay, plot_learning_curve
 from shoal.viz.drawing import FrameRenderer, render_frame
 from shoal.viz.fish import (
@@ -39,7 +39,7 @@ __all__ = [
     "EVADER_COLOR",
     "FishShape",
     "FrameRenderer",
-    "TrajectoryLike",
+    "Trajectory",
     "animate_episode",
     "fish_shape",
     "frame_times",

@@ -18,7 +18,7 @@ from PIL import Image
 
 from shoal.robot.cpg import CPGParams
 from shoal.viz.common import (
-    TrajectoryLike,
+    Trajectory,
     check_trajectory,
     draw_arena,
     new_figure,
@@ -65,7 +65,7 @@ def _interp_poses(poses: np.ndarray, dt: float, times: np.ndarray) -> np.ndarray
 
 
 def animate_episode(
-    traj: TrajectoryLike,
+    traj: Trajectory,
     path: str | Path,
     fps: float | None = None,
     max_frames: int = 200,

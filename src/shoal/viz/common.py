@@ -1,27 +1,27 @@
-"""What every picture shares: the trajectory record's shape, its checks, the arena, the canvas.
+"""What every picture shares: the trajectory record's checks, the arena, the canvas.
 
-viz reads an episode by its fields only (:class:`TrajectoryLike`), so it never imports the
-evaluation code or the environment that produce one; the arena and the canvas come from
-:mod:`shoal.viz.drawing` (re-exported here), which the env's adapters draw with too. Everything
-renders off-screen on
-matplotlib's Agg canvas (``Figure`` + ``FigureCanvasAgg``, no pyplot, no global backend switch,
-never ``show``). Units are SI: m, rad, s.
+viz draws an episode record (:class:`shoal.episode.Trajectory`, a foundation module), so it
+never imports the evaluation code or the environment that produce one; the arena and the
+canvas come from :mod:`shoal.viz.drawing` (re-exported here), which the env's adapters draw
+with too. Everything renders off-screen on matplotlib's Agg canvas (``Figure`` +
+``FigureCanvasAgg``, no pyplot, no global backend switch, never ``show``). Units are SI: m,
+rad, s.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
-import torch
 from matplotlib.figure import Figure
 
+from shoal.episode import Trajectory
 from shoal.viz.drawing import OPERATIONAL_RADIUS_M, draw_arena, new_figure, to_numpy
 
 __all__ = [
     "OPERATIONAL_RADIUS_M",
-    "TrajectoryLike",
+    "Trajectory",
     "check_trajectory",
     "draw_arena",
     "new_figure",
@@ -31,53 +31,7 @@ __all__ = [
 ]
 
 
-class TrajectoryLike(Protocol):
-    """One recorded episode, read by its fields (e.g. :class:`shoal.evaluate.Trajectory`).
-
-    poses: [T+1, N, 3] (x m, y m, psi rad), pursuers first, evaders from index n_pursuers.
-    actions: [T, N, A] float (continuous) or [T, N] integer (discrete action indices).
-    captured: whether the episode ended in a capture.
-    dt: decision step, s.
-    n_pursuers: how many of the N robots are pursuers.
-    pool: (width m, height m) of the pool, centred at the origin.
-    capture_radius: R_c, m.
-    model: the motion model's name (e.g. ``"datadriven"``, ``"tailbeat"``).
-    """
-
-    @property
-    def poses(self) -> torch.Tensor | np.ndarray:
-        """Poses [T+1, N, 3] (x m, y m, psi rad), pursuers first."""
-
-    @property
-    def actions(self) -> torch.Tensor | np.ndarray:
-        """Actions [T, N, A] float (continuous) or [T, N] integer grid indices."""
-
-    @property
-    def captured(self) -> bool:
-        """Whether the episode ended in a capture."""
-
-    @property
-    def dt(self) -> float:
-        """Decision step, s."""
-
-    @property
-    def n_pursuers(self) -> int:
-        """How many of the N robots are pursuers."""
-
-    @property
-    def pool(self) -> tuple[float, float]:
-        """(width m, height m) of the pool, centred at the origin."""
-
-    @property
-    def capture_radius(self) -> float:
-        """Capture radius R_c, m."""
-
-    @property
-    def model(self) -> str:
-        """The motion model's name (e.g. ``"datadriven"``, ``"tailbeat"``)."""
-
-
-def check_trajectory(traj: TrajectoryLike | None) -> tuple[np.ndarray, np.ndarray]:
+def check_trajectory(traj: Trajectory | None) -> tuple[np.ndarray, np.ndarray]:
     """Validated (poses [T+1, N, 3] float64, actions [T, N, ...]) as numpy; T >= 1.
 
     Raises ValueError for None, an empty episode, mismatched shapes, an n_pursuers that does
@@ -107,7 +61,7 @@ def check_trajectory(traj: TrajectoryLike | None) -> tuple[np.ndarray, np.ndarra
     return poses, actions
 
 
-def outcome_text(traj: TrajectoryLike, T: int) -> str:
+def outcome_text(traj: Trajectory, T: int) -> str:
     """The episode's outcome in words, e.g. ``"captured in 21 steps (10.5 s)"``; T steps."""
     t = T * traj.dt
     if traj.captured:

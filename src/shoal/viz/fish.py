@@ -17,7 +17,7 @@ from shoal.config import ScenarioConfig
 from shoal.robot.cpg import CPG, CPGParams
 from shoal.robot.motion import ModelChoice, build_model
 from shoal.robot.spec import Limits
-from shoal.viz.common import TrajectoryLike, check_trajectory
+from shoal.viz.common import Trajectory, check_trajectory
 from shoal.viz.drawing import (
     EVADER_COLOR,
     FishShape,
@@ -37,7 +37,7 @@ __all__ = [
 ]
 
 
-def tail_commands(traj: TrajectoryLike) -> tuple[np.ndarray, np.ndarray]:
+def tail_commands(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
     """Per-step CPG commands of every robot: (f [T, N] Hz, offset [T, N] rad).
 
     The trajectory's motion model says what a CPG plays for each action (discrete [T, N] or

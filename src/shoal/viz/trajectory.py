@@ -11,7 +11,7 @@ from matplotlib.patches import Circle, Polygon
 
 from shoal.viz.common import (
     OPERATIONAL_RADIUS_M,
-    TrajectoryLike,
+    Trajectory,
     check_trajectory,
     draw_arena,
     new_figure,
@@ -24,7 +24,7 @@ __all__ = ["plot_trajectory"]
 
 
 def plot_trajectory(
-    traj: TrajectoryLike,
+    traj: Trajectory,
     path: str | Path,
     title: str | None = None,
     arrows_per_robot: int = 12,
@@ -32,13 +32,13 @@ def plot_trajectory(
 ) -> Path:
     """Save a P1-style picture of one episode as a PNG and return its path.
 
-    traj: an episode record (:class:`~shoal.viz.common.TrajectoryLike`, e.g.
-    :class:`shoal.evaluate.Trajectory`; poses [T+1, N, 3] in m, m, rad; pursuers first, the
-    evader at index n_pursuers). Drawn: the pool rectangle (traj.pool, centred at
-    the origin), P2's operational-area circle |p| = 2 m (dashed), every robot's path with about
-    ``arrows_per_robot`` arrows along its direction of motion, a start marker (circle) and an
-    end marker (fish silhouette at the final pose), and, when traj.captured, the capture point:
-    a star at the evader's final position with a circle of traj.capture_radius around it. Title:
+    traj: an episode record (:class:`shoal.episode.Trajectory`; poses [T+1, N, 3] in m, m,
+    rad; pursuers first, the evader at index n_pursuers). Drawn: the pool rectangle
+    (traj.pool, centred at the origin), P2's operational-area circle |p| = 2 m (dashed),
+    every robot's path with about ``arrows_per_robot`` arrows along its direction of motion,
+    a start marker (circle) and an end marker (fish silhouette at the final pose), and, when
+    traj.captured, the capture point: a star at the evader's final position with a circle of
+    traj.capture_radius around it. Title:
     ``title`` (if given) plus the outcome and the number of steps. Raises ValueError for an
     empty trajectory.
     """
