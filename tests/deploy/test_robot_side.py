@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from shoal.deploy.export import ExportError, bilinear, check_manifest, manifest_scenario
-from shoal.deploy.runtime import observe
+from shoal.env.observations import observe
 from shoal.make import make_env
 from shoal.policies.learned import load_policy
 

@@ -18,11 +18,12 @@ from hypothesis import strategies as st
 from shoal.config import ConfigError
 from shoal.deploy.export import manifest_scenario
 from shoal.deploy.link import UdpSender
-from shoal.deploy.runtime import Runtime, observe
+from shoal.deploy.runtime import Runtime
 from shoal.deploy.session_log import read_session_log
 from shoal.deploy.settings import load_deploy_config
 from shoal.deploy.wire import Flags, FrameSplitter, RobotPose, command_decoder
 from shoal.env.core import PursuitEnv
+from shoal.env.observations import observe
 from shoal.policies.learned import load_policy
 
 IDS = {1: 0, 2: 1, 3: 2, 4: 3}  # three pursuers, then the evader

@@ -4,6 +4,7 @@ watchdog halt them, poses go out as the tracker's, traffic faults are injected a
 from __future__ import annotations
 
 import math
+import os
 import select
 import time
 
@@ -12,7 +13,7 @@ import torch
 
 from shoal.config import load_scenario
 from shoal.deploy.link import SerialCommandLink, UdpPoseListener
-from shoal.deploy.virtual_robot import Faults, VirtualRobots
+from shoal.deploy.virtual_robot import Faults, PtyPort, VirtualRobots
 from shoal.deploy.wire import ROBOT_WATCHDOG_S, Flags
 from shoal.robot.motion import DataDrivenModel, unicycle
 
@@ -135,3 +136,20 @@ def test_traffic_faults_drop_and_corrupt_datagrams(tmp_path):
     assert res["frames_received"] < 40
     link.close()
     listener.close()
+
+
+def test_a_pty_port_closes_its_descriptors_once(tmp_path):
+    """Closing the port twice (its owner and a harness's cleanup) must not close a file
+    opened since under the master's old number: under load that closed the dry run's result
+    file as it was read (EBADF)."""
+    master, slave = os.openpty()
+    os.close(slave)
+    port = PtyPort(master)
+    port.close()
+    fd = os.open(tmp_path / "result.json", os.O_CREAT | os.O_WRONLY)  # the lowest free number
+    try:
+        assert fd == master  # the number the port held: the case that went wrong
+        port.close()
+        os.fstat(fd)  # still open
+    finally:
+        os.close(fd)

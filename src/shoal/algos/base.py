@@ -35,7 +35,6 @@ class Capabilities:
     discrete: bool
     continuous: bool
     on_policy: bool
-    centralized_critic: bool
     observations: tuple[str, ...] = ("local", "global")
 
 

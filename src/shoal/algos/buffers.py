@@ -192,11 +192,7 @@ class Replay:
 
     def random_actions(self, obs: torch.Tensor) -> torch.Tensor:
         """Uniform valid actions for observations [E, n, D]: [E, n] or [E, n, A] in [-1, 1]."""
-        E, n = obs.shape[:2]
-        if self.team.discrete:
-            return torch.randint(0, self.team.n_actions, (E, n), generator=self.gen)
-        u = torch.rand(E, n, self.team.n_actions, generator=self.gen)
-        return (u * 2 - 1).to(obs.device)
+        return self.team.random_actions(obs.shape[0], self.gen, self.gen.device).to(obs.device)
 
     def store(self, step: EnvStep) -> None:
         """Write one env step into the buffer."""

@@ -139,9 +139,7 @@ class COMA(RolloutLearner):
     """COMA learner for one team (shared actor, one centralized counterfactual critic)."""
 
     name = "coma"
-    capabilities = Capabilities(
-        discrete=True, continuous=False, on_policy=True, centralized_critic=True
-    )
+    capabilities = Capabilities(discrete=True, continuous=False, on_policy=True)
     shared_reward = True  # learns the team's mean reward
 
     @dataclass(frozen=True)

@@ -101,9 +101,7 @@ class MADDPG(ReplayLearner):
     """MADDPG learner for one team (separate parameters per agent)."""
 
     name = "maddpg"
-    capabilities = Capabilities(
-        discrete=True, continuous=True, on_policy=False, centralized_critic=True
-    )
+    capabilities = Capabilities(discrete=True, continuous=True, on_policy=False)
 
     @dataclass(frozen=True)
     class Config(ReplaySettings):

@@ -176,9 +176,7 @@ class MAPPO(RolloutLearner):
     """MAPPO learner for one team (one actor shared by its agents, one centralized value)."""
 
     name = "mappo"
-    capabilities = Capabilities(
-        discrete=True, continuous=True, on_policy=True, centralized_critic=True
-    )
+    capabilities = Capabilities(discrete=True, continuous=True, on_policy=True)
 
     @dataclass(frozen=True)
     class Config:

@@ -227,9 +227,7 @@ class MARLMHSA(ReplayLearner):
     """MARL-MHSA learner for one team (parameters shared across its agents)."""
 
     name = "mhsa"
-    capabilities = Capabilities(
-        discrete=True, continuous=True, on_policy=False, centralized_critic=True
-    )
+    capabilities = Capabilities(discrete=True, continuous=True, on_policy=False)
     critic_cls = AttentionCritic
 
     @dataclass(frozen=True)

@@ -117,9 +117,7 @@ class MARLMHSAP2(MARLMHSA):
     P2's."""
 
     name = "mhsa-p2"
-    capabilities = Capabilities(
-        discrete=True, continuous=True, on_policy=False, centralized_critic=True
-    )
+    capabilities = Capabilities(discrete=True, continuous=True, on_policy=False)
 
     @dataclass(frozen=True)
     class Config(AttentionSettings):

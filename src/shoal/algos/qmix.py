@@ -97,9 +97,7 @@ class QMIX(ReplayLearner):
     """QMIX learner for one team (shared utilities, a state-conditioned monotonic mixer)."""
 
     name = "qmix"
-    capabilities = Capabilities(
-        discrete=True, continuous=False, on_policy=False, centralized_critic=True
-    )
+    capabilities = Capabilities(discrete=True, continuous=False, on_policy=False)
     shared_reward = True  # learns the team's mean reward
 
     @dataclass(frozen=True)

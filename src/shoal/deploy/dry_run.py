@@ -31,6 +31,7 @@ import tempfile
 import threading
 import time
 import tty
+from contextlib import suppress
 from pathlib import Path
 from typing import Any
 
@@ -142,7 +143,9 @@ def _threads(
     runtime.stop_requested = "SIGTERM"  # as the process harness's signal
     tr.join(30.0)
     world.stop_flag = True
-    tw.join(5.0)
+    tw.join(30.0)
+    if tw.is_alive():
+        errors["robots"] = "the virtual robots did not stop within 30 s of the runtime"
     return 0, errors
 
 
@@ -243,11 +246,11 @@ def run_episode(
             )  # fmt: skip
             rc_runtime, errors = _processes(world_cmd, runtime_cmd, master, world_json, timeout_s)
     finally:
-        for fd in (master, slave):
-            try:
+        # each descriptor closed once, by its owner: in-process the robots' PtyPort owns the
+        # master (a second close could hit a file opened since under the same number)
+        for fd in (slave,) if in_process else (master, slave):
+            with suppress(OSError):
                 os.close(fd)
-            except OSError:  # the in-process robots closed their end already
-                pass
     wall = time.monotonic() - t0
     if not world_json.is_file():
         raise RuntimeError(f"virtual robots wrote no result: {str(errors)[-2000:]}")

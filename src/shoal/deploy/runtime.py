@@ -47,7 +47,7 @@ from typing import IO, Any
 import numpy as np
 import torch
 
-from shoal.config import ScenarioConfig, to_dict
+from shoal.config import to_dict
 from shoal.deploy.export import load_exported_actor, manifest_scenario, onnx_session, read_manifest
 from shoal.deploy.link import (
     SerialCommandLink,
@@ -60,20 +60,8 @@ from shoal.deploy.session_log import SessionLog
 from shoal.deploy.settings import DeployConfig
 from shoal.deploy.wire import Flags, PosePacket
 from shoal.env.core import PursuitEnv, Team
-from shoal.env.observations import global_observations, local_observations
+from shoal.env.observations import observe
 from shoal.robot.spec import PROTOTYPE
-
-STATES = ("waiting", "ok", "stale", "implausible", "target_lost", "feed_lost", "estop")
-
-
-def observe(scenario: ScenarioConfig, pose: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Observations {"pursuer": [E, P, Dp], "evader": [E, 1, De]} of poses [E, N, 3], with
-    the scenario's observation kind: the code the env itself calls."""
-    if scenario.observation == "global":
-        return global_observations(pose, scenario.n_pursuers)
-    return local_observations(
-        pose, scenario.n_pursuers, scenario.sensing_range, scenario.mask_evader
-    )
 
 
 def percentiles(values: list[float]) -> dict[str, float | int | None]:
@@ -689,6 +677,5 @@ __all__ = [
     "TorchBackend",
     "Track",
     "deploy",
-    "observe",
     "percentiles",
 ]

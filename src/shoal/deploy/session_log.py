@@ -403,10 +403,6 @@ def trajectory_from_log(session: Session) -> Trajectory:
 # -- the dynamics fit from logs ------------------------------------------------------------------
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 def _interp(ts: np.ndarray, ps: np.ndarray, t: float, max_gap: float) -> np.ndarray | None:
     """Pose at time t from samples ts [S], ps [S, 3] (heading unwrapped), or None if the
     nearest samples on either side are farther than max_gap."""

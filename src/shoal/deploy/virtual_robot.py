@@ -60,7 +60,6 @@ import torch
 from shoal.config import ScenarioConfig, to_dict
 from shoal.deploy.commands import FAULTS
 from shoal.deploy.link import SerialCommandReader, UdpSender
-from shoal.deploy.runtime import observe
 from shoal.deploy.session_log import SessionLog
 from shoal.deploy.wire import (
     ROBOT_WATCHDOG_S,
@@ -70,6 +69,7 @@ from shoal.deploy.wire import (
     RobotPose,
     encode_poses,
 )
+from shoal.env.observations import observe
 from shoal.make import make_env
 from shoal.robot.motion import DataDrivenModel, TrackedTailBeatModel, lagged_unicycle, unicycle
 
@@ -123,6 +123,7 @@ class PtyPort:
         self.fd = master_fd
         self.slave_fd = slave_fd  # kept open: a master whose slave closes reads EIO
         self.timeout = 0.0
+        self._closing = threading.Lock()
         os.set_blocking(master_fd, False)
 
     @staticmethod
@@ -148,14 +149,16 @@ class PtyPort:
         return self.fd
 
     def close(self) -> None:
-        """Close both ends."""
-        for fd in (self.fd, self.slave_fd):
-            if fd is not None:
+        """Close both ends, once: a descriptor closed twice could close whatever file another
+        thread has opened under the same number since."""
+        with self._closing:
+            fds, self.fd, self.slave_fd = (self.fd, self.slave_fd), -1, None
+        for fd in fds:
+            if fd is not None and fd >= 0:
                 try:
                     os.close(fd)
                 except OSError:
                     pass
-        self.slave_fd = None
 
 
 def open_serial(spec: str) -> tuple[Any, str | None]:

@@ -142,6 +142,27 @@ class Team:
         """Discrete: grid size; continuous: action dimension."""
         return self.model.n_discrete if self.discrete else self.model.action_dim
 
+    def random_actions(
+        self,
+        n_envs: int,
+        generator: torch.Generator | None = None,
+        device: torch.device | str = "cpu",
+    ) -> torch.Tensor:
+        """Uniform valid actions of this team: grid indices [n_envs, n] or [n_envs, n, A] in
+        [-1, 1] (the env's ``sample_actions``, the ``random`` policies, a learner's warm-up)."""
+        if self.discrete:
+            return torch.randint(
+                0,
+                self.model.n_discrete,
+                (n_envs, self.n_agents),
+                generator=generator,
+                device=device,
+            )
+        u = torch.rand(
+            n_envs, self.n_agents, self.model.action_dim, generator=generator, device=device
+        )
+        return u * 2 - 1
+
     def commands(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(f Hz, b rad) [..., n] float64 that the robots' CPGs play for this team's actions
         [..., n] (grid indices) or [..., n, A]: ``model.cpg_command`` with the team's limits."""
@@ -589,20 +610,7 @@ class PursuitEnv:
 
     def sample_actions(self, team: str = "pursuer") -> torch.Tensor:
         """Valid random actions for ``team``: [E, n, 2] in [-1, 1] or [E, n] grid indices."""
-        _check_team(team)
-        n = self.n_pursuers if team == "pursuer" else 1
-        if self.discrete:
-            return torch.randint(
-                0,
-                self.model.n_discrete,
-                (self.num_envs, n),
-                generator=self.sample_gen,
-                device=self.device,
-            )
-        u = torch.rand(
-            self.num_envs, n, self.model.action_dim, generator=self.sample_gen, device=self.device
-        )
-        return u * 2 - 1
+        return self.team(team).random_actions(self.num_envs, self.sample_gen, self.device)
 
 
 def _check_team(team: str) -> None:

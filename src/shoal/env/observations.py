@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import torch
 
+from shoal.config import ScenarioConfig
 from shoal.robot.motion import wrap_angle
 
 SELF_DIM = 4
@@ -325,6 +326,17 @@ def global_observations(pose: torch.Tensor, n_pursuers: int) -> dict[str, torch.
     bearing.copy_(wrap_angle(bearing))
     obs = o.view(-1, E).t().clone(memory_format=torch.contiguous_format).view(E, N, -1)
     return {"pursuer": obs[:, :n_pursuers], "evader": obs[:, n_pursuers:]}
+
+
+def observe(scenario: ScenarioConfig, pose: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Observations {"pursuer": [E, P, Dp], "evader": [E, 1, De]} of poses [E, N, 3] with the
+    scenario's kind (``global`` or ``local``, its sensing range and evader mask): what the env
+    (its task) and the deployment runtime both call."""
+    if scenario.observation == "global":
+        return global_observations(pose, scenario.n_pursuers)
+    return local_observations(
+        pose, scenario.n_pursuers, scenario.sensing_range, scenario.mask_evader
+    )
 
 
 def global_state(pose: torch.Tensor) -> torch.Tensor:

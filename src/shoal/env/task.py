@@ -25,7 +25,7 @@ from __future__ import annotations
 import torch
 
 from shoal.config import ScenarioConfig
-from shoal.env.observations import global_observations, local_observations
+from shoal.env.observations import observe
 from shoal.env.rewards import compute_rewards
 
 __all__ = ["PursuitTask"]
@@ -76,11 +76,7 @@ class PursuitTask:
 
     def observe(self, pose: torch.Tensor) -> dict[str, torch.Tensor]:
         """Observations of poses [E, N, 3]: {"pursuer": [E, P, Dp], "evader": [E, 1, De]}."""
-        if self.cfg.observation == "global":
-            return global_observations(pose, self.n_pursuers)
-        return local_observations(
-            pose, self.n_pursuers, self.cfg.sensing_range, self.cfg.mask_evader
-        )
+        return observe(self.cfg, pose)
 
     def capture(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(captured [E] bool: some pursuer within ``capture_radius`` of the evader, the

@@ -51,25 +51,14 @@ def steer(
     return track(ctx.model, own, waypoint, ctx.limits, discrete=ctx.discrete, gains=gains)
 
 
-def random_actions(
-    ctx: Team, n_envs: int, generator: torch.Generator | None, device: torch.device | str
-) -> torch.Tensor:
-    """Uniform valid actions for ``ctx``: grid indices [n_envs, n] or [n_envs, n, 2] in [-1, 1]."""
-    if ctx.discrete:
-        return torch.randint(
-            0, ctx.model.n_discrete, (n_envs, ctx.n_agents), generator=generator, device=device
-        )
-    return torch.rand(n_envs, ctx.n_agents, 2, generator=generator, device=device) * 2 - 1
-
-
 def random(
     ctx: Team, generator: torch.Generator | None = None
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """The ``random`` policy of either team: uniformly random valid actions
-    (:func:`random_actions`) for observations [E, n, D]."""
+    (:meth:`~shoal.env.core.Team.random_actions`) for observations [E, n, D]."""
 
     def act(obs: torch.Tensor) -> torch.Tensor:
-        return random_actions(ctx, obs.shape[0], generator, obs.device)
+        return ctx.random_actions(obs.shape[0], generator, obs.device)
 
     return act
 
