@@ -57,21 +57,32 @@ def attention(
     logits [B, H, N, N]). weights[b, h, i, j] is agent i's attention on agent j; the diagonal
     is excluded (weight 0, logit 0) and each row sums to 1 when N > 1 (all zeros when N = 1).
     """
+    out, w, logits, compact = attend(query, keys, values)
+    return (out, _full_matrix(w), _full_matrix(logits)) if compact else (out, w, logits)
+
+
+def attend(
+    query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, bool]:
+    """:func:`attention` in the cheaper layout for the team's size: (out, weights, logits,
+    compact). ``compact`` (1 < N <= ``SMALL_TEAM``): weights and logits in
+    :func:`attend_others`' [B, N, H, N - 1] layout; otherwise the square [B, H, N, N] with a
+    zero diagonal (logits too, for N > 1). Either way the sum of the logits' squares is the
+    same."""
     B, N, H, d = query.shape
     if 1 < N <= SMALL_TEAM:
-        out, w, logits = attend_others(query, keys, values)
-        return out, _full_matrix(w), _full_matrix(logits)
+        return (*attend_others(query, keys, values), True)
     q = query.permute(0, 2, 1, 3)  # [B, H, N, d]
     k = keys.permute(0, 2, 1, 3)
     v = values.permute(0, 2, 1, 3)
     logits = q @ k.transpose(-1, -2) / math.sqrt(d)  # [B, H, N, N]
     if N == 1:
         w = torch.zeros_like(logits)
-        return torch.zeros_like(query), w, logits
+        return torch.zeros_like(query), w, logits, False
     eye = torch.eye(N, dtype=torch.bool, device=query.device)
     w = torch.softmax(logits.masked_fill(eye, float("-inf")), dim=-1)
     out = (w @ v).permute(0, 2, 1, 3)  # [B, N, H, d]
-    return out, w, logits.masked_fill(eye, 0.0)
+    return out, w, logits.masked_fill(eye, 0.0), False
 
 
 # Up to this many agents the attention runs agent offset by agent offset (N - 1 element-wise
@@ -152,15 +163,10 @@ class AttentionCritic(nn.Module):
         q = self.q_proj(s).reshape(B, N, H, d)
         k = self.k_proj(e).reshape(B, N, H, d)
         v = self.v_proj(e).reshape(B, N, H, d)
-        if 1 < N <= SMALL_TEAM:
-            out, w, logits = attend_others(q, k, v)
-            # the mean over the square [B, H, N, N] of logits^2, self-pairs counted as 0
-            reg = (logits**2).sum() / (B * H * N * N)
-            self._weights = (w.detach(), True)  # squared up on demand (last_weights)
-        else:
-            out, w, logits = attention(q, k, v)
-            self._weights = (w.detach(), False)
-            reg = (logits**2).mean() if N > 1 else logits.sum() * 0
+        out, w, logits, compact = attend(q, k, v)
+        self._weights = (w.detach(), compact)  # squared up on demand (last_weights)
+        # the mean over the square [B, H, N, N] of logits^2, self-pairs counted as 0
+        reg = (logits**2).sum() / (B * H * N * N) if N > 1 else logits.sum() * 0
         return out.reshape(B, N, h), reg
 
     def forward(
