@@ -123,18 +123,24 @@ def _full_matrix(others: torch.Tensor) -> torch.Tensor:
     return full.permute(0, 2, 1, 3)
 
 
+def encoders(critic: nn.Module, spec: Team, hidden: int, heads: int) -> None:
+    """Give an attention critic (ours or P2's) what both start from: its action size, the
+    observation encoder ``enc`` and the observation-action encoder ``sa`` (v_i, [.., hidden])."""
+    if hidden % heads:
+        raise ValueError(f"hidden ({hidden}) must be divisible by heads ({heads})")
+    critic.n_actions = spec.n_actions
+    critic.discrete = spec.discrete
+    critic.heads = heads
+    critic.enc = ObsEncoder(spec.obs_kind, spec.obs_dim, spec.n_slots, hidden)
+    critic.sa = mlp([hidden + spec.n_actions, hidden], out_act=True)
+
+
 class AttentionCritic(nn.Module):
     """Shared attention critic: Q for every agent at once, [B, N] (or [B, N, A])."""
 
     def __init__(self, spec: Team, hidden: int, heads: int) -> None:
         super().__init__()
-        if hidden % heads:
-            raise ValueError(f"hidden ({hidden}) must be divisible by heads ({heads})")
-        self.n_actions = spec.n_actions
-        self.discrete = spec.discrete
-        self.heads = heads
-        self.enc = ObsEncoder(spec.obs_kind, spec.obs_dim, spec.n_slots, hidden)
-        self.sa = mlp([hidden + spec.n_actions, hidden], out_act=True)
+        encoders(self, spec, hidden, heads)
         self.build_context(spec, hidden)
         out = spec.n_actions if spec.discrete else 1
         extra = 0 if spec.discrete else spec.n_actions

@@ -41,10 +41,9 @@ from torch.nn import functional as F
 
 from shoal.algos.base import Capabilities
 from shoal.algos.buffers import Batch
-from shoal.algos.mhsa import MARLMHSA, AttentionSettings
+from shoal.algos.mhsa import MARLMHSA, AttentionSettings, encoders
 from shoal.algos.nets import gradient_step, one_hot_or_value
 from shoal.env.core import Team
-from shoal.policies.actors import ObsEncoder, mlp
 
 
 def p2_attention(
@@ -76,14 +75,8 @@ class P2AttentionCritic(nn.Module):
 
     def __init__(self, spec: Team, hidden: int, heads: int, attn_reg: float) -> None:
         super().__init__()
-        if hidden % heads:
-            raise ValueError(f"hidden ({hidden}) must be divisible by heads ({heads})")
-        self.n_actions = spec.n_actions
-        self.discrete = spec.discrete
-        self.heads = heads
+        encoders(self, spec, hidden, heads)  # enc, and sa: v_i
         self.lam = attn_reg
-        self.enc = ObsEncoder(spec.obs_kind, spec.obs_dim, spec.n_slots, hidden)
-        self.sa = mlp([hidden + spec.n_actions, hidden], out_act=True)  # v_i
         self.q_proj = nn.Linear(hidden, hidden, bias=False)  # Q_j for every head, stacked
         self.k_proj = nn.Linear(hidden, hidden, bias=False)  # K_j
         self.v_proj = nn.Linear(hidden, hidden, bias=False)  # V_j
