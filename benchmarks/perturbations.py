@@ -36,7 +36,7 @@ from typing import Any
 
 import torch
 
-from shoal.config import load_scenario
+from shoal.config import load_scenario, merge_scenario_overrides
 from shoal.evaluate import env_factory, run_episodes, team_policy
 from shoal.make import pursuer_names
 from shoal.policies.learned import load_policy
@@ -78,8 +78,10 @@ def measure(
     overrides = dict(base) if scripted else dict(trained.cfg.scenario_overrides)
     # the perturbation alone sets the actuation: a team trained with randomised robots is
     # measured on the same nominal and perturbed robots as the others
+    overrides = merge_scenario_overrides(overrides)  # one form: flat keys or the robots group
     for key in ACTUATION_KEYS:
         overrides.pop(key, None)
+        overrides.get("robots", {}).pop(key, None)
     scenario_name = "p2" if scripted else trained.cfg.scenario
     nominal = load_scenario(scenario_name, overrides)
     out: dict[str, dict[str, float | None]] = {}

@@ -7,9 +7,13 @@ import pytest
 from shoal.config import (
     FLAT_KEYS,
     ConfigError,
+    RewardConfig,
     ScenarioConfig,
     from_dict,
+    load_experiment,
     load_scenario,
+    merge_scenario_overrides,
+    nest,
     scenario_tree,
     to_dict,
 )
@@ -112,3 +116,57 @@ def test_messages_name_the_flat_key_beside_the_field():
         load_scenario("p2", {"pursuer_speed_factor": 0.0})
     with pytest.raises(ConfigError, match=r"did you mean 'capture_radius'"):
         load_scenario("p2", {"capture_radius_m": 0.3})
+
+
+def test_layers_merge_field_by_field_the_later_winning_in_either_form():
+    # the shipped experiments' flat boundary_weight, replaced by a grouped override
+    cfg = load_experiment("p2_mhsa", {"scenario_overrides.reward.boundary_weight": 0.5})
+    assert load_scenario(cfg.scenario, cfg.scenario_overrides).reward.boundary_weight == 0.5
+    assert load_scenario("p2", {"reward": {"alpha": 0.3}}).reward.alpha == 0.3
+    m = merge_scenario_overrides
+    assert load_scenario("p2", m({"boundary_weight": 0.1}, {"reward.boundary_weight": 0.5})) == (
+        load_scenario("p2", {"boundary_weight": 0.5})
+    )
+    assert m({"reward": {"kind": "p1", "capture_bonus": 100}}, {"capture_bonus": 7}) == {
+        "reward": {"kind": "p1"}, "capture_bonus": 7
+    }  # fmt: skip
+    # the preset's shorthand is the kind, not the whole group
+    assert m({"reward": "p1", "capture_bonus": 100}, {"reward": {"alpha": 0.3}})["reward"] == {
+        "kind": "p1", "alpha": 0.3
+    }  # fmt: skip
+    kept = load_scenario(
+        "p2", m({"reward": {"kind": "p1", "capture_bonus": 100}}, {"reward": "p2"})
+    )
+    assert (kept.reward.kind, kept.reward.capture_bonus) == ("p2", 100.0)
+    # in one layer, the preset beside a field of its group holds in either order
+    assert m({"reward.alpha": 0.3, "reward": "p1"}) == {"reward": {"alpha": 0.3, "kind": "p1"}}
+    # flat layers stay flat (a run's saved config keeps its form)
+    assert m({"actions": "discrete", "boundary_weight": 0.1}, {"n_pursuers": 5}) == {
+        "actions": "discrete", "boundary_weight": 0.1, "n_pursuers": 5
+    }  # fmt: skip
+
+
+def test_a_base_experiment_and_its_variant_merge_their_scenario_overrides(tmp_path):
+    base = tmp_path / "base.yaml"
+    base.write_text("name: b\nscenario: p2\nscenario_overrides: {reward: p1, capture_bonus: 100}\n")
+    variant = tmp_path / "variant.yaml"
+    variant.write_text(f"base: {base}\nname: v\nscenario_overrides: {{reward: {{alpha: 0.3}}}}\n")
+    cfg = load_experiment(variant)
+    r = load_scenario(cfg.scenario, cfg.scenario_overrides).reward
+    assert (r.kind, r.capture_bonus, r.alpha) == ("p1", 100.0, 0.3)
+
+
+def test_loading_a_scenario_leaves_the_callers_data_alone():
+    overrides = {"reward": {"alpha": 0.3}, "capture_bonus": 100.0}
+    load_scenario("p2", overrides)
+    assert overrides == {"reward": {"alpha": 0.3}, "capture_bonus": 100.0}
+
+
+def test_a_group_passed_as_its_record():
+    c = load_scenario("p2", {"reward": RewardConfig(kind="p1")})
+    assert c.reward == RewardConfig(kind="p1")
+
+
+def test_a_value_never_silently_replaces_a_section():
+    with pytest.raises(ConfigError, match="is a section"):
+        nest({"train.total_episodes": 5, "train": 3})

@@ -32,6 +32,7 @@ from shoal.config import (
     load_experiment,
     load_scenario,
     load_yaml,
+    merge_scenario_overrides,
     parse_overrides,
 )
 from shoal.deploy.commands import (
@@ -334,7 +335,9 @@ def _run_trained(
     team = _load_run(args.run)
     side, spec = _opponent(team, args.evader, args.pursuers)
     try:
-        scenario = load_scenario(team.cfg.scenario, {**team.cfg.scenario_overrides, **overrides})
+        scenario = load_scenario(
+            team.cfg.scenario, merge_scenario_overrides(team.cfg.scenario_overrides, overrides)
+        )
         # the env plays the opponent side; the trained team is the caller's
         kw = (
             {"evader": spec, "pursuers": None}
@@ -667,7 +670,9 @@ def cmd_exploit(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             raise BadInput(f"--attacker: {_one_line(exc)}") from None
         overrides = _overrides(args.overrides)
-        load_scenario(attacker.scenario, {**team_scenario(members), **overrides})
+        load_scenario(
+            attacker.scenario, merge_scenario_overrides(team_scenario(members), overrides)
+        )
         if attacker.train.team != "evader":
             raise BadInput(
                 f"--attacker {args.attacker}: trains the {attacker.train.team} team; a best "

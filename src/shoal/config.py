@@ -12,6 +12,7 @@ with a safe loader that also refuses duplicate keys, and an empty file is an err
 
 from __future__ import annotations
 
+import copy
 import difflib
 import math
 import re
@@ -200,6 +201,8 @@ def nest(flat: dict[str, Any]) -> dict[str, Any]:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"override {key!r}: {p!r} is not a section")
+        if isinstance(node.get(parts[-1]), dict) and not isinstance(value, dict):
+            raise ConfigError(f"override {key!r}: {key!r} is a section (a key below it is given)")
         node[parts[-1]] = value
     return out
 
@@ -671,10 +674,12 @@ def scenario_tree(data: dict[str, Any], source: str = "<scenario>") -> dict[str,
                 f"{source}: {'.'.join(path)} given twice ({node[last]!r} and {key}={value!r}); "
                 "give it once"
             )
-        node[last] = value
+        node[last] = copy.deepcopy(value)  # never the caller's dict, which later keys extend
 
     for key, value in data.items():
-        if key == "reward" and not isinstance(value, dict):  # `reward: p1`, the preset's name
+        if is_dataclass(value):  # a group given as its record
+            value = to_dict(value)
+        if key == "reward" and isinstance(value, str):  # `reward: p1`, the preset's name
             put(("reward", "kind"), value, key)
         elif key in FLAT_KEYS:
             put(FLAT_KEYS[key], value, key)
@@ -687,6 +692,71 @@ def scenario_tree(data: dict[str, Any], source: str = "<scenario>") -> dict[str,
                     put(("robots", k), v, f"robots.{k}")
         else:
             put((key,), value, key)
+    return out
+
+
+def _leaves(tree: dict[str, Any], prefix: tuple[str, ...] = ()) -> set[tuple[str, ...]]:
+    """The field paths a grouped scenario tree sets (a mapping is a group, not a value)."""
+    out: set[tuple[str, ...]] = set()
+    for k, v in tree.items():
+        out |= _leaves(v, (*prefix, k)) if isinstance(v, dict) else {(*prefix, k)}
+    return out
+
+
+def _layer(data: dict[str, Any]) -> dict[str, Any]:
+    """One layer of scenario overrides as nested data: dotted keys nested, records as
+    mappings, and a flat ``reward: <preset>`` read as ``reward.kind`` (so that it and a
+    ``reward.<field>`` key of the same layer both hold)."""
+    flat = {
+        ("reward.kind" if k == "reward" and isinstance(v, str) else k): (
+            to_dict(v) if is_dataclass(v) else v
+        )
+        for k, v in data.items()
+    }
+    return nest(flat)
+
+
+def _without(data: dict[str, Any], fields: set[tuple[str, ...]]) -> dict[str, Any]:
+    """``data`` (one nested layer) without the entries that set one of ``fields`` (grouped
+    paths), whichever form the layer gave them in; what is left keeps its form."""
+    out: dict[str, Any] = {}
+    for k, v in data.items():
+        tree = scenario_tree({k: v})
+        leaves = _leaves(tree)
+        if not leaves & fields:
+            out[k] = v
+        elif not isinstance(v, dict) or k in FLAT_KEYS:
+            continue  # a flat key (or a whole value) that the later layer replaces
+        else:  # a group in part: keep its other fields (in the grouped form)
+            kept = {path: _lookup(tree, path) for path in leaves - fields}
+            for path, value in kept.items():
+                node = out
+                for part in path[:-1]:
+                    node = node.setdefault(part, {})
+                node[path[-1]] = value
+    return out
+
+
+def _lookup(tree: dict[str, Any], path: tuple[str, ...]) -> Any:
+    for part in path:
+        tree = tree[part]
+    return tree
+
+
+def merge_scenario_overrides(*layers: dict[str, Any] | None) -> dict[str, Any]:
+    """Scenario data or overrides (flat, dotted or grouped keys) merged, each layer over the
+    ones before it: a later layer's field replaces an earlier layer's whichever form either
+    gave it in (``boundary_weight: 0.1`` then ``reward.boundary_weight: 0.5`` gives 0.5). What
+    a later layer does not touch keeps its form, so layers of flat keys merge to flat keys."""
+    out: dict[str, Any] = {}
+    for layer in layers:
+        if not layer:
+            continue
+        top = _layer(layer)
+        base = _without(out, _leaves(scenario_tree(top, "overrides")))
+        if isinstance(base.get("reward"), str) and isinstance(top.get("reward"), dict):
+            base["reward"] = {"kind": base["reward"]}
+        out = deep_merge(base, top)
     return out
 
 
@@ -718,9 +788,9 @@ def load_scenario(
                 load_yaml(Path(str(path)), f"configs/{text}.yaml"),
                 f"configs/{text}.yaml",
             )
-    data = scenario_tree(data, source)
+    scenario_tree(data, source)  # a field given twice in the file itself is its error
     if overrides:
-        data = deep_merge(data, scenario_tree(nest(overrides), "overrides"))
+        data = merge_scenario_overrides(data, overrides)
         source = f"{source} (with overrides)"
     return from_dict(ScenarioConfig, data, source)
 
@@ -859,7 +929,17 @@ def _experiment_data(path: str | Path | None, seen: tuple[str, ...] = ()) -> tup
     parent, _ = _experiment_data(base, (*seen, str(path)))
     if "algo" in data:
         parent = {k: v for k, v in parent.items() if k != "algo"}
-    return deep_merge(parent, data), source
+    return _merge_experiment(parent, data), source
+
+
+def _merge_experiment(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """Experiment data ``top`` over ``base``: sections key by key, and the two layers'
+    ``scenario_overrides`` field by field (:func:`merge_scenario_overrides`)."""
+    out = deep_merge(base, top)
+    lower, upper = base.get("scenario_overrides"), top.get("scenario_overrides")
+    if isinstance(lower, dict) and isinstance(upper, dict):
+        out["scenario_overrides"] = merge_scenario_overrides(lower, upper)
+    return out
 
 
 def load_experiment(
@@ -868,7 +948,7 @@ def load_experiment(
     """An experiment from YAML (default: configs/experiments/p2_mhsa.yaml) plus overrides."""
     data, source = _experiment_data(path)
     if overrides:
-        data = deep_merge(data, nest(overrides))
+        data = _merge_experiment(data, nest(overrides))
         source = f"{source} (with overrides)"
     cfg = from_dict(ExperimentConfig, data, source)
     load_scenario(cfg.scenario, cfg.scenario_overrides)  # validate the scenario part now

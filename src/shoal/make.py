@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-from shoal.config import ScenarioConfig
+from shoal.config import ScenarioConfig, merge_scenario_overrides
 from shoal.env.core import Policy, PursuitEnv, Team, make_core_env
 from shoal.policies.evaders import EVADERS, HOLDS_POSITION, make_evader
 from shoal.policies.learned import (
@@ -166,7 +166,7 @@ def make_env_for(
     ``overrides`` change scenario fields on top (validated)."""
     team = run if isinstance(run, TrainedTeam) else load_policy(run)
     cfg = team.cfg
-    scen = {**cfg.scenario_overrides, **overrides}
+    scen = merge_scenario_overrides(cfg.scenario_overrides, overrides)
     if team.team_name == "pursuer":
         other = cfg.evader if opponent is None else opponent
         return make_env(cfg.scenario, num_envs, device, evader=other, pursuers=None, **scen)

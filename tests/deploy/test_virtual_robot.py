@@ -153,3 +153,20 @@ def test_a_pty_port_closes_its_descriptors_once(tmp_path):
         os.fstat(fd)  # still open
     finally:
         os.close(fd)
+
+
+def test_an_error_in_the_loop_still_closes_the_port(tmp_path, monkeypatch):
+    _, _, world, link, listener = make(tmp_path)
+    port = world.reader.port
+
+    def broken() -> None:
+        raise RuntimeError("a tick that fails")
+
+    monkeypatch.setattr(world, "tick", broken)
+    try:
+        with pytest.raises(RuntimeError, match="a tick that fails"):
+            world.run()
+        assert port.fd == -1  # closed, once
+    finally:
+        link.close()
+        listener.close()

@@ -112,11 +112,19 @@ def _threads(
     """The same two loops as threads of this process (the fast path the tests use)."""
     kw = dict(world_kw)
     faults, plan = kw.pop("faults"), kw.pop("plan")
-    world = vr.VirtualRobots(
-        kw.pop("scenario"), kw.pop("robots"), kw.pop("poses_to"), vr.PtyPort(master),
-        faults=vr.Faults(**faults), plan=vr.FaultPlan(**plan), **kw,
-    )  # fmt: skip
-    runtime = Runtime(export_dir, load_deploy_config(None, cfg))
+    port = vr.PtyPort(master)  # owns the master from here on, and closes it
+    world = None
+    try:
+        world = vr.VirtualRobots(
+            kw.pop("scenario"), kw.pop("robots"), kw.pop("poses_to"), port,
+            faults=vr.Faults(**faults), plan=vr.FaultPlan(**plan), **kw,
+        )  # fmt: skip
+        runtime = Runtime(export_dir, load_deploy_config(None, cfg))
+    except BaseException:
+        if world is not None:
+            world.close()
+        port.close()
+        raise
     errors: dict[str, str] = {}
 
     done = threading.Event()

@@ -667,6 +667,9 @@ class VirtualRobots:
                             flags=int(frame.flags),
                         )
                 select.select(fds, [], [], 0.01)
+        except BaseException:
+            self.close()  # the port and sockets are closed on an error too
+            raise
         finally:
             for s, h in handlers.items():
                 signal.signal(s, h)

@@ -30,7 +30,13 @@ from pathlib import Path
 from typing import Any
 
 from shoal.checkpoint import write_json
-from shoal.config import ExperimentConfig, load_experiment, to_dict
+from shoal.config import (
+    ExperimentConfig,
+    load_experiment,
+    load_scenario,
+    merge_scenario_overrides,
+    to_dict,
+)
 from shoal.evaluate import env_factory, run_episodes, team_policy
 from shoal.logs import read_metrics
 from shoal.make import PolicySpec
@@ -211,9 +217,10 @@ def team_scenario(team: str | Sequence[str]) -> dict[str, Any]:
         else:
             continue
         base = json.loads(json.dumps(to_dict(cfg)))["scenario_overrides"]
+        task = to_dict(load_scenario(cfg.scenario, base))  # the same task in either key form
         if found is None:
-            found, first = base, str(run)
-        elif base != found:
+            found, first, first_task = base, str(run), task
+        elif task != first_task:
             raise ValueError(
                 f"team ensemble: {run} was trained with scenario {base}, {first} with {found}; "
                 "an ensemble's members must share one scenario"
@@ -250,7 +257,7 @@ def exploit(
         team = [str(m) for m in team]
         if len(team) == 1:
             team = team[0]
-    scenario = {**team_scenario(team), **dict(overrides or {})}
+    scenario = merge_scenario_overrides(team_scenario(team), overrides)
     cfg = load_experiment(
         evader_config,
         {
