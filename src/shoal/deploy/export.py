@@ -41,7 +41,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from shoal.checkpoint import atomic_write, inside_package, load_checkpoint, save_checkpoint
+from shoal.checkpoint import (
+    atomic_write,
+    inside_package,
+    load_checkpoint,
+    save_checkpoint,
+    write_json,
+)
 from shoal.config import ScenarioConfig, load_scenario, to_dict
 from shoal.env.core import PursuitEnv, Team
 from shoal.env.observations import SELF_DIM, SLOT_DIM, TARGET_DIM, GlobalLayout
@@ -509,8 +515,7 @@ def export_run(
         "parity": check,
     }
     check_manifest(manifest)
-    text = json.dumps(manifest, indent=2) + "\n"
-    atomic_write(out_dir / MANIFEST_FILE, lambda p: p.write_text(text))
+    write_json(out_dir / MANIFEST_FILE, manifest)
     bad = max(check["max_abs_action"], check["max_abs_raw"]) > PARITY_TOLERANCE
     if bad or check["same_argmax"] is False:
         raise ExportError(f"{out_dir}: onnxruntime and torch disagree: {check}")
