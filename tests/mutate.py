@@ -167,6 +167,12 @@ MUTATIONS = [
         'keys[f"{f.name}_{g.name}"] = ("robots", "pursuer", g.name)',
     ),
     Mutation(
+        "a later override layer's field does not replace an earlier layer's",
+        "config.py",
+        'base = _without(out, _leaves(scenario_tree(top, "overrides")))',
+        "base = out",
+    ),
+    Mutation(
         "prioritized pool never told of finished episodes",
         "env/core.py",
         'hook = getattr(pol, "episode_end", None)',
