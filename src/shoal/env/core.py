@@ -150,18 +150,9 @@ class Team:
     ) -> torch.Tensor:
         """Uniform valid actions of this team: grid indices [n_envs, n] or [n_envs, n, A] in
         [-1, 1] (the env's ``sample_actions``, the ``random`` policies, a learner's warm-up)."""
-        if self.discrete:
-            return torch.randint(
-                0,
-                self.model.n_discrete,
-                (n_envs, self.n_agents),
-                generator=generator,
-                device=device,
-            )
-        u = torch.rand(
-            n_envs, self.n_agents, self.model.action_dim, generator=generator, device=device
+        return uniform_actions(
+            self.model, self.discrete, (n_envs, self.n_agents), generator, device
         )
-        return u * 2 - 1
 
     def commands(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(f Hz, b rad) [..., n] float64 that the robots' CPGs play for this team's actions
@@ -610,7 +601,25 @@ class PursuitEnv:
 
     def sample_actions(self, team: str = "pursuer") -> torch.Tensor:
         """Valid random actions for ``team``: [E, n, 2] in [-1, 1] or [E, n] grid indices."""
-        return self.team(team).random_actions(self.num_envs, self.sample_gen, self.device)
+        _check_team(team)
+        n = self.n_pursuers if team == "pursuer" else 1
+        shape = (self.num_envs, n)
+        return uniform_actions(self.model, self.discrete, shape, self.sample_gen, self.device)
+
+
+def uniform_actions(
+    model: MotionModel,
+    discrete: bool,
+    shape: tuple[int, int],
+    generator: torch.Generator | None,
+    device: torch.device | str,
+) -> torch.Tensor:
+    """Uniform valid actions of ``model`` for ``shape`` = (envs, agents): grid indices [E, n]
+    or [E, n, A] in [-1, 1]; the one draw behind ``Team.random_actions`` and
+    ``PursuitEnv.sample_actions``."""
+    if discrete:
+        return torch.randint(0, model.n_discrete, shape, generator=generator, device=device)
+    return torch.rand(*shape, model.action_dim, generator=generator, device=device) * 2 - 1
 
 
 def _check_team(team: str) -> None:
