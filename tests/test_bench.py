@@ -16,6 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 
 import shoal.bench as bench
+import shoal.report as bench_report
 from shoal.bench import (
     FULL,
     P2_EVADERS,
@@ -149,6 +150,50 @@ def test_scaling_and_p1_plans():
     }  # fmt: skip
     assert all(c.evaders == ("stationary", "random", "flee", "sampling") for c in p1)
     assert {c.config for c in p1 if c.config} == {"p1_maddpg", "p1_mappo"}
+
+
+def test_scaling_shares_the_tables_cells_at_its_team_size():
+    # at the flagship's 3 pursuers a scaling cell is the p2-table's cell: the same training
+    # in the same run folder, read against the scaling suite's own evaders
+    heldout = "benchmarks/heldout_evaders"
+    table = {c.key: c for c in plan("p2-table", 2, FULL, heldout=heldout)}
+    cells = plan("scaling", 2, FULL, heldout=heldout)
+    shared = [c for c in cells if c.trains_in]
+    assert sorted(c.key for c in shared) == sorted(
+        f"{m}-n3-s{s}" for m in ("mhsa", "ac", "maddpg") for s in (0, 1)
+    )
+    for c in shared:
+        twin = table[c.trains_in.removeprefix("p2-table/")]
+        assert (c.suite, c.n_pursuers, c.seed) == ("scaling", 3, twin.seed)
+        assert (c.config, c.overrides) == (twin.config, twin.overrides)
+        assert c.evaders == table_evaders("scaling", FULL, heldout)
+        assert set(c.evaders) < set(twin.evaders)
+        assert bench.run_dir("/r", c) == cell_dir("/r", twin) != cell_dir("/r", c)
+    others = [c for c in cells if not c.trains_in]
+    assert {c.n_pursuers for c in others} == {5, 8}
+    assert all(bench.run_dir("/r", c) == cell_dir("/r", c) for c in others)
+    assert all(c.overrides["scenario_overrides.n_pursuers"] == c.n_pursuers for c in others)
+
+
+def test_scaling_figure_has_a_point_per_method_and_size(tmp_path):
+    recs = []
+    for n, rates in ((3, (0.9, 1.0, 0.95)), (5, (0.5, 0.7, 0.6))):
+        for seed, r in enumerate(rates):
+            rec = _record("MARL-MHSA", seed, "p2_mhsa", dict.fromkeys(P2_EVADERS, r), n=n,
+                          suite="scaling", conv=1000 * n + seed)  # fmt: skip
+            recs.append(rec)
+    recs.append(_record("AC", 0, "p2_ac", dict.fromkeys(P2_EVADERS, 0.2), n=3, suite="scaling"))
+    success, steps, conv = bench_report.scaling_panels(recs)
+    assert [r["n_pursuers"] for r in success[1]["MARL-MHSA"]] == [3, 5]
+    mean, lo, hi = t_interval([0.5, 0.7, 0.6])
+    five = success[1]["MARL-MHSA"][1]
+    assert (five["value"], five["value_lo"], five["value_hi"]) == (mean, lo, hi)
+    assert success[1]["AC"] == [{"n_pursuers": 3, "value": 0.2, "value_lo": None, "value_hi": None}]
+    assert conv[1]["MARL-MHSA"][0]["value"] == pytest.approx(3001.0)
+    assert steps[0] == "mean success steps vs adversarial"
+    paths = write_outputs(tmp_path, "scaling", QUICK, recs)
+    assert (tmp_path / "scaling.png").stat().st_size > 0 and "scaling.png" in paths
+    assert "![against team size](scaling.png)" in (tmp_path / "report.md").read_text()
 
 
 def test_plan_refuses_bad_input():
@@ -402,6 +447,28 @@ def test_exploit_suite_attacks_the_tables_own_teams(reference):
         log=lambda s: None,
     )  # fmt: skip
     assert again["ran"] == [] and again["skipped"] == ["mappo-s0", "voronoi-s0"]
+
+
+@pytest.mark.slow
+def test_scaling_suite_reads_the_tables_team_at_three_pursuers(reference):
+    table_cell = plan("p2-table", 1, TINY, methods=["MARL-MHSA"])[0]
+    stamp = (cell_dir(reference, table_cell) / "eval.json").stat().st_mtime_ns
+    res = run_bench("scaling", reference, 1, TINY, methods=["MARL-MHSA"], progress=False,
+                    log=lambda s: None)  # fmt: skip
+    assert res["ran"] == ["mhsa-n3-s0", "mhsa-n5-s0", "mhsa-n8-s0"]
+    assert (cell_dir(reference, table_cell) / "eval.json").stat().st_mtime_ns == stamp
+    assert sorted(p.name for p in (reference / "cells" / "scaling" / "mhsa-n3-s0").iterdir()) == [
+        "cell.json"
+    ]  # no second training: the run folder is the table's
+    assert (reference / "cells" / "scaling" / "mhsa-n5-s0" / "eval.json").is_file()
+    rows = list(csv.DictReader((reference / "scaling" / "results.csv").read_text().splitlines()))
+    table = list(csv.DictReader(_csv(reference).decode().splitlines()))
+    three = [r for r in rows if r["n_pursuers"] == "3"]
+    assert [(r["evader"], r["success"]) for r in three] == [
+        (r["evader"], r["success"]) for r in table if r["method"] == "MARL-MHSA"
+    ]
+    assert {r["n_pursuers"] for r in rows} == {"3", "5", "8"}
+    assert (reference / "scaling" / "scaling.png").stat().st_size > 0
 
 
 def test_exploit_plan_defaults_to_the_best_methods_and_voronoi():

@@ -178,6 +178,10 @@ class Cell:
     attack_seeds: tuple[int, ...] = ()
     attack_steps: int | None = None
     attack_episodes: int = 500
+    # a learned cell that is another suite's cell under another name trains (or reads back)
+    # in that cell's run folder, ``DIR/cells/<trains_in>`` (``p2-table/mhsa-s0``): the
+    # scaling suite at the flagship's team size is the p2-table's cell, trained once
+    trains_in: str = ""
 
     @property
     def kind(self) -> str:
@@ -271,6 +275,19 @@ def _scripted_cell(suite: str, team: str, seed: int, ref: Any, evaders: tuple[st
     )
 
 
+def _shared_with_table(cell: Cell, table: dict[str, Cell]) -> Cell:
+    """A scaling cell at the p2-table's own team size is the p2-table's cell (``table``: its
+    cells by key; the same training, the explicit ``n_pursuers`` only restates the
+    default), so it trains in, or reads back, that cell's run folder, evaluated there
+    against the table's evaders (a superset of the scaling suite's); any other cell is
+    returned as it is."""
+    twin = table.get(f"{P2_METHODS[cell.method][0]}-s{cell.seed}")
+    if twin is None or twin.n_pursuers != cell.n_pursuers:
+        return cell
+    return replace(twin, suite=cell.suite, key=cell.key, evaders=cell.evaders,
+                   trains_in=f"{twin.suite}/{twin.key}")  # fmt: skip
+
+
 def table_evaders(suite: str, budget: Budget, heldout: str | Path | None = None) -> tuple[str, ...]:
     """The evaders the cells of a p2 suite are evaluated against: P2's three (``adversarial``,
     ``sampling``, ``flee``) first; for the p2-table at the full budget also the rest of the
@@ -334,16 +351,19 @@ def plan(
         }
         ref = load_experiment(PROTOCOL_CONFIG, budget.overrides.get("p2", {}))
         sizes: tuple[int | None, ...] = SCALING_SIZES if suite == "scaling" else (None,)
+        table: dict[str, Cell] = {}
+        if suite == "scaling":  # the p2-table's cells, which the scaling suite shares
+            learned = [m for m in picked if m in P2_METHODS]
+            table = {c.key: c for c in plan("p2-table", seeds, budget, learned, heldout)}
         for label in picked:
             for n in sizes:
                 for seed in range(seeds):
                     if label in P2_METHODS:
                         slug, config = P2_METHODS[label]
-                        cells.append(
-                            _learned_cell(
-                                suite, label, slug, config, seed, budget, evaders, extra, n
-                            )
+                        cell = _learned_cell(
+                            suite, label, slug, config, seed, budget, evaders, extra, n
                         )
+                        cells.append(_shared_with_table(cell, table))
                     else:
                         cells.append(_scripted_cell(suite, label, seed, ref, evaders))
     else:
@@ -365,16 +385,23 @@ def plan(
 
 
 def cell_dir(root: str | Path, cell: Cell) -> Path:
-    """DIR/cells/<suite>/<key>: the cell's run folder."""
+    """DIR/cells/<suite>/<key>: the cell's folder (its cell.json; its run folder unless the
+    cell trains in another suite's, :func:`run_dir`)."""
     return Path(root) / "cells" / cell.suite / cell.key
+
+
+def run_dir(root: str | Path, cell: Cell) -> Path:
+    """The run folder a learned cell trains in: its own :func:`cell_dir`, or
+    DIR/cells/<trains_in> for a cell shared with another suite."""
+    return Path(root) / "cells" / cell.trains_in if cell.trains_in else cell_dir(root, cell)
 
 
 def _quiet(*_: Any) -> None:
     pass
 
 
-def _evaluate_scripted(cell: Cell, run_dir: Path) -> dict[str, Any]:
-    done = run_dir / "eval.json"
+def _evaluate_scripted(cell: Cell, folder: Path) -> dict[str, Any]:
+    done = folder / "eval.json"
     if done.is_file():
         return json.loads(done.read_text())
     eval_seed = SCRIPTED_EVAL_SEED + 1000 * cell.seed
@@ -410,18 +437,18 @@ def run_cell(cell: Cell, root: str) -> dict[str, Any]:
     ``root``; returns the cell's record (JSON-able: the final evaluation per evader, the
     learning curve, episodes to convergence, wall-clock). Meant for a fresh process."""
     torch.set_num_threads(1)
-    run_dir = cell_dir(root, cell)
     if cell.attack_seeds:
         return _run_exploit_cell(cell, root)
+    folder = run_dir(root, cell)
     if cell.config is None:
-        report = _evaluate_scripted(cell, run_dir)
+        report = _evaluate_scripted(cell, folder)
     else:
         cfg = load_experiment(cell.config, cell.overrides)
-        report = run_phase(cfg, run_dir, progress=False, log=_quiet)
+        report = run_phase(cfg, folder, progress=False, log=_quiet)
     for ev in cell.evaders:
         if "error" in report["evaders"].get(ev, {"error": "not evaluated"}):
             raise BenchError(f"{cell.key}: no evaluation against {ev}: {report['evaders'].get(ev)}")
-    curve = [{k: r[k] for k in CURVE_KEYS if k in r} for r in read_metrics(run_dir)]
+    curve = [{k: r[k] for k in CURVE_KEYS if k in r} for r in read_metrics(folder)]
     return {
         "cell": _plain(asdict(cell)),
         "evaders": {ev: report["evaders"][ev] for ev in cell.evaders},

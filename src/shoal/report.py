@@ -21,7 +21,7 @@ from typing import Any, Protocol
 from scipy import stats
 
 from shoal.checkpoint import atomic_write, write_json
-from shoal.viz import plot_learning_curve
+from shoal.viz import plot_learning_curve, plot_panels
 
 FLAGSHIP = "MARL-MHSA"  # the method P2's claim is about
 P2_VARIANT = "MARL-MHSA (P2)"  # the same method with P2's formulas read literally
@@ -335,6 +335,40 @@ def _curve_lines(curves: list[str]) -> list[str]:
     return lines + [f"![{name}]({name})" for name in curves] + [""]
 
 
+SCALING_FIGURE = "scaling.png"
+
+
+def _interval_row(n: int, values: list[float]) -> dict[str, Any]:
+    mean, lo, hi = t_interval(values) if values else (None, None, None)
+    return {"n_pursuers": n, "value": mean, "value_lo": lo, "value_hi": hi}
+
+
+def scaling_panels(
+    records: list[dict[str, Any]], evader: str = "adversarial"
+) -> list[tuple[str, dict[str, list[dict[str, Any]]]]]:
+    """The scaling figure's data: success rate and mean success steps against ``evader``,
+    and episodes to convergence, per method against team size; each point the mean over
+    seeds with its 95 % t-interval (``value``, ``value_lo``, ``value_hi``; no interval with
+    one seed, None where no seed has a value, e.g. no capture at all)."""
+    groups = _groups(records)
+    panels: list[tuple[str, dict[str, list[dict[str, Any]]]]] = []
+    for label, values in (
+        (f"success rate vs {evader}", lambda rs: _values(rs, evader, "success_rate")),
+        (f"mean success steps vs {evader}", lambda rs: _values(rs, evader, "mean_success_steps")),
+        (
+            "episodes to convergence",
+            lambda rs: [
+                float(r["episodes_to_convergence"]) for r in rs if r["episodes_to_convergence"]
+            ],
+        ),
+    ):
+        curves: dict[str, list[dict[str, Any]]] = {}
+        for (method, n), rs in groups.items():
+            curves.setdefault(method, []).append(_interval_row(n, values(rs)))
+        panels.append((label, curves))
+    return panels
+
+
 def report_scaling(
     budget: BudgetLabel, records: list[dict[str, Any]], curves: list[str], protocol: str
 ) -> str:
@@ -362,7 +396,16 @@ def report_scaling(
             + f" | {_fmt(_values(rs, 'adversarial', 'mean_success_steps'))} | "
             f"{_convergence(rs)} | {_wall(rs)} |"
         )
-    lines.append("")
+    lines += [
+        "",
+        "## Against team size",
+        "",
+        "Success and mean success steps against `adversarial`, and episodes to convergence, "
+        "per method against the number of pursuers: mean over seeds with its 95 % t-interval.",
+        "",
+        f"![against team size]({SCALING_FIGURE})",
+        "",
+    ]
     lines += _curve_lines(curves)
     return "\n".join(lines) + "\n"
 
@@ -685,6 +728,15 @@ def write_outputs(
         )
         curves.append(name)
         paths[name] = str(out / name)
+    if suite == "scaling":
+        plot_panels(
+            scaling_panels(records),
+            out / SCALING_FIGURE,
+            x="n_pursuers",
+            xlabel="pursuers",
+            title=f"scaling ({budget.name} budget): against team size",
+        )
+        paths[SCALING_FIGURE] = str(out / SCALING_FIGURE)
     writer = {"p2-table": report_p2, "scaling": report_scaling, "p1-scripted": report_p1}[suite]
     text = writer(budget, records, curves, protocol)
     atomic_write(out / "report.md", lambda p: p.write_text(text))

@@ -8,7 +8,8 @@
   the robot's command.
 * :func:`plot_learning_curve` (``curves.py``) - success (or any metric) against training
   episodes or wall-clock time, with a shaded interval when the rows carry one; one or several
-  curves.
+  curves; :func:`plot_panels`, side-by-side panels of metrics against one variable (the
+  scaling suite's success, capture steps and episodes to convergence against team size).
 * :func:`render_frame` - one frame of poses [N, 3] as an RGB array [H, W, 3] (what the
   PettingZoo adapter's ``render()`` returns); :class:`FrameRenderer` for many frames.
 * :func:`fish_shape` and the tail's CPG angles (``fish.py``); the shared record protocol
@@ -23,7 +24,7 @@ matplotlib's Agg canvas. Units are SI: m, rad, s, Hz.
 
 from shoal.viz.animation import animate_episode, frame_times
 from shoal.viz.common import Trajectory
-from shoal.viz.curves import plot_crossplay, plot_learning_curve
+from shoal.viz.curves import plot_crossplay, plot_learning_curve, plot_panels
 from shoal.viz.drawing import FrameRenderer, render_frame
 from shoal.viz.fish import (
     EVADER_COLOR,
@@ -45,6 +46,7 @@ __all__ = [
     "frame_times",
     "plot_crossplay",
     "plot_learning_curve",
+    "plot_panels",
     "plot_trajectory",
     "render_frame",
     "robot_colors",

@@ -13,7 +13,7 @@ import numpy as np
 
 from shoal.viz.common import new_figure, save_figure
 
-__all__ = ["plot_crossplay", "plot_learning_curve"]
+__all__ = ["plot_crossplay", "plot_learning_curve", "plot_panels"]
 
 
 def _interval(rows: Sequence[Mapping[str, Any]], y: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -122,4 +122,61 @@ def plot_crossplay(
     fig.colorbar(im, ax=ax, label="capture rate")
     if title:
         ax.set_title(title)
+    return save_figure(fig, path, dpi, bbox_inches="tight")
+
+
+def plot_panels(
+    panels: Sequence[tuple[str, Mapping[str, Sequence[Mapping[str, Any]]]]],
+    path: str | Path,
+    x: str,
+    y: str = "value",
+    xlabel: str | None = None,
+    title: str | None = None,
+    dpi: int = 120,
+) -> Path:
+    """Save side-by-side panels of ``y`` against ``x`` (e.g. a metric against team size) as a
+    PNG and return its path.
+
+    panels: (y-axis label, {curve name: rows}) per panel; each row a dict with ``x``, ``y``
+    and, for an error bar, ``{y}_lo`` and ``{y}_hi`` (a row without them gets none).
+    Rows whose ``y`` is None are skipped; x ticks are the x values that occur. A panel
+    whose label contains "rate" gets y limits [0, 1]. Raises ValueError when no panel has a
+    point.
+    """
+    if not panels or not any(
+        r.get(y) is not None for _, curves in panels for rs in curves.values() for r in rs
+    ):
+        raise ValueError(f"no points to plot: no row has {y!r}")
+    fig = new_figure((4.2 * len(panels), 3.8))
+    names = list(dict.fromkeys(name for _, curves in panels for name in curves))
+    for k, (label, curves) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), k + 1)
+        ticks: set[float] = set()
+        for name, rs in curves.items():
+            keep = sorted((r for r in rs if r.get(y) is not None), key=lambda r: float(r[x]))
+            if not keep:
+                continue
+            xs = np.array([float(r[x]) for r in keep])
+            ys = np.array([float(r[y]) for r in keep])
+            ticks.update(xs.tolist())
+            color = f"C{names.index(name) % 10}"
+
+            # a point without an interval (one seed) gets no bar
+            lo, hi = (
+                np.array([float(r[y] if r.get(k) is None else r[k]) for r in keep])
+                for k in (f"{y}_lo", f"{y}_hi")
+            )
+            err = np.stack([ys - lo, hi - ys]).clip(min=0.0)
+            ax.errorbar(xs, ys, yerr=err, fmt="-o", color=color, ms=4, lw=1.8, capsize=3,
+                        label=name)  # fmt: skip
+        ax.set_xticks(sorted(ticks))
+        ax.set_xlabel(xlabel or x)
+        ax.set_ylabel(label)
+        if "rate" in label:
+            ax.set_ylim(-0.02, 1.02)
+        ax.grid(True, alpha=0.3)
+        if k == 0:
+            ax.legend(fontsize=9, loc="best")
+    if title:
+        fig.suptitle(title)
     return save_figure(fig, path, dpi, bbox_inches="tight")
