@@ -409,6 +409,31 @@ def test_a_killed_cell_resumes_from_its_checkpoint(reference, tmp_path):
     assert not list((run / "checkpoints").glob("*.tmp"))
 
 
+def test_report_only_writes_the_finished_cells_and_names_the_rest(reference, tmp_path, capsys):
+    out = tmp_path / "partial"
+    shutil.copytree(reference, out)
+    three = [*TWO, "QMIX"]
+    res = run_bench("p2-table", out, 1, TINY, methods=three, report_only=True, progress=False,
+                    log=lambda s: None)  # fmt: skip
+    assert (res["ran"], res["skipped"], res["missing"]) == (
+        [],
+        ["mhsa-s0", "mappo-s0"],
+        ["qmix-s0"],
+    )
+    assert not cell_dir(out, plan("p2-table", 1, TINY, methods=["QMIX"])[0]).exists()
+    assert _csv(out) == _csv(reference)  # the finished cells' rows, bitwise
+    report = (out / "p2-table" / "report.md").read_text()
+    assert "**Partial**: 2 of 3 cells finished; not yet: qmix-s0 (" in report
+    assert "Partial" not in (reference / "p2-table" / "report.md").read_text()
+    with pytest.raises(BenchError, match="no finished p2-table cell"):
+        run_bench("p2-table", tmp_path / "none", 1, TINY, methods=TWO, report_only=True,
+                  progress=False, log=lambda s: None)  # fmt: skip
+    # the command line: the same, one line for an empty folder
+    args = ["bench", "--suite", "p2-table", "--budget", "quick", "--seeds", "1", "--report-only"]
+    assert main([*args, "--out", str(tmp_path / "none")]) != 0
+    assert "no finished p2-table cell" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_exploit_suite_attacks_the_tables_own_teams(reference):
     # p2-exploit reuses the p2-table's trained cell (no retraining), attacks it and the

@@ -676,10 +676,16 @@ def run_bench(
     progress: bool = True,
     log: Callable[[str], None] = print,
     heldout: str | Path | None = None,
+    report_only: bool = False,
 ) -> dict[str, Any]:
     """Run (or continue) ``suite`` into ``out`` and write its outputs; returns a summary
-    {"ran": [keys], "skipped": [keys], "outputs": {name: path}}. BenchError if some cells
-    failed (the others are kept), :class:`~shoal.train.selfplay.Interrupted` on Ctrl-C."""
+    {"ran": [keys], "skipped": [keys], "missing": [keys], "outputs": {name: path}}.
+    BenchError if some cells failed (the others are kept),
+    :class:`~shoal.train.selfplay.Interrupted` on Ctrl-C.
+
+    ``report_only``: run nothing; write the outputs of the cells finished so far (a long
+    suite's partial tables, each report saying which cells are missing). BenchError when
+    none has finished."""
     budget = BUDGETS[budget] if isinstance(budget, str) else budget
     if backend not in BACKENDS:
         raise BenchError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
@@ -696,6 +702,20 @@ def run_bench(
             records[c.key] = saved
     todo = [c for c in cells if c.key not in records]
     skipped = [c.key for c in cells if c.key in records]
+    if report_only:
+        if not records:
+            raise BenchError(f"--report-only: no finished {suite} cell in {root} yet")
+        missing = [c.key for c in todo]
+        outputs = write_outputs(
+            root / suite,
+            suite,
+            budget,
+            [records[c.key] for c in cells if c.key in records],
+            PROTOCOL_CONFIG,
+            missing,
+        )
+        log(f"bench {suite}: the outputs of {len(skipped)} of {len(cells)} cells -> {root}")
+        return {"ran": [], "skipped": skipped, "missing": missing, "outputs": outputs}
     log(
         f"bench {suite} ({budget.name} budget, {seeds} seed(s), {backend}): {len(cells)} cells, "
         f"{len(skipped)} done already, {len(todo)} to run -> {root}"
@@ -740,7 +760,7 @@ def run_bench(
     outputs = write_outputs(
         root / suite, suite, budget, [records[c.key] for c in cells], PROTOCOL_CONFIG
     )
-    return {"ran": [c.key for c in todo], "skipped": skipped, "outputs": outputs}
+    return {"ran": [c.key for c in todo], "skipped": skipped, "missing": [], "outputs": outputs}
 
 
 __all__ = [

@@ -744,6 +744,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             methods=methods,
             jobs=args.jobs,
             heldout=args.heldout,
+            report_only=args.report_only,
         )
     except Interrupted as exc:
         print(f"interrupted in {exc}; continue with the same command (it resumes)")
@@ -751,6 +752,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     except (BadInput, BenchError, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
         return _fail(_one_line(exc))
     print(f"{len(res['ran'])} cell(s) run, {len(res['skipped'])} already done")
+    if res["missing"]:
+        print(f"partial outputs: {len(res['missing'])} cell(s) not finished yet")
     for name, path in res["outputs"].items():
         print(f"  {name:<22} {path}")
     return 0
@@ -1494,6 +1497,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--heldout",
         help="a folder of held-out evader actor files (*.pt) every p2 cell is also evaluated "
         "against (e.g. benchmarks/heldout_evaders)",
+    )
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: write the tables of the cells finished so far (partial, marked so)",
     )
     p.add_argument("--out", required=True, help="bench folder (rerun to resume)")
     p.set_defaults(func=cmd_bench)

@@ -15,6 +15,7 @@ import csv
 import json
 import math
 import re
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -651,10 +652,23 @@ def report_exploit(budget: BudgetLabel, records: list[dict[str, Any]], curve_png
     return "\n".join(lines)
 
 
+def _with_missing(text: str, missing: Sequence[str], total: int) -> str:
+    """The report's text with, under its title, the line that says it is partial."""
+    if not missing:
+        return text
+    title, _, rest = text.partition("\n\n")
+    note = (
+        f"**Partial**: {total - len(missing)} of {total} cells finished; not yet: "
+        f"{', '.join(missing)} (the tables below cover the finished cells only)."
+    )
+    return f"{title}\n\n{note}\n\n{rest}"
+
+
 def write_exploit_outputs(
-    out: Path, budget: BudgetLabel, records: list[dict[str, Any]]
+    out: Path, budget: BudgetLabel, records: list[dict[str, Any]], missing: Sequence[str] = ()
 ) -> dict[str, str]:
-    """results.csv, report.md and exploit_curves.png of the p2-exploit suite."""
+    """results.csv, report.md and exploit_curves.png of the p2-exploit suite (``missing``:
+    the keys of the planned cells not finished yet, named in the report)."""
     out.mkdir(parents=True, exist_ok=True)
     rows = exploit_rows(records, budget.name)
     fields = EXPLOIT_FIELDS + [f"capture_at_{b}" for b in _exploit_budgets(records)]
@@ -673,7 +687,11 @@ def write_exploit_outputs(
         title=f"p2-exploit ({budget.name} budget): capture vs the attacker's budget",
         xlabel="best response's training (million env steps)",
     )
-    text = report_exploit(budget, records, "exploit_curves.png")
+    text = _with_missing(
+        report_exploit(budget, records, "exploit_curves.png"),
+        list(missing),
+        len(records) + len(missing),
+    )
     atomic_write(out / "report.md", lambda p: p.write_text(text))
     return {
         "results.csv": str(out / "results.csv"),
@@ -688,12 +706,14 @@ def write_outputs(
     budget: BudgetLabel,
     records: list[dict[str, Any]],
     protocol: str = "p2_mhsa",
+    missing: Sequence[str] = (),
 ) -> dict[str, str]:
     """results.csv, timings.csv, report.md, learning-curve PNGs and marl_eval.json of
     ``suite``'s cell ``records`` in ``out`` (``protocol``: the config whose evader pool the
-    p2 cells trained against, named in the report); returns name -> path."""
+    p2 cells trained against, named in the report; ``missing``: the keys of the planned
+    cells not finished yet, which the report names as such); returns name -> path."""
     if suite == "p2-exploit":
-        return write_exploit_outputs(out, budget, records)
+        return write_exploit_outputs(out, budget, records, missing)
     out.mkdir(parents=True, exist_ok=True)
     paths: dict[str, str] = {}
     _write_csv(out / "results.csv", RESULT_FIELDS, result_rows(records, budget.name))
@@ -738,7 +758,9 @@ def write_outputs(
         )
         paths[SCALING_FIGURE] = str(out / SCALING_FIGURE)
     writer = {"p2-table": report_p2, "scaling": report_scaling, "p1-scripted": report_p1}[suite]
-    text = writer(budget, records, curves, protocol)
+    text = _with_missing(
+        writer(budget, records, curves, protocol), list(missing), len(records) + len(missing)
+    )
     atomic_write(out / "report.md", lambda p: p.write_text(text))
     paths["report.md"] = str(out / "report.md")
     data = marl_eval_data(suite, budget.name, records)
