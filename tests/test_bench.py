@@ -506,7 +506,13 @@ def test_exploit_plan_defaults_to_the_best_methods_and_voronoi():
         assert (c.config, c.overrides, c.team) == (
             table[c.key].config, table[c.key].overrides, table[c.key].team
         )  # fmt: skip
-        assert c.attack_seeds == (101, 102) and c.attack_steps == QUICK.attack_steps
+        assert c.attack_steps == QUICK.attack_steps
+    # a learned team's seeds are different teams, each attacked by 101 and 102; a scripted
+    # team is the same team at every seed, so its seeds get other attackers (a copy of seed
+    # 0's attacks would be the same evader, bitwise)
+    seeds = {(c.method, c.seed): c.attack_seeds for c in cells}
+    assert seeds[("MAPPO", 0)] == seeds[("MAPPO", 1)] == (101, 102)
+    assert (seeds[("voronoi", 0)], seeds[("voronoi", 1)]) == ((101, 102), (1101, 1102))
     assert plan("p2-exploit", 1, FULL)[0].attack_steps == 1_600_000
 
 

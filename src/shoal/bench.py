@@ -84,7 +84,8 @@ P2_METHODS = {  # row label -> (folder slug, experiment config)
 }
 P2_SCRIPTED = ("voronoi", "pronav")
 # p2-exploit: the methods attacked by default (the flagship method, the two best of the full
-# table, the scripted reference) and the attackers' seeds (the budget sets their length)
+# table, the scripted reference) and the attackers' seeds (the budget sets their length;
+# exploit_attack_seeds moves them per seed of a scripted team)
 EXPLOIT_DEFAULT = ("MARL-MHSA", "MAPPO", "QMIX", "voronoi")
 EXPLOIT_ATTACK_SEEDS = (101, 102)
 QUICK_POOL = ("adversarial", "sampling", "flee")  # the quick budget's training pool
@@ -275,6 +276,16 @@ def _scripted_cell(suite: str, team: str, seed: int, ref: Any, evaders: tuple[st
     )
 
 
+def exploit_attack_seeds(cell: Cell) -> tuple[int, ...]:
+    """The attackers' seeds of a p2-exploit cell: 101 and 102 for every seed of a learned
+    team (each team seed is another team). A scripted team is one deterministic team whatever
+    its seed, so its seed s moves the attackers instead (101 + 1000 s, 102 + 1000 s): its
+    seeds are 2 x seeds distinct attacks, not copies of seed 0's."""
+    if cell.config is not None:
+        return EXPLOIT_ATTACK_SEEDS
+    return tuple(a + 1000 * cell.seed for a in EXPLOIT_ATTACK_SEEDS)
+
+
 def _shared_with_table(cell: Cell, table: dict[str, Cell]) -> Cell:
     """A scaling cell at the p2-table's own team size is the p2-table's cell (``table``: its
     cells by key; the same training, the explicit ``n_pursuers`` only restates the
@@ -327,7 +338,7 @@ def plan(
             replace(
                 c,
                 suite=suite,
-                attack_seeds=EXPLOIT_ATTACK_SEEDS,
+                attack_seeds=exploit_attack_seeds(c),
                 attack_steps=budget.attack_steps,
                 attack_episodes=budget.attack_episodes,
             )
