@@ -139,7 +139,8 @@ def plot_panels(
 
     panels: (y-axis label, {curve name: rows}) per panel; each row a dict with ``x``, ``y``
     and, for an error bar, ``{y}_lo`` and ``{y}_hi`` (a row without them gets none).
-    Rows whose ``y`` is None are skipped; x ticks are the x values that occur. A panel
+    Rows whose ``y`` is None are skipped; x ticks are the x values that occur, the curves
+    drawn a little apart around them (a dodge of 0.08 per curve). A panel
     whose label contains "rate" gets y limits [0, 1]. Raises ValueError when no panel has a
     point.
     """
@@ -147,8 +148,11 @@ def plot_panels(
         r.get(y) is not None for _, curves in panels for rs in curves.values() for r in rs
     ):
         raise ValueError(f"no points to plot: no row has {y!r}")
-    fig = new_figure((4.2 * len(panels), 3.8))
+    fig = new_figure((4.6 * len(panels), 3.8))
+    fig.subplots_adjust(wspace=0.38)
     names = list(dict.fromkeys(name for _, curves in panels for name in curves))
+    # curves side by side at each x (a small dodge), so equal values stay readable
+    dodge = {name: 0.08 * (k - (len(names) - 1) / 2) for k, name in enumerate(names)}
     for k, (label, curves) in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), k + 1)
         ticks: set[float] = set()
@@ -167,8 +171,10 @@ def plot_panels(
                 for k in (f"{y}_lo", f"{y}_hi")
             )
             err = np.stack([ys - lo, hi - ys]).clip(min=0.0)
-            ax.errorbar(xs, ys, yerr=err, fmt="-o", color=color, ms=4, lw=1.8, capsize=3,
-                        label=name)  # fmt: skip
+            ax.errorbar(
+                xs + dodge[name], ys, yerr=err, fmt="-o", color=color, ms=4, lw=1.8, capsize=3,
+                label=name,
+            )  # fmt: skip
         ax.set_xticks(sorted(ticks))
         ax.set_xlabel(xlabel or x)
         ax.set_ylabel(label)
