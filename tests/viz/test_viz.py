@@ -24,6 +24,7 @@ from shoal.viz import (
     fish_shape,
     frame_times,
     plot_learning_curve,
+    plot_panels,
     plot_trajectory,
     tail_angles,
     tail_commands,
@@ -291,6 +292,24 @@ def test_learning_curves(tmp_path):
         plot_learning_curve([], tmp_path / "none.png")
     with pytest.raises(ValueError, match="no learning-curve points"):
         plot_learning_curve({"a": [{"episodes": 1}]}, tmp_path / "none.png")
+
+
+def test_panels_against_one_variable(tmp_path):
+    def row(n, v, half=None):
+        lo, hi = (None, None) if half is None else (v - half, v + half)
+        return {"n_pursuers": n, "value": v, "value_lo": lo, "value_hi": hi}
+
+    panels = [
+        ("success rate vs adversarial", {"A": [row(5, 0.8, 0.1), row(3, 0.9, 0.05)],
+                                         "B": [row(3, 0.7)]}),  # one seed: no interval
+        ("episodes to convergence", {"A": [row(3, 3000.0, 500.0), row(5, None)]}),
+    ]  # fmt: skip
+    out = plot_panels(panels, tmp_path / "p.png", x="n_pursuers", xlabel="pursuers")
+    assert out.exists() and out.stat().st_size > 10_000
+    with Image.open(out) as im:
+        assert im.size[0] > 1.8 * im.size[1]  # two panels side by side
+    with pytest.raises(ValueError, match="no points"):
+        plot_panels([("x", {"A": [row(3, None)]})], tmp_path / "none.png", x="n_pursuers")
 
 
 # --------------------------------------------------------------------------------------------
