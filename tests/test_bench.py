@@ -75,6 +75,7 @@ def test_p2_table_plan_follows_p2s_protocol():
     assert {c.method for c in learned} == {
         "MARL-MHSA",
         "MARL-MHSA (P2)",
+        "MARL-MHSA (co-trained)",
         "AC",
         "MAPPO",
         "QMIX",
@@ -96,15 +97,20 @@ def test_p2_table_plan_follows_p2s_protocol():
         )
         assert cfg.train.total_episodes == 300 and cfg.train.time_limit_s is None
     assert all(c.evaders == P2_EVADERS and c.n_pursuers == 3 for c in cells)
-    # the full budget: every learned cell trains as many episodes as the flagship, untimed
+    # the full budget: every learned cell trains as many episodes as the flagship, untimed;
+    # the co-trained recipe its own (it meets the pool in the other half of its episodes)
     episodes = load_experiment("p2_mhsa").train.total_episodes
     pool = load_experiment("p2_mhsa").evader  # the flagship config's pool, read, not copied
+    cotrain = load_experiment("p2_mhsa_cotrain").train
     for c in plan("p2-table", seeds=1, budget=FULL):
         if c.kind == "learned":
             cfg = load_experiment(c.config, c.overrides)
             assert cfg.evader == pool, c.key
-            assert cfg.train.total_episodes == episodes, c.key
+            live = c.config == "p2_mhsa_cotrain"
+            assert cfg.train.total_episodes == (cotrain.total_episodes if live else episodes)
+            assert cfg.train.live_opponent == (cotrain.live_opponent if live else None), c.key
             assert cfg.train.time_limit_s is None, c.key
+    assert cotrain.total_episodes * (1 - cotrain.live_share) == episodes
 
 
 def test_full_table_meets_every_shipped_and_held_out_evader(tmp_path):
@@ -499,7 +505,9 @@ def test_scaling_suite_reads_the_tables_team_at_three_pursuers(reference):
 def test_exploit_plan_defaults_to_the_best_methods_and_voronoi():
     cells = plan("p2-exploit", 2, QUICK)
     assert [(c.method, c.seed) for c in cells] == [
-        (m, s) for m in ("MARL-MHSA", "MAPPO", "QMIX", "voronoi") for s in (0, 1)
+        (m, s)
+        for m in ("MARL-MHSA", "MARL-MHSA (co-trained)", "MAPPO", "QMIX", "voronoi")
+        for s in (0, 1)
     ]
     table = {c.key: c for c in plan("p2-table", 2, QUICK)}
     for c in cells:  # the same team as the table's cell, then attacked

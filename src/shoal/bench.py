@@ -2,18 +2,20 @@
 
 Suites
 ------
-* ``p2-table``: P2's table. MARL-MHSA, AC (no attention), MAPPO, QMIX, COMA and MADDPG on p2
+* ``p2-table``: P2's table. MARL-MHSA (as ours, as P2 writes it, and co-trained with a live
+  attacker), AC (no attention), MAPPO, QMIX, COMA and MADDPG on p2
   (discrete actions: every one of them learns them; MADDPG through Gumbel-softmax), each trained
   with P2's protocol, against the adversarial evader pool of ``configs/experiments/p2_mhsa.yaml``
   (read from that config), and evaluated against ``adversarial``, ``sampling`` and ``flee``;
   the scripted ``voronoi`` and ``pronav`` teams are reference rows (evaluated, not trained).
 * ``scaling``: MARL-MHSA, AC and MADDPG at 3, 5 and 8 pursuers, the same protocol.
 * ``p2-exploit``: exploitability as a curve for the p2-table's teams (by default MARL-MHSA,
-  MAPPO, QMIX and the scripted ``voronoi``): each team seed's trained cell (the p2-table's own
-  run folder, ``DIR/cells/p2-table/<method>-s<seed>``, trained here if the table has not yet)
-  is attacked by fresh best-response evaders (two attacker seeds, MARL-MHSA, the ``shoal
-  exploit`` budget: 1.6M env steps at ``full``), and the report gives the capture rate at
-  0.4M / 0.8M / 1.6M attacker steps (the worst attacker per team seed, mean over seeds).
+  co-trained MARL-MHSA, MAPPO, QMIX and the scripted ``voronoi``): each team seed's trained
+  cell (the p2-table's own run folder, ``DIR/cells/p2-table/<method>-s<seed>``, trained here
+  if the table has not yet) is attacked by fresh best-response evaders (two attacker seeds,
+  MARL-MHSA, the ``shoal exploit`` budget: 1.6M env steps at ``full``), and the report gives
+  the capture rate at 0.4M / 0.8M / 1.6M attacker steps (the worst attacker per team seed,
+  mean over seeds).
 * ``p1-scripted``: the learned p1 teams (``p1_maddpg``, ``p1_mappo``) and every scripted
   pursuer team against every scripted evader on p1: capture rate, capture time and the
   learned teams' capture-time reduction (P1 claims 30 %).
@@ -76,6 +78,8 @@ P2_EVADERS = ("adversarial", "sampling", "flee")
 P2_METHODS = {  # row label -> (folder slug, experiment config)
     "MARL-MHSA": ("mhsa", "p2_mhsa"),
     "MARL-MHSA (P2)": ("mhsa-p2", "p2_mhsa_p2"),  # P2's formulas read literally
+    # the robust recipe: the flagship's with a live attacker co-trained inside its pool
+    "MARL-MHSA (co-trained)": ("mhsa-cotrain", "p2_mhsa_cotrain"),
     "AC": ("ac", "p2_ac"),
     "MAPPO": ("mappo", "p2_mappo"),
     "QMIX": ("qmix", "p2_qmix"),
@@ -83,10 +87,11 @@ P2_METHODS = {  # row label -> (folder slug, experiment config)
     "MADDPG": ("maddpg", "p2_maddpg"),
 }
 P2_SCRIPTED = ("voronoi", "pronav")
-# p2-exploit: the methods attacked by default (the flagship method, the two best of the full
-# table, the scripted reference) and the attackers' seeds (the budget sets their length;
-# exploit_attack_seeds moves them per seed of a scripted team)
-EXPLOIT_DEFAULT = ("MARL-MHSA", "MAPPO", "QMIX", "voronoi")
+# p2-exploit: the methods attacked by default (the flagship method pool-trained and
+# co-trained, the two best of the full table, the scripted reference) and the attackers'
+# seeds (the budget sets their length; exploit_attack_seeds moves them per seed of a
+# scripted team)
+EXPLOIT_DEFAULT = ("MARL-MHSA", "MARL-MHSA (co-trained)", "MAPPO", "QMIX", "voronoi")
 EXPLOIT_ATTACK_SEEDS = (101, 102)
 QUICK_POOL = ("adversarial", "sampling", "flee")  # the quick budget's training pool
 SCALING_METHODS = ("MARL-MHSA", "AC", "MADDPG")
@@ -360,6 +365,15 @@ def plan(
             "scenario_overrides.distance_term": flagship_scenario.reward.distance_term,
             "train.total_episodes": protocol.train.total_episodes,
         }
+        # a co-trained recipe (a live attacker inside the pool) keeps its own episode budget:
+        # it meets the pool in the other share of its episodes
+        own = {
+            config: extra
+            if load_experiment(config).train.live_opponent is None
+            else {k: v for k, v in extra.items() if k != "train.total_episodes"}
+            for label, (_, config) in P2_METHODS.items()
+            if label in picked
+        }
         ref = load_experiment(PROTOCOL_CONFIG, budget.overrides.get("p2", {}))
         sizes: tuple[int | None, ...] = SCALING_SIZES if suite == "scaling" else (None,)
         table: dict[str, Cell] = {}
@@ -372,7 +386,7 @@ def plan(
                     if label in P2_METHODS:
                         slug, config = P2_METHODS[label]
                         cell = _learned_cell(
-                            suite, label, slug, config, seed, budget, evaders, extra, n
+                            suite, label, slug, config, seed, budget, evaders, own[config], n
                         )
                         cells.append(_shared_with_table(cell, table))
                     else:

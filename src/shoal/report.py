@@ -26,6 +26,7 @@ from shoal.viz import plot_learning_curve, plot_panels
 
 FLAGSHIP = "MARL-MHSA"  # the method P2's claim is about
 P2_VARIANT = "MARL-MHSA (P2)"  # the same method with P2's formulas read literally
+COTRAIN_VARIANT = "MARL-MHSA (co-trained)"  # ours, with a live attacker in the pool
 # P2's own table (paper-marl-mhsa-pursuit, the comparison table): success %, avg success
 # steps, training episodes to convergence, from P2's simulator (reference, not our result).
 P2_REPORTED = {
@@ -287,9 +288,11 @@ def _every_evader_table(
 
 def _claim(groups: dict[tuple[str, int], list[dict[str, Any]]]) -> str:
     """P2's claim (MARL-MHSA above every learned baseline, intervals not overlapping) for the
-    flagship and, when the suite ran it, for MARL-MHSA as P2 writes it (the variants of
-    MARL-MHSA are not each other's baselines)."""
-    variants = [m for m in (FLAGSHIP, P2_VARIANT) if any(k == m for k, _ in groups)]
+    flagship and, when the suite ran them, for MARL-MHSA as P2 writes it and co-trained (the
+    variants of MARL-MHSA are not each other's baselines)."""
+    variants = [
+        m for m in (FLAGSHIP, P2_VARIANT, COTRAIN_VARIANT) if any(k == m for k, _ in groups)
+    ]
     parts = [_claim_for(groups, m) for m in variants] or [_claim_for(groups, FLAGSHIP)]
     return " ".join(parts)
 
