@@ -431,6 +431,13 @@ def test_report_only_writes_the_finished_cells_and_names_the_rest(reference, tmp
     report = (out / "p2-table" / "report.md").read_text()
     assert "**Partial**: 2 of 3 cells finished; not yet: qmix-s0 (" in report
     assert "Partial" not in (reference / "p2-table" / "report.md").read_text()
+    # the scaling suite's 3-pursuer cell is the table's: read back, the others missing
+    res = run_bench("scaling", out, 1, TINY, methods=["MARL-MHSA"], report_only=True,
+                    progress=False, log=lambda s: None)  # fmt: skip
+    assert (res["skipped"], res["missing"]) == (["mhsa-n3-s0"], ["mhsa-n5-s0", "mhsa-n8-s0"])
+    assert not (out / "cells" / "scaling" / "mhsa-n5-s0").exists()
+    rows = list(csv.DictReader((out / "scaling" / "results.csv").read_text().splitlines()))
+    assert {r["n_pursuers"] for r in rows} == {"3"}
     with pytest.raises(BenchError, match="no finished p2-table cell"):
         run_bench("p2-table", tmp_path / "none", 1, TINY, methods=TWO, report_only=True,
                   progress=False, log=lambda s: None)  # fmt: skip

@@ -728,6 +728,12 @@ def run_bench(
     todo = [c for c in cells if c.key not in records]
     skipped = [c.key for c in cells if c.key in records]
     if report_only:
+        for c in todo:  # a shared cell whose run has finished is read back, not trained
+            if c.trains_in and (run_dir(root, c) / "eval.json").is_file():
+                records[c.key] = run_cell(c, str(root))
+                write_json(cell_dir(root, c) / "cell.json", records[c.key], indent=1)
+        todo = [c for c in cells if c.key not in records]
+        skipped = [c.key for c in cells if c.key in records]
         if not records:
             raise BenchError(f"--report-only: no finished {suite} cell in {root} yet")
         missing = [c.key for c in todo]
