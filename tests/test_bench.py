@@ -186,7 +186,7 @@ def test_scaling_figure_has_a_point_per_method_and_size(tmp_path):
     for n, rates in ((3, (0.9, 1.0, 0.95)), (5, (0.5, 0.7, 0.6))):
         for seed, r in enumerate(rates):
             rec = _record("MARL-MHSA", seed, "p2_mhsa", dict.fromkeys(P2_EVADERS, r), n=n,
-                          suite="scaling", conv=1000 * n + seed)  # fmt: skip
+                          suite="scaling", conv=1000 * n + seed, steps=10.0 * n + seed)  # fmt: skip
             recs.append(rec)
     recs.append(_record("AC", 0, "p2_ac", dict.fromkeys(P2_EVADERS, 0.2), n=3, suite="scaling"))
     success, steps, conv = bench_report.scaling_panels(recs)
@@ -197,6 +197,7 @@ def test_scaling_figure_has_a_point_per_method_and_size(tmp_path):
     assert success[1]["AC"] == [{"n_pursuers": 3, "value": 0.2, "value_lo": None, "value_hi": None}]
     assert conv[1]["MARL-MHSA"][0]["value"] == pytest.approx(3001.0)
     assert steps[0] == "mean success steps vs adversarial"
+    assert [r["value"] for r in steps[1]["MARL-MHSA"]] == [pytest.approx(31.0), pytest.approx(51.0)]
     paths = write_outputs(tmp_path, "scaling", QUICK, recs)
     assert (tmp_path / "scaling.png").stat().st_size > 0 and "scaling.png" in paths
     assert "![against team size](scaling.png)" in (tmp_path / "report.md").read_text()
