@@ -477,6 +477,7 @@ def test_exploit_suite_attacks_the_tables_own_teams(reference):
     report = (out / "report.md").read_text()
     assert "| MAPPO | 1 |" in report and "| voronoi | 1 |" in report
     assert (out / "exploit_curves.png").stat().st_size > 0
+    assert (out / "exploit_curves_all.png").stat().st_size > 0
     for seed in (101, 102):
         attack = cell_dir(reference, plan("p2-exploit", 1, TINY_ATTACK, ["MAPPO"])[0])
         assert (attack / f"attack-s{seed}" / "exploit.json").is_file()
@@ -508,6 +509,26 @@ def test_scaling_suite_reads_the_tables_team_at_three_pursuers(reference):
     ]
     assert {r["n_pursuers"] for r in rows} == {"3", "5", "8"}
     assert (reference / "scaling" / "scaling.png").stat().st_size > 0
+
+
+def test_worst_attack_curves_interpolate_take_the_worst_and_average():
+    def attack(points):  # (million steps, capture) -> an attack's curve
+        return {"curve": [{"env_steps": m * 1e6, "success_rate": c} for m, c in points]}
+
+    def rec(seed, *attacks):
+        return {"cell": {"method": "T", "n_pursuers": 3, "seed": seed}, "attacks": list(attacks)}
+
+    records = [
+        rec(0, attack([(0.0, 1.0), (0.2, 0.6)]), attack([(0.0, 1.0), (0.1, 0.5), (0.3, 0.5)])),
+        rec(1, attack([(0.0, 1.0), (0.2, 1.0)]), attack([(0.0, 0.8), (0.2, 0.8)])),
+    ]
+    (rows,) = bench_report.worst_attack_curves(records, step_m=0.1).values()
+    assert [r["env_steps_m"] for r in rows] == pytest.approx([0.0, 0.1, 0.2])  # the shortest
+    # seed 0's worst: min(1.0, 1.0), min(0.8, 0.5), min(0.6, 0.5); seed 1's: 0.8 throughout
+    assert [r["success_rate"] for r in rows] == pytest.approx([0.9, 0.65, 0.65])
+    _, lo, hi = t_interval([0.5, 0.8])
+    assert (rows[1]["success_rate_lo"], rows[1]["success_rate_hi"]) == (0.0, 1.0)  # clipped
+    assert lo < 0.0 and hi > 1.0
 
 
 def test_exploit_plan_defaults_to_the_best_methods_and_voronoi():

@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
+import numpy as np
 from scipy import stats
 
 from shoal.checkpoint import atomic_write, write_json
@@ -651,7 +652,16 @@ def report_exploit(budget: BudgetLabel, records: list[dict[str, Any]], curve_png
             + f" | {_first_below(rs, '90')} | {_first_below(rs, '50')} | "
             + f"{sum(walls) / max(len(walls), 1):.0f} |"
         )
-    lines += ["", f"![capture against the attacker's budget]({curve_png})", ""]
+    lines += [
+        "",
+        "Capture against the worst attacker as the attackers train (mean over team seeds, "
+        "95 % t-band), and every attack's curve:",
+        "",
+        f"![capture against the attacker's budget]({curve_png})",
+        "",
+        "![every attack](exploit_curves_all.png)",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -667,28 +677,85 @@ def _with_missing(text: str, missing: Sequence[str], total: int) -> str:
     return f"{title}\n\n{note}\n\n{rest}"
 
 
+def worst_attack_curves(
+    records: list[dict[str, Any]], step_m: float = 0.05
+) -> dict[str, list[dict[str, float]]]:
+    """Team -> its capture rate against its worst attacker as the attackers train: every
+    attack's curve interpolated onto a common grid of attacker budgets (every ``step_m``
+    million env steps, up to the shortest attack), the minimum over each team seed's attacks,
+    then the mean over team seeds with a 95 % t-band (``success_rate_lo/hi``; none with one
+    seed). Rows: ``env_steps_m``, ``success_rate`` and the band."""
+    out: dict[str, list[dict[str, float]]] = {}
+    for (method, _), rs in _groups(records).items():
+        attacks = [[a["curve"] for a in r["attacks"] if a["curve"]] for r in rs]
+        attacks = [seed for seed in attacks if seed]
+        if not attacks:
+            continue
+        end = min(c[-1]["env_steps"] for seed in attacks for c in seed) / 1e6
+        grid = np.arange(0.0, end + 1e-9, step_m)
+        worst = []
+        for seed in attacks:
+            each = [
+                np.interp(
+                    grid,
+                    [p["env_steps"] / 1e6 for p in c],
+                    [p["success_rate"] for p in c],
+                )
+                for c in seed
+            ]
+            worst.append(np.min(each, axis=0))
+        rows = []
+        for i, x in enumerate(grid):
+            mean, lo, hi = t_interval([float(w[i]) for w in worst])
+            row = {"env_steps_m": float(x), "success_rate": mean}
+            if lo is not None and hi is not None:
+                row.update(success_rate_lo=max(0.0, lo), success_rate_hi=min(1.0, hi))
+            rows.append(row)
+        out[method] = rows
+    return out
+
+
 def write_exploit_outputs(
     out: Path, budget: BudgetLabel, records: list[dict[str, Any]], missing: Sequence[str] = ()
 ) -> dict[str, str]:
-    """results.csv, report.md and exploit_curves.png of the p2-exploit suite (``missing``:
-    the keys of the planned cells not finished yet, named in the report)."""
+    """results.csv, report.md, exploit_curves.png (per team: the mean over team seeds of the
+    capture against the worst attacker, with its t-band) and exploit_curves_all.png (every
+    attack's curve, one panel per team) of the p2-exploit suite (``missing``: the keys of
+    the planned cells not finished yet, named in the report)."""
     out.mkdir(parents=True, exist_ok=True)
     rows = exploit_rows(records, budget.name)
     fields = EXPLOIT_FIELDS + [f"capture_at_{b}" for b in _exploit_budgets(records)]
     _write_csv(out / "results.csv", fields, rows)
-    curves = {
-        f"{r['cell']['method']} s{r['cell']['seed']} a{a['seed']}": [
-            {**p, "env_steps_m": p["env_steps"] / 1e6} for p in a["curve"]
-        ]
-        for r in records
-        for a in r["attacks"]
-    }
     plot_learning_curve(
-        curves,
+        worst_attack_curves(records),
         out / "exploit_curves.png",
         x="env_steps_m",
-        title=f"p2-exploit ({budget.name} budget): capture vs the attacker's budget",
+        title=f"p2-exploit ({budget.name} budget): capture vs the worst attacker's budget",
         xlabel="best response's training (million env steps)",
+        ylabel="capture rate, worst attacker (mean over team seeds)",
+    )
+    panels = [
+        (
+            f"capture rate: {method}",
+            {
+                f"s{r['cell']['seed']} a{a['seed']}": [
+                    {"env_steps_m": p["env_steps"] / 1e6, "value": p["success_rate"]}
+                    for p in a["curve"]
+                ]
+                for r in rs
+                for a in r["attacks"]
+            },
+        )
+        for (method, _), rs in _groups(records).items()
+    ]
+    plot_panels(
+        panels,
+        out / "exploit_curves_all.png",
+        x="env_steps_m",
+        xlabel="best response's training (million env steps)",
+        title=f"p2-exploit ({budget.name} budget): every attack",
+        dodge=0.0,
+        markers=False,
     )
     text = _with_missing(
         report_exploit(budget, records, "exploit_curves.png"),
@@ -699,6 +766,7 @@ def write_exploit_outputs(
     return {
         "results.csv": str(out / "results.csv"),
         "exploit_curves.png": str(out / "exploit_curves.png"),
+        "exploit_curves_all.png": str(out / "exploit_curves_all.png"),
         "report.md": str(out / "report.md"),
     }
 

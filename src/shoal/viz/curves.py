@@ -133,14 +133,17 @@ def plot_panels(
     xlabel: str | None = None,
     title: str | None = None,
     dpi: int = 120,
+    dodge: float = 0.08,
+    markers: bool = True,
 ) -> Path:
     """Save side-by-side panels of ``y`` against ``x`` (e.g. a metric against team size) as a
     PNG and return its path.
 
     panels: (y-axis label, {curve name: rows}) per panel; each row a dict with ``x``, ``y``
     and, for an error bar, ``{y}_lo`` and ``{y}_hi`` (a row without them gets none).
-    Rows whose ``y`` is None are skipped; x ticks are the x values that occur, the curves
-    drawn a little apart around them (a dodge of 0.08 per curve). A panel
+    Rows whose ``y`` is None are skipped. With ``markers`` (a few x values, such as team
+    sizes) x ticks are the x values that occur and the curves are drawn a little apart
+    around them (``dodge`` x units per curve); without, plain lines (long curves). A panel
     whose label contains "rate" gets y limits [0, 1]. Raises ValueError when no panel has a
     point.
     """
@@ -152,7 +155,7 @@ def plot_panels(
     fig.subplots_adjust(wspace=0.38)
     names = list(dict.fromkeys(name for _, curves in panels for name in curves))
     # curves side by side at each x (a small dodge), so equal values stay readable
-    dodge = {name: 0.08 * (k - (len(names) - 1) / 2) for k, name in enumerate(names)}
+    shift = {name: dodge * (k - (len(names) - 1) / 2) for k, name in enumerate(names)}
     for k, (label, curves) in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), k + 1)
         ticks: set[float] = set()
@@ -167,22 +170,26 @@ def plot_panels(
 
             # a point without an interval (one seed) gets no bar
             lo, hi = (
-                np.array([float(r[y] if r.get(k) is None else r[k]) for r in keep])
-                for k in (f"{y}_lo", f"{y}_hi")
+                np.array([float(r[y] if r.get(key) is None else r[key]) for r in keep])
+                for key in (f"{y}_lo", f"{y}_hi")
             )
             err = np.stack([ys - lo, hi - ys]).clip(min=0.0)
-            ax.errorbar(
-                xs + dodge[name], ys, yerr=err, fmt="-o", color=color, ms=4, lw=1.8, capsize=3,
-                label=name,
-            )  # fmt: skip
-        ax.set_xticks(sorted(ticks))
+            if markers:
+                ax.errorbar(
+                    xs + shift[name], ys, yerr=err, fmt="-o", color=color, ms=4, lw=1.8,
+                    capsize=3, label=name,
+                )  # fmt: skip
+            else:
+                ax.plot(xs, ys, "-", color=color, lw=1.2, label=name)
+        if markers:
+            ax.set_xticks(sorted(ticks))
         ax.set_xlabel(xlabel or x)
         ax.set_ylabel(label)
         if "rate" in label:
             ax.set_ylim(-0.02, 1.02)
         ax.grid(True, alpha=0.3)
-        if k == 0:
-            ax.legend(fontsize=9, loc="best")
+        if k == 0 or not markers:  # long curves: each panel has its own
+            ax.legend(fontsize=7 if not markers else 9, loc="best")
     if title:
         fig.suptitle(title)
     return save_figure(fig, path, dpi, bbox_inches="tight")
