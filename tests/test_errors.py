@@ -10,6 +10,7 @@ by a sequence of commands.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -701,20 +702,23 @@ def test_two_quick_ctrl_c_stop_with_a_checkpoint_and_no_traceback(ws, tmp_path):
     proc = _start_training(ws, out)
     _wait_for(lambda: (out / "metrics.csv").is_file(), proc)  # the training loop has begun
     time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
-    time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)  # 50 ms later, as an impatient user does
-    lines = []
-    for line in proc.stdout:  # unbuffered: each line as it is printed
-        lines.append(line)
-        if line.startswith("checkpoint saved"):
-            proc.send_signal(signal.SIGINT)  # and once more while the process exits
-    proc.wait(timeout=60)
+    # Ctrl-C, then again and again (every 2 ms, as an impatient user's held key does) until
+    # the process has exited: through the stop, the save, the report and the clean-up. One
+    # of these used to land after the runner had restored the default handler (in a
+    # progress bar's __del__: "Exception ignored ... Traceback", or in the report: exit 130)
+    deadline = time.monotonic() + 60
+    while proc.poll() is None and time.monotonic() < deadline:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGINT)
+        time.sleep(0.002)
+    proc.wait(timeout=10)
+    lines = proc.stdout.readlines()
     stderr = (tmp_path / "ctrlc.stderr").read_text()
-    # 0: stopped at a loop boundary; 130: the second Ctrl-C came after the save, before the
-    # summary was printed. Either way the checkpoint is there and nothing printed a traceback
-    assert proc.returncode in (0, 130), stderr
+    # after the stop every Ctrl-C is ignored: the run stopped at a loop boundary, saved its
+    # checkpoint, reported and exited normally, with no traceback
+    assert proc.returncode == 0, stderr
     assert "Traceback" not in "".join(lines) + stderr
+    assert any(line.startswith("checkpoint saved") for line in lines), lines
     assert (out / "checkpoints" / "last.pt").is_file()
 
 

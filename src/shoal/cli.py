@@ -269,12 +269,31 @@ def cmd_train(args: argparse.Namespace) -> int:
             runner.unlock()
         return _fail(_one_line(exc))
     try:
-        return _train(runner)
+        return _train(runner, args)
     finally:
         runner.unlock()
 
 
-def _train(runner: Runner) -> int:
+def _exiting_after_interrupt(args: argparse.Namespace) -> None:
+    """A command stopped by Ctrl-C has saved its state and only reports and exits now: in a
+    process run from the command line (not ``main([...])`` in-process), a further Ctrl-C
+    from here on is ignored, since one landing in the interpreter's clean-up (a progress
+    bar's ``__del__``, a lock's release) would print a traceback or leave the lock."""
+    if getattr(args, "process_exits", False):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _train(runner: Runner, args: argparse.Namespace | None = None) -> int:
+    if args is not None and getattr(args, "process_exits", False):
+        # between the runner's own handler (restored when its loop ends) and the exit, a
+        # Ctrl-C after a stop is ignored (the checkpoint is saved; one landing in a clean-up
+        # would print a traceback); before a stop it interrupts as usual (the final
+        # evaluation, say)
+        def after_stop(signum: int, frame: Any) -> None:
+            if runner.stop_status != "interrupted":
+                raise KeyboardInterrupt
+
+        signal.signal(signal.SIGINT, after_stop)
     try:
         summary, results = train_to_end(runner)
     except TrainingDiverged as exc:
@@ -630,6 +649,7 @@ def cmd_selfplay(args: argparse.Namespace) -> int:
         )
         result = selfplay(plan, out)
     except Interrupted as exc:
+        _exiting_after_interrupt(args)
         print(f"interrupted in {exc}; continue with the same command (it resumes)")
         return 0
     except (BadInput, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
@@ -689,6 +709,7 @@ def cmd_exploit(args: argparse.Namespace) -> int:
             budget_episodes=args.budget_episodes,
         )
     except Interrupted as exc:
+        _exiting_after_interrupt(args)
         print(f"interrupted in {exc}; continue with the same command (it resumes)")
         return 0
     except (BadInput, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
@@ -747,6 +768,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             report_only=args.report_only,
         )
     except Interrupted as exc:
+        _exiting_after_interrupt(args)
         print(f"interrupted in {exc}; continue with the same command (it resumes)")
         return 0
     except (BadInput, BenchError, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
@@ -1530,6 +1552,7 @@ def main(argv: list[str] | None = None) -> int:
     previous = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
+    args.process_exits = argv is None  # the command line's process, not an in-process call
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
