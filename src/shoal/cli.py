@@ -283,8 +283,8 @@ def _exiting_after_interrupt(args: argparse.Namespace) -> None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _train(runner: Runner, args: argparse.Namespace | None = None) -> int:
-    if args is not None and getattr(args, "process_exits", False):
+def _train(runner: Runner, args: argparse.Namespace) -> int:
+    if getattr(args, "process_exits", False):
         # between the runner's own handler (restored when its loop ends) and the exit, a
         # Ctrl-C after a stop is ignored (the checkpoint is saved; one landing in a clean-up
         # would print a traceback); before a stop it interrupts as usual (the final
