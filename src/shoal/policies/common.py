@@ -73,8 +73,8 @@ def steer_rows(ctx: Team, rows: Rows, waypoint: torch.Tensor, cruise: float = 0.
     """:func:`steer` toward waypoints [2, R]: actions [E, n, 2] (continuous) or [E, n]."""
     waypoint = torch.clamp(waypoint, *_pool_box(ctx.pool, waypoint.device))
     gains = TrackerGains(cruise_speed=cruise, slow_radius=0.05)
-    x, y = rows.xy
-    tx, ty = waypoint
+    x, y = rows.xy.unbind(0)
+    tx, ty = waypoint.unbind(0)
     v, omega = _waypoint_velocity(x, y, rows.psi, rows.c, rows.s, tx, ty, gains)
     shape = (rows.E, rows.n)
     return ctx.model.velocity_to_action(

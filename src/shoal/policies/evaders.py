@@ -48,7 +48,7 @@ def _flee_rows(
     """Unit escape direction [2, R] on rows (inverse-square repulsion from the pursuers and
     the walls): xy [2, R], slots [2, K, R], mask [K, R]."""
     d = xy[:, None] - slots  # away from each pursuer
-    dx, dy = d
+    dx, dy = d.unbind(0)
     r = torch.mul(dx, dx).addcmul_(dy, dy).sqrt_().clamp_(min=1e-3)
     push = d.mul_(mask).div_(r.pow_(3)).sum(1)  # sum of mask d / r^3
     # walls (+x, +y) at half - xy, (-x, -y) at xy + half, each clamped to 0.05 m
@@ -56,7 +56,7 @@ def _flee_rows(
     near = torch.add(xy, half).clamp_(min=0.05).square_().reciprocal_()
     far = torch.sub(half, xy).clamp_(min=0.05).square_().reciprocal_()
     total = push.add_(near.sub_(far).mul_(wall_gain))
-    tx, ty = total
+    tx, ty = total.unbind(0)
     return total.div_(torch.mul(tx, tx).addcmul_(ty, ty).sqrt_().clamp_(min=1e-6))
 
 

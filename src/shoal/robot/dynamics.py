@@ -24,6 +24,12 @@ DEFAULT_TABLE = DATA_DIR / "p2_table.csv"  # P2's measured trials: f_hz, b_deg, 
 DEFAULT_WEIGHTS = DATA_DIR / "fs_weights.pt"  # the shipped fit of DEFAULT_TABLE
 
 
+def same_or_broadcast(a: torch.Size, b: torch.Size) -> torch.Size:
+    """``torch.broadcast_shapes(a, b)``, without its cost when the shapes are equal (the
+    common case on the env's hot path, where the general form costs ~0.1 ms a call)."""
+    return a if a == b else torch.broadcast_shapes(a, b)
+
+
 class DynamicsNet(torch.nn.Module):
     """M independent MLPs 2 -> H -> H -> 2 (tanh), on normalised inputs and outputs.
 
@@ -55,13 +61,21 @@ class DynamicsNet(torch.nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: [M, P, 2] normalised inputs -> [M, P, 2] (v m/s, omega rad/s)."""
-        h = x
-        n = len(self.weights)
-        for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.baddbmm(b, h, w)
-            if k < n - 1:
-                h = torch.tanh(h)
-        return h * self.out_scale
+        return _mlp(tuple(zip(self.weights, self.biases, strict=True)), self.out_scale, x)
+
+
+def _mlp(
+    layers: tuple[tuple[torch.Tensor, torch.Tensor], ...], out_scale: torch.Tensor, x: torch.Tensor
+) -> torch.Tensor:
+    """:class:`DynamicsNet`'s maths: ``layers`` ((w [M, in, out], b [M, 1, out]), ...), tanh
+    between them, x [M, P, 2] -> [M, P, 2] scaled by ``out_scale`` [2]."""
+    h = x
+    last = len(layers) - 1
+    for k, (w, b) in enumerate(layers):
+        h = torch.baddbmm(b, h, w)
+        if k < last:
+            h = torch.tanh(h)
+    return h * out_scale
 
 
 class ForwardModel:
@@ -75,6 +89,9 @@ class ForwardModel:
         self.net = net.eval()
         for p in self.net.parameters():
             p.requires_grad_(False)
+        # the frozen layers as plain tensors: the env calls F_s every step, and at one env the
+        # module call and the ParameterList indexing cost as much as the three products
+        self._layers = tuple(zip(net.weights, net.biases, strict=True))
 
     @staticmethod
     def load(path: str | Path | None = None) -> ForwardModel:
@@ -103,9 +120,10 @@ class ForwardModel:
         """(f Hz, b deg) [...] (broadcast together) -> (v m/s, omega rad/s) [..., 2]."""
         f_hz = torch.as_tensor(f_hz, dtype=torch.float32)
         b_deg = torch.as_tensor(b_deg, dtype=torch.float32)
-        shape = torch.broadcast_shapes(f_hz.shape, b_deg.shape)
-        x = DynamicsNet.normalise(f_hz.expand(shape), b_deg.expand(shape)).reshape(1, -1, 2)
-        return self.net(x.to(self.net.out_scale.device)).reshape(*shape, 2)
+        shape = same_or_broadcast(f_hz.shape, b_deg.shape)
+        h = DynamicsNet.normalise(f_hz.expand(shape), b_deg.expand(shape)).reshape(1, -1, 2)
+        scale = self.net.out_scale
+        return _mlp(self._layers, scale, h.to(scale.device)).reshape(*shape, 2)
 
 
 _CACHED: dict[str, ForwardModel] = {}

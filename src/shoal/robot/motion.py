@@ -26,6 +26,7 @@ from shoal.robot.dynamics import (
     F_RANGE_HZ,
     ForwardModel,
     default_forward_model,
+    same_or_broadcast,
 )
 from shoal.robot.spec import PROTOTYPE, Limits
 
@@ -511,7 +512,7 @@ class DataDrivenModel:
         outside the table's span are clamped to it. One gather per call, so the tracker costs
         almost nothing on the env's hot path.
         """
-        shape = torch.broadcast_shapes(v.shape, omega.shape)
+        shape = same_or_broadcast(v.shape, omega.shape)
         if limits is not None:
             sv = limits.speed_factor.to(v.device)
             sw = limits.yaw_factor.to(v.device)
