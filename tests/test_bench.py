@@ -643,6 +643,32 @@ def test_an_interrupted_cell_stops_the_driver_before_another_cell_starts(monkeyp
     assert sorted(started) == sorted(c.key for c in cells) and max(in_flight) <= 2
 
 
+def test_cells_run_part_trained_first_then_seed_by_seed(monkeypatch, tmp_path):
+    # a suite stopped part-way leaves whole rows at fewer seeds (what --report-only tables)
+    cells = plan("p2-table", 2, TINY, methods=TWO)
+    assert [c.key for c in cells] == ["mhsa-s0", "mhsa-s1", "mappo-s0", "mappo-s1"]
+    assert [c.key for c in bench.run_order(cells, tmp_path)] == [
+        "mhsa-s0", "mappo-s0", "mhsa-s1", "mappo-s1"
+    ]  # fmt: skip
+    # a cell a killed run left a checkpoint of goes first, wherever it is in the plan
+    ckpt = cell_dir(tmp_path, cells[3]) / "checkpoints" / "last.pt"
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"")
+    order = ["mappo-s1", "mhsa-s0", "mappo-s0", "mhsa-s1"]
+    assert [c.key for c in bench.run_order(cells, tmp_path)] == order
+    # and run_bench hands the cells over in that order
+    handed: list[str] = []
+
+    def hand_over(todo, *args):
+        handed.extend(c.key for c in todo)
+        raise Interrupted("stopped")  # nothing trained: stop before the outputs
+
+    monkeypatch.setattr(bench, "_run_local", hand_over)
+    with pytest.raises(Interrupted):
+        run_bench("p2-table", tmp_path, 2, TINY, methods=TWO, progress=False, log=lambda s: None)
+    assert handed == order
+
+
 def test_a_broken_pool_marks_the_remaining_cells_failed(monkeypatch):
     """A worker that dies outright breaks the process pool: every cell not yet run is
     reported failed (the driver's 'N cell(s) failed' error), not a traceback."""

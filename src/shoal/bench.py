@@ -689,6 +689,18 @@ def _saved_record(root: Path, cell: Cell) -> dict[str, Any] | None:
     return record
 
 
+def run_order(todo: list[Cell], root: str | Path) -> list[Cell]:
+    """The order the cells of ``todo`` run in: those a killed run left a checkpoint of first
+    (they are part-trained), then seed by seed, each seed in the plan's order. So a suite
+    stopped part-way leaves whole rows at fewer seeds, which ``--report-only`` can tabulate,
+    not some rows at every seed and others at none. The outputs keep the plan's order."""
+
+    def started(cell: Cell) -> bool:  # its own folder, or the run folder it shares
+        return any(any(d.rglob("last.pt")) for d in {cell_dir(root, cell), run_dir(root, cell)})
+
+    return sorted(todo, key=lambda c: (not started(c), c.seed))
+
+
 def run_bench(
     suite: str,
     out: str | Path,
@@ -779,6 +791,7 @@ def run_bench(
                 bar.set_postfix_str(f"{cell.key}: {main:.0%} vs {cell.evaders[0]}")
         bar.update(1)
 
+    todo = run_order(todo, root)
     try:
         if todo and backend == "local":
             _run_local(todo, str(root), jobs, done)
