@@ -3,12 +3,14 @@ figures), resumption and the Ray backend on tiny real cells."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import os
 import shutil
 import signal
+import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -195,6 +197,9 @@ def test_scaling_figure_has_a_point_per_method_and_size(tmp_path):
     five = success[1]["MARL-MHSA"][1]
     assert (five["value"], five["value_lo"], five["value_hi"]) == (mean, lo, hi)
     assert success[1]["AC"] == [{"n_pursuers": 3, "value": 0.2, "value_lo": None, "value_hi": None}]
+    three = success[1]["MARL-MHSA"][0]  # 0.9, 1.0, 0.95: the t-interval passes 1, clipped
+    assert t_interval([0.9, 1.0, 0.95])[2] > 1.0 and three["value_hi"] == 1.0
+    assert three["value_lo"] == pytest.approx(t_interval([0.9, 1.0, 0.95])[1])
     assert conv[1]["MARL-MHSA"][0]["value"] == pytest.approx(3001.0)
     assert steps[0] == "mean success steps vs adversarial"
     assert [r["value"] for r in steps[1]["MARL-MHSA"]] == [pytest.approx(31.0), pytest.approx(51.0)]
@@ -377,7 +382,10 @@ def test_finished_cells_are_skipped(reference):
     # the same folder with another budget is refused, nothing is overwritten
     longer = {**TINY.overrides["p2"], "train.total_episodes": 32}
     other = Budget("tiny", {**TINY.overrides, "p2": longer})
-    with pytest.raises(BenchError, match="other settings"):
+    with pytest.raises(
+        BenchError,
+        match=r"other settings: its overrides.train.total_episodes is 24, this run's is 32",
+    ):
         run_bench("p2-table", reference, 1, other, methods=TWO, progress=False, log=print)
     assert _csv(reference) == before
 
@@ -439,6 +447,15 @@ def test_report_only_writes_the_finished_cells_and_names_the_rest(reference, tmp
     assert not (out / "cells" / "scaling" / "mhsa-n5-s0").exists()
     rows = list(csv.DictReader((out / "scaling" / "results.csv").read_text().splitlines()))
     assert {r["n_pursuers"] for r in rows} == {"3"}
+    # a shared run that cannot be read back is named with why (a one-line error, no traceback)
+    broken = tmp_path / "broken"
+    shutil.copytree(reference, broken)
+    shutil.copytree(out / "cells" / "scaling", broken / "cells" / "scaling")
+    (broken / "cells" / "scaling" / "mhsa-n3-s0" / "cell.json").unlink()
+    (broken / "cells" / "p2-table" / "mhsa-s0" / "eval.json").write_text("{")
+    with pytest.raises(BenchError, match=r"no finished scaling cell .*mhsa-n3-s0 \(unreadable: "):
+        run_bench("scaling", broken, 1, TINY, methods=["MARL-MHSA"], report_only=True,
+                  progress=False, log=lambda s: None)  # fmt: skip
     with pytest.raises(BenchError, match="no finished p2-table cell"):
         run_bench("p2-table", tmp_path / "none", 1, TINY, methods=TWO, report_only=True,
                   progress=False, log=lambda s: None)  # fmt: skip
@@ -529,6 +546,15 @@ def test_worst_attack_curves_interpolate_take_the_worst_and_average():
     _, lo, hi = t_interval([0.5, 0.8])
     assert (rows[1]["success_rate_lo"], rows[1]["success_rate_hi"]) == (0.0, 1.0)  # clipped
     assert lo < 0.0 and hi > 1.0
+    # curves start where their first evaluation was, not at 0; a seed with an attack that
+    # has no curve is left out, not tabulated from its other attack
+    late = [
+        rec(0, attack([(0.05, 1.0), (0.3, 0.6)]), attack([(0.12, 0.9), (0.3, 0.3)])),
+        rec(1, attack([(0.0, 0.2), (0.3, 0.2)]), {"curve": []}),
+    ]
+    (rows,) = bench_report.worst_attack_curves(late, step_m=0.1).values()
+    assert [r["env_steps_m"] for r in rows] == pytest.approx([0.12, 0.2, 0.3])
+    assert rows[-1]["success_rate"] == pytest.approx(0.3) and "success_rate_lo" not in rows[-1]
 
 
 def test_exploit_plan_defaults_to_the_best_methods_and_voronoi():
@@ -602,7 +628,9 @@ def test_an_interrupted_cell_stops_the_driver_before_another_cell_starts(monkeyp
     in_flight: list[int] = []  # cells handed to the pool and not finished, at each hand-over
 
     class Pool(ThreadPoolExecutor):  # the local backend's pool, in threads
-        def __init__(self, max_workers, mp_context=None, max_tasks_per_child=None):
+        def __init__(
+            self, max_workers, mp_context=None, max_tasks_per_child=None, initializer=None
+        ):
             super().__init__(max_workers=max_workers)
             self.handed = []
 
@@ -667,6 +695,15 @@ def test_cells_run_part_trained_first_then_seed_by_seed(monkeypatch, tmp_path):
     with pytest.raises(Interrupted):
         run_bench("p2-table", tmp_path, 2, TINY, methods=TWO, progress=False, log=lambda s: None)
     assert handed == order
+    # an exploit cell whose team (the table's cell) a killed run left part-trained goes first
+    attacks = plan("p2-exploit", 2, TINY, methods=["MARL-MHSA", "voronoi"])
+    ckpt = bench.team_dir(tmp_path, attacks[1]) / "checkpoints" / "last.pt"
+    assert ckpt.parent.parent == cell_dir(tmp_path, cells[1])  # the table's mhsa-s1
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"")
+    assert [(c.method, c.seed) for c in bench.run_order(attacks, tmp_path)] == [
+        ("MARL-MHSA", 1), ("MARL-MHSA", 0), ("voronoi", 0), ("voronoi", 1)
+    ]  # fmt: skip
 
 
 def test_a_broken_pool_marks_the_remaining_cells_failed(monkeypatch):
@@ -674,7 +711,9 @@ def test_a_broken_pool_marks_the_remaining_cells_failed(monkeypatch):
     reported failed (the driver's 'N cell(s) failed' error), not a traceback."""
 
     class Broken(ThreadPoolExecutor):
-        def __init__(self, max_workers, mp_context=None, max_tasks_per_child=None):
+        def __init__(
+            self, max_workers, mp_context=None, max_tasks_per_child=None, initializer=None
+        ):
             super().__init__(max_workers=max_workers)
             self.calls = 0
 
@@ -702,7 +741,9 @@ def test_sigterm_to_the_driver_stops_it_like_ctrl_c(monkeypatch):
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: ours.append(signum))
 
     class Pool(ThreadPoolExecutor):
-        def __init__(self, max_workers, mp_context=None, max_tasks_per_child=None):
+        def __init__(
+            self, max_workers, mp_context=None, max_tasks_per_child=None, initializer=None
+        ):
             super().__init__(max_workers=max_workers)
 
     def fake_cell(cell, root):
@@ -724,3 +765,39 @@ def test_sigterm_to_the_driver_stops_it_like_ctrl_c(monkeypatch):
         assert ours == [signal.SIGTERM]
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def test_a_held_ctrl_c_stops_the_bench_with_checkpoints_and_no_traceback(tmp_path):
+    # a terminal's Ctrl-C reaches the driver and both workers (one process group), then again
+    # every 2 ms until the driver exits: the workers stop at a loop boundary and save, the
+    # driver waits for them; one landing in a worker after its cell, or in the driver's
+    # wait, used to print a traceback
+    out = tmp_path / "held"
+    cmd = [sys.executable, "-m", "shoal.cli", "bench", "--suite", "p2-table", "--budget",
+           "quick", "--seeds", "1", "--methods", "MARL-MHSA,MAPPO", "--jobs", "2", "--out",
+           str(out)]  # fmt: skip
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    with (tmp_path / "held.stderr").open("w") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, env=env,
+                                start_new_session=True)  # fmt: skip
+    runs = [cell_dir(out, c) for c in plan("p2-table", 1, QUICK, methods=["MARL-MHSA", "MAPPO"])]
+    deadline = time.monotonic() + 300
+    while not all((r / "metrics.csv").is_file() for r in runs):  # both training loops began
+        assert proc.poll() is None, proc.communicate()[0]
+        assert time.monotonic() < deadline, "the cells did not start"
+        time.sleep(0.1)
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGINT)
+        time.sleep(0.002)
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+    stdout = proc.communicate(timeout=30)[0]
+    stderr = (tmp_path / "held.stderr").read_text()
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stdout + stderr
+    assert "interrupted in" in stdout and "it resumes" in stdout
+    for run in runs:  # each saved where it stopped, and the suite resumes from there
+        assert (run / "checkpoints" / "last.pt").is_file(), run
+        assert not (run / "cell.json").exists()

@@ -69,6 +69,7 @@ from shoal.make import pursuer_names
 from shoal.policies.evaders import EVADERS
 from shoal.report import write_outputs
 from shoal.train.finish import FINAL_EVAL_SEED
+from shoal.train.runfolder import first_difference
 from shoal.train.selfplay import EXPLOIT_BUDGET_STEPS, Interrupted, exploit, run_phase
 
 SUITES = ("p2-table", "scaling", "p1-scripted", "p2-exploit")
@@ -421,6 +422,12 @@ def run_dir(root: str | Path, cell: Cell) -> Path:
     return Path(root) / "cells" / cell.trains_in if cell.trains_in else cell_dir(root, cell)
 
 
+def team_dir(root: str | Path, cell: Cell) -> Path:
+    """The run folder of the team a learned p2-exploit cell attacks: the p2-table's cell of
+    the same key (trained there once, shared by both suites)."""
+    return cell_dir(root, replace(cell, suite="p2-table"))
+
+
 def _quiet(*_: Any) -> None:
     pass
 
@@ -491,9 +498,9 @@ def _run_exploit_cell(cell: Cell, root: str) -> dict[str, Any]:
         team: str = str(cell.team)
         overrides: dict[str, Any] | None = dict(cell.scenario_overrides)
     else:
-        team_dir = cell_dir(root, replace(cell, suite="p2-table"))
-        run_phase(load_experiment(cell.config, cell.overrides), team_dir, False, _quiet)
-        team, overrides = str(team_dir), None
+        team_run = team_dir(root, cell)
+        run_phase(load_experiment(cell.config, cell.overrides), team_run, False, _quiet)
+        team, overrides = str(team_run), None
     attacks = []
     for seed in cell.attack_seeds:
         summary = exploit(
@@ -574,6 +581,34 @@ def _one_thread_env() -> Any:
                 os.environ[k] = v
 
 
+def _worker_start() -> None:
+    """A bench worker ignores Ctrl-C except inside its runner's training loop (which stops
+    at a loop boundary and saves its checkpoint; the driver also sends SIGTERM): one
+    landing after its cell, while the pool winds down, printed a worker's traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextmanager
+def _deaf_while_stopping() -> Any:
+    """Yields a function that makes the driver (main thread only) ignore SIGINT and SIGTERM
+    from then on: called once the cells are told to stop, so a held Ctrl-C cannot break the
+    pool's wait for their checkpoints; the previous handlers are restored on the way out."""
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: None
+        return
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def deafen() -> None:
+        for s in old:
+            signal.signal(s, signal.SIG_IGN)
+
+    try:
+        yield deafen
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 def _run_local(
     todo: list[Cell], root: str, jobs: int, done: Callable[[Cell, Any, BaseException | None], None]
 ) -> None:
@@ -582,13 +617,17 @@ def _run_local(
     A cell is handed to the pool only when a worker is free (a pool fed every cell at once
     would start a queued one that an interrupt can no longer cancel). When a cell is
     interrupted (Ctrl-C, or SIGTERM to the driver or to one worker), the other running cells
-    are sent SIGTERM too, so each saves its checkpoint and stops, and the driver stops."""
+    are sent SIGTERM too, so each saves its checkpoint and stops, and the driver stops;
+    further Ctrl-C while they do is ignored."""
     ctx = multiprocessing.get_context("spawn")
     cells = iter(todo)
     with (
+        _deaf_while_stopping() as deafen,
         _sigterm_as_interrupt(),
         _one_thread_env(),
-        ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool,
+        ProcessPoolExecutor(
+            max_workers=jobs, mp_context=ctx, max_tasks_per_child=1, initializer=_worker_start
+        ) as pool,
     ):
         running: dict[Any, Cell] = {}
 
@@ -615,6 +654,7 @@ def _run_local(
         except (KeyboardInterrupt, Interrupted):
             # the running cells save their checkpoints and stop (a terminal's Ctrl-C reached
             # them already; a SIGTERM to one worker did not reach the others)
+            deafen()
             for worker in list(getattr(pool, "_processes", None) or {}):
                 with suppress(OSError):
                     os.kill(worker, signal.SIGTERM)  # the pool's own worker processes only
@@ -681,10 +721,13 @@ def _saved_record(root: Path, cell: Cell) -> dict[str, Any] | None:
         if f.default is not MISSING or f.default_factory is not MISSING
     }
     saved = {**_plain(defaults), **(record.get("cell") or {})}
-    if saved != _plain(asdict(cell)):
+    planned = _plain(asdict(cell))
+    diff = first_difference(saved, planned)
+    if diff is not None:
+        key, theirs, ours = diff
         raise BenchError(
-            f"{path.parent} holds a cell with other settings (another budget or config); "
-            "use another --out"
+            f"{path.parent} holds a cell with other settings: its {key} is {theirs!r}, this "
+            f"run's is {ours!r} (another budget, config or --heldout); use another --out"
         )
     return record
 
@@ -695,8 +738,11 @@ def run_order(todo: list[Cell], root: str | Path) -> list[Cell]:
     stopped part-way leaves whole rows at fewer seeds, which ``--report-only`` can tabulate,
     not some rows at every seed and others at none. The outputs keep the plan's order."""
 
-    def started(cell: Cell) -> bool:  # its own folder, or the run folder it shares
-        return any(any(d.rglob("last.pt")) for d in {cell_dir(root, cell), run_dir(root, cell)})
+    def started(cell: Cell) -> bool:  # its own folder, or a run folder it shares
+        folders = {cell_dir(root, cell), run_dir(root, cell)}
+        if cell.attack_seeds and cell.config is not None:
+            folders.add(team_dir(root, cell))  # the table's team it attacks
+        return any(any(d.rglob("last.pt")) for d in folders)
 
     return sorted(todo, key=lambda c: (not started(c), c.seed))
 
@@ -740,15 +786,22 @@ def run_bench(
     todo = [c for c in cells if c.key not in records]
     skipped = [c.key for c in cells if c.key in records]
     if report_only:
+        unreadable: dict[str, str] = {}
         for c in todo:  # a shared cell whose run has finished is read back, not trained
             if c.trains_in and (run_dir(root, c) / "eval.json").is_file():
-                records[c.key] = run_cell(c, str(root))
+                try:
+                    records[c.key] = run_cell(c, str(root))
+                except (BenchError, ValueError, OSError) as exc:  # one bad run folder
+                    unreadable[c.key] = f"{c.key} (unreadable: {exc})"
+                    log(f"bench {suite}: {unreadable[c.key]}")
+                    continue
                 write_json(cell_dir(root, c) / "cell.json", records[c.key], indent=1)
         todo = [c for c in cells if c.key not in records]
         skipped = [c.key for c in cells if c.key in records]
         if not records:
-            raise BenchError(f"--report-only: no finished {suite} cell in {root} yet")
-        missing = [c.key for c in todo]
+            why = f" ({'; '.join(unreadable.values())})" if unreadable else ""
+            raise BenchError(f"--report-only: no finished {suite} cell in {root} yet{why}")
+        missing = [unreadable.get(c.key, c.key) for c in todo]
         outputs = write_outputs(
             root / suite,
             suite,
@@ -826,4 +879,5 @@ __all__ = [
     "run_bench",
     "run_cell",
     "suite_methods",
+    "team_dir",
 ]

@@ -343,8 +343,12 @@ def _curve_lines(curves: list[str]) -> list[str]:
 SCALING_FIGURE = "scaling.png"
 
 
-def _interval_row(n: int, values: list[float]) -> dict[str, Any]:
+def _interval_row(n: int, values: list[float], top: float | None = None) -> dict[str, Any]:
+    """The mean and t-interval of ``values`` at team size ``n``, the interval clipped to
+    [0, top] (every value plotted is a non-negative quantity; a rate has top 1)."""
     mean, lo, hi = t_interval(values) if values else (None, None, None)
+    if lo is not None and hi is not None:
+        lo, hi = max(0.0, lo), hi if top is None else min(top, hi)
     return {"n_pursuers": n, "value": mean, "value_lo": lo, "value_hi": hi}
 
 
@@ -354,22 +358,28 @@ def scaling_panels(
     """The scaling figure's data: success rate and mean success steps against ``evader``,
     and episodes to convergence, per method against team size; each point the mean over
     seeds with its 95 % t-interval (``value``, ``value_lo``, ``value_hi``; no interval with
-    one seed, None where no seed has a value, e.g. no capture at all)."""
+    one seed, None where no seed has a value, e.g. no capture at all; clipped to the
+    quantity's range: a rate to [0, 1], the others to >= 0)."""
     groups = _groups(records)
     panels: list[tuple[str, dict[str, list[dict[str, Any]]]]] = []
-    for label, values in (
-        (f"success rate vs {evader}", lambda rs: _values(rs, evader, "success_rate")),
-        (f"mean success steps vs {evader}", lambda rs: _values(rs, evader, "mean_success_steps")),
+    for label, values, top in (
+        (f"success rate vs {evader}", lambda rs: _values(rs, evader, "success_rate"), 1.0),
+        (
+            f"mean success steps vs {evader}",
+            lambda rs: _values(rs, evader, "mean_success_steps"),
+            None,
+        ),
         (
             "episodes to convergence",
             lambda rs: [
                 float(r["episodes_to_convergence"]) for r in rs if r["episodes_to_convergence"]
             ],
+            None,
         ),
     ):
         curves: dict[str, list[dict[str, Any]]] = {}
         for (method, n), rs in groups.items():
-            curves.setdefault(method, []).append(_interval_row(n, values(rs)))
+            curves.setdefault(method, []).append(_interval_row(n, values(rs), top))
         panels.append((label, curves))
     return panels
 
@@ -684,15 +694,22 @@ def worst_attack_curves(
     attack's curve interpolated onto a common grid of attacker budgets (every ``step_m``
     million env steps, up to the shortest attack), the minimum over each team seed's attacks,
     then the mean over team seeds with a 95 % t-band (``success_rate_lo/hi``; none with one
-    seed). Rows: ``env_steps_m``, ``success_rate`` and the band."""
+    seed). The grid runs from the latest first point of the curves (a curve's first
+    evaluation comes some steps in; before it nothing was measured) to the shortest attack,
+    both ends included; a team seed with an attack that has no curve is left out (its worst attacker is
+    unknown). Rows: ``env_steps_m``, ``success_rate`` and the band."""
     out: dict[str, list[dict[str, float]]] = {}
     for (method, _), rs in _groups(records).items():
-        attacks = [[a["curve"] for a in r["attacks"] if a["curve"]] for r in rs]
-        attacks = [seed for seed in attacks if seed]
+        attacks = [[a["curve"] for a in r["attacks"]] for r in rs]
+        attacks = [seed for seed in attacks if seed and all(seed)]
         if not attacks:
             continue
+        start = max(c[0]["env_steps"] for seed in attacks for c in seed) / 1e6
         end = min(c[-1]["env_steps"] for seed in attacks for c in seed) / 1e6
-        grid = np.arange(0.0, end + 1e-9, step_m)
+        if start > end:  # no budget that every attack has a measurement around
+            continue
+        inner = np.arange(math.ceil(start / step_m - 1e-9) * step_m, end + 1e-9, step_m)
+        grid = np.unique(np.concatenate([[start], inner, [end]]).round(9))
         worst = []
         for seed in attacks:
             each = [

@@ -20,6 +20,20 @@ def test_shipped_weights_meet_the_figures_without_refitting():
     assert rmse_w <= 0.030
 
 
+@pytest.mark.parametrize("assign", [False, True])
+def test_weights_loaded_into_the_model_are_the_ones_it_evaluates(assign):
+    # F_s evaluates cached references to its layers; a load_state_dict into its net (with
+    # assign=True: new parameter objects) must not leave it evaluating the old weights
+    model = ForwardModel.load()
+    f, b = torch.tensor([0.5, 1.0, 1.5]), torch.tensor([-20.0, 0.0, 30.0])
+    before = model(f, b)
+    other = {k: v * 0.5 if "weights" in k else v for k, v in model.net.state_dict().items()}
+    model.net.load_state_dict(other, assign=assign)
+    after = model(f, b)
+    assert not torch.allclose(after, before)
+    assert torch.equal(after, ForwardModel(model.net)(f, b))
+
+
 def test_fit_dynamics_command_reproduces_shipped_weights(tmp_path, capsys):
     out, rep, plot = tmp_path / "w.pt", tmp_path / "r.json", tmp_path / "fit.png"
     assert main(["fit-dynamics", "--out", str(out), "--report", str(rep), "--plot", str(plot)]) == 0

@@ -90,8 +90,15 @@ class ForwardModel:
         for p in self.net.parameters():
             p.requires_grad_(False)
         # the frozen layers as plain tensors: the env calls F_s every step, and at one env the
-        # module call and the ParameterList indexing cost as much as the three products
-        self._layers = tuple(zip(net.weights, net.biases, strict=True))
+        # module call and the ParameterList indexing cost as much as the three products;
+        # taken again after a load_state_dict into ``net`` (with assign=True it replaces the
+        # parameters these would otherwise still point at)
+        self._layers: tuple[tuple[torch.Tensor, torch.Tensor], ...] = ()
+        self._take_layers()
+        self.net.register_load_state_dict_post_hook(lambda *_: self._take_layers())
+
+    def _take_layers(self) -> None:
+        self._layers = tuple(zip(self.net.weights, self.net.biases, strict=True))
 
     @staticmethod
     def load(path: str | Path | None = None) -> ForwardModel:

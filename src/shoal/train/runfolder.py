@@ -74,15 +74,17 @@ class RunLock:
         return self.fh is not None
 
 
-def first_difference(a: Any, b: Any, key: str = "") -> str | None:
-    """The dotted key of the first difference between two plain-data trees, or None."""
+def first_difference(a: Any, b: Any, key: str = "") -> tuple[str, Any, Any] | None:
+    """The first difference between two plain-data trees: (its dotted key, the value in
+    ``a``, the value in ``b``; a missing key reads None), or None when they are equal. Keys
+    are joined as they are, so a key that holds a dot (``train.seed``) reads as written."""
     if isinstance(a, dict) and isinstance(b, dict):
         for k in list(a) + [k for k in b if k not in a]:
             diff = first_difference(a.get(k), b.get(k), f"{key}.{k}" if key else str(k))
             if diff is not None:
                 return diff
         return None
-    return None if a == b else (key or "<top level>")
+    return None if a == b else (key or "<top level>", a, b)
 
 
 def check_same_run(run_dir: Path, blob: dict[str, Any], source: str) -> None:
@@ -98,17 +100,11 @@ def check_same_run(run_dir: Path, blob: dict[str, Any], source: str) -> None:
     ours = yaml.safe_load(yaml.safe_dump(blob.get("config"), sort_keys=False))
     diff = first_difference(ours, folder)
     if diff is not None:
+        key, theirs, here = diff
         raise CheckpointError(
-            f"{source}: belongs to another run: its config has {diff}={_lookup(ours, diff)!r}, "
-            f"{path} has {diff}={_lookup(folder, diff)!r}; refusing to resume (nothing was "
-            "written)"
+            f"{source}: belongs to another run: its config has {key}={theirs!r}, "
+            f"{path} has {key}={here!r}; refusing to resume (nothing was written)"
         )
-
-
-def _lookup(tree: Any, dotted: str) -> Any:
-    for part in dotted.split("."):
-        tree = tree.get(part) if isinstance(tree, dict) else None
-    return tree
 
 
 def new_run_dir(cfg: ExperimentConfig, root: str | Path = "runs") -> Path:
