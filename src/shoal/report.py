@@ -696,8 +696,8 @@ def worst_attack_curves(
     then the mean over team seeds with a 95 % t-band (``success_rate_lo/hi``; none with one
     seed). The grid runs from the latest first point of the curves (a curve's first
     evaluation comes some steps in; before it nothing was measured) to the shortest attack,
-    both ends included; a team seed with an attack that has no curve is left out (its worst attacker is
-    unknown). Rows: ``env_steps_m``, ``success_rate`` and the band."""
+    both ends included; a team seed with an attack that has no curve is left out (its worst
+    attacker is unknown). Rows: ``env_steps_m``, ``success_rate`` and the band."""
     out: dict[str, list[dict[str, float]]] = {}
     for (method, _), rs in _groups(records).items():
         attacks = [[a["curve"] for a in r["attacks"]] for r in rs]
