@@ -203,8 +203,10 @@ def test_scaling_figure_has_a_point_per_method_and_size(tmp_path):
     assert conv[1]["MARL-MHSA"][0]["value"] == pytest.approx(3001.0)
     assert steps[0] == "mean success steps vs adversarial"
     assert [r["value"] for r in steps[1]["MARL-MHSA"]] == [pytest.approx(31.0), pytest.approx(51.0)]
+    (tmp_path / "learning_curves_n8.png").write_bytes(b"")  # an earlier report's size
     paths = write_outputs(tmp_path, "scaling", QUICK, recs)
     assert (tmp_path / "scaling.png").stat().st_size > 0 and "scaling.png" in paths
+    assert not (tmp_path / "learning_curves_n8.png").exists()
     assert "![against team size](scaling.png)" in (tmp_path / "report.md").read_text()
 
 

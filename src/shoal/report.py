@@ -836,6 +836,9 @@ def write_outputs(
         )
         curves.append(name)
         paths[name] = str(out / name)
+    for stale in out.glob("learning_curves*.png"):  # an earlier (partial) report's sizes
+        if stale.name not in curves:
+            stale.unlink()
     if suite == "scaling":
         plot_panels(
             scaling_panels(records),
