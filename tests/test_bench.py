@@ -392,6 +392,34 @@ def test_finished_cells_are_skipped(reference):
     assert _csv(reference) == before
 
 
+def test_a_suite_is_written_again_from_its_records_file_alone(reference, tmp_path, capsys):
+    # the outputs' records.jsonl (what a committed table keeps): a new folder restored from
+    # it writes the same tables bitwise, and a run from it trains nothing
+    records = reference / "p2-table" / "records.jsonl"
+    assert len(records.read_text().splitlines()) == 2
+    out = tmp_path / "again"
+    res = run_bench("p2-table", out, 1, TINY, methods=TWO, report_only=True, progress=False,
+                    log=lambda s: None, restore=records)  # fmt: skip
+    assert res["skipped"] == ["mhsa-s0", "mappo-s0"] and res["missing"] == []
+    assert _csv(out) == _csv(reference)
+    res = run_bench("p2-table", out, 1, TINY, methods=[*TWO, "voronoi"], progress=False,
+                    log=lambda s: None, restore=records)  # fmt: skip
+    assert res["ran"] == ["voronoi-s0"] and res["skipped"] == ["mhsa-s0", "mappo-s0"]
+    assert not (cell_dir(out, plan("p2-table", 1, TINY, methods=TWO)[0]) / "checkpoints").exists()
+    # records of another budget are refused, naming the setting; a foreign file in one line
+    longer = Budget("tiny", {**TINY.overrides, "p2": {**TINY.overrides["p2"],
+                                                      "train.total_episodes": 32}})  # fmt: skip
+    with pytest.raises(BenchError, match=r"line 1\) holds a cell with other settings: its over"):
+        run_bench("p2-table", tmp_path / "other", 1, longer, methods=TWO, progress=False,
+                  log=lambda s: None, restore=records)  # fmt: skip
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"cell": {"suite": "p2-table"}}\n')
+    args = ["bench", "--suite", "p2-table", "--budget", "quick", "--seeds", "1", "--report-only"]
+    assert main([*args, "--out", str(tmp_path / "x"), "--restore", str(bad)]) != 0
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "line 1: not a cell record" in err
+
+
 def test_a_record_from_before_a_new_cell_field_is_still_skipped(reference, tmp_path):
     # cell.json files written before the exploit fields existed lack them: still the same cell
     out = tmp_path / "old"

@@ -709,12 +709,9 @@ def _run_ray(
 # -- the driver --------------------------------------------------------------------------------
 
 
-def _saved_record(root: Path, cell: Cell) -> dict[str, Any] | None:
-    path = cell_dir(root, cell) / "cell.json"
-    if not path.is_file():
-        return None
-    record = json.loads(path.read_text())
-    # a record written before a Cell field existed has that field's default
+def _same_cell(where: Path | str, record: dict[str, Any], cell: Cell) -> None:
+    """BenchError unless ``record`` (a cell.json's contents, found at ``where``) is of
+    ``cell``, the plan's: a record written before a Cell field existed has its default."""
     defaults = {
         f.name: f.default if f.default_factory is MISSING else f.default_factory()
         for f in fields(Cell)
@@ -726,10 +723,52 @@ def _saved_record(root: Path, cell: Cell) -> dict[str, Any] | None:
     if diff is not None:
         key, theirs, ours = diff
         raise BenchError(
-            f"{path.parent} holds a cell with other settings: its {key} is {theirs!r}, this "
+            f"{where} holds a cell with other settings: its {key} is {theirs!r}, this "
             f"run's is {ours!r} (another budget, config or --heldout); use another --out"
         )
+
+
+def _saved_record(root: Path, cell: Cell) -> dict[str, Any] | None:
+    path = cell_dir(root, cell) / "cell.json"
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    _same_cell(path.parent, record, cell)
     return record
+
+
+def restore_records(root: str | Path, cells: list[Cell], source: str | Path) -> list[str]:
+    """Take the finished cells of ``source`` (the ``records.jsonl`` a suite's outputs hold:
+    one cell record per line, e.g. a committed table's) as finished in ``root``: each record
+    of a planned cell becomes that cell's cell.json where it has none yet, so the run skips
+    it and the outputs include it. Records of cells not in ``cells`` are passed over.
+    Returns the keys restored; BenchError for a line that is not a cell record or a record
+    of a planned cell with other settings."""
+    by_key = {(c.suite, c.key): c for c in cells}
+    restored: list[str] = []
+    try:
+        lines = Path(source).read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BenchError(f"--restore {source}: cannot be read ({exc})") from None
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+            where = (record["cell"]["suite"], record["cell"]["key"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise BenchError(
+                f"--restore {source}, line {number}: not a cell record ({exc!r})"
+            ) from None
+        cell = by_key.get(where)
+        if cell is None:
+            continue
+        _same_cell(f"{source} (line {number})", record, cell)
+        path = cell_dir(root, cell) / "cell.json"
+        if not path.is_file():
+            write_json(path, record, indent=1)
+            restored.append(cell.key)
+    return restored
 
 
 def run_order(todo: list[Cell], root: str | Path) -> list[Cell]:
@@ -760,6 +799,7 @@ def run_bench(
     log: Callable[[str], None] = print,
     heldout: str | Path | None = None,
     report_only: bool = False,
+    restore: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run (or continue) ``suite`` into ``out`` and write its outputs; returns a summary
     {"ran": [keys], "skipped": [keys], "missing": [keys], "outputs": {name: path}}.
@@ -768,7 +808,8 @@ def run_bench(
 
     ``report_only``: run nothing; write the outputs of the cells finished so far (a long
     suite's partial tables, each report saying which cells are missing). BenchError when
-    none has finished."""
+    none has finished. ``restore``: a suite's ``records.jsonl`` whose cells are taken as
+    finished first (:func:`restore_records`)."""
     budget = BUDGETS[budget] if isinstance(budget, str) else budget
     if backend not in BACKENDS:
         raise BenchError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
@@ -778,6 +819,9 @@ def run_bench(
         raise BenchError(f"--jobs must be >= 1, got {jobs}")
     root = Path(out).resolve()
     cells = plan(suite, seeds, budget, methods, heldout)
+    if restore is not None:
+        restored = restore_records(root, cells, restore)
+        log(f"bench {suite}: {len(restored)} finished cell(s) restored from {restore}")
     records: dict[str, dict[str, Any]] = {}
     for c in cells:
         saved = _saved_record(root, c)
@@ -876,6 +920,7 @@ __all__ = [
     "cell_dir",
     "missing_ray",
     "plan",
+    "restore_records",
     "run_bench",
     "run_cell",
     "suite_methods",

@@ -766,6 +766,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             jobs=args.jobs,
             heldout=args.heldout,
             report_only=args.report_only,
+            restore=args.restore,
         )
     except Interrupted as exc:
         _exiting_after_interrupt(args)
@@ -1524,6 +1525,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--report-only",
         action="store_true",
         help="run nothing: write the tables of the cells finished so far (partial, marked so)",
+    )
+    p.add_argument(
+        "--restore",
+        help="a suite's records.jsonl (its outputs hold one, e.g. a committed table's): its "
+        "cells count as finished in --out, so the suite continues, or --report-only "
+        "rewrites the tables, from that file",
     )
     p.add_argument("--out", required=True, help="bench folder (rerun to resume)")
     p.set_defaults(func=cmd_bench)

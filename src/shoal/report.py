@@ -785,7 +785,18 @@ def write_exploit_outputs(
         "exploit_curves.png": str(out / "exploit_curves.png"),
         "exploit_curves_all.png": str(out / "exploit_curves_all.png"),
         "report.md": str(out / "report.md"),
+        "records.jsonl": write_records(out, records),
     }
+
+
+def write_records(out: Path, records: list[dict[str, Any]]) -> str:
+    """``out/records.jsonl``: every cell record behind the outputs, one JSON object a line
+    (what each cell's cell.json holds), so the tables and figures can be written again, or
+    the suite continued, from the committed file alone (``shoal bench --restore``)."""
+    path = out / "records.jsonl"
+    text = "".join(json.dumps(r, separators=(",", ":")) + "\n" for r in records)
+    atomic_write(path, lambda p: p.write_text(text))
+    return str(path)
 
 
 def write_outputs(
@@ -857,6 +868,7 @@ def write_outputs(
     data = marl_eval_data(suite, budget.name, records)
     write_json(out / "marl_eval.json", data, indent=1)
     paths["marl_eval.json"] = str(out / "marl_eval.json")
+    paths["records.jsonl"] = write_records(out, records)
     return paths
 
 
@@ -875,4 +887,5 @@ __all__ = [
     "result_rows",
     "t_interval",
     "write_outputs",
+    "write_records",
 ]
