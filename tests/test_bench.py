@@ -412,6 +412,16 @@ def test_a_suite_is_written_again_from_its_records_file_alone(reference, tmp_pat
     with pytest.raises(BenchError, match=r"line 1\) holds a cell with other settings: its over"):
         run_bench("p2-table", tmp_path / "other", 1, longer, methods=TWO, progress=False,
                   log=lambda s: None, restore=records)  # fmt: skip
+    # every line is checked before any is written; a file of another suite is refused
+    mixed = tmp_path / "mixed.jsonl"
+    mixed.write_text(records.read_text() + "not json\n")
+    with pytest.raises(BenchError, match=r"line 3: not a cell record"):
+        run_bench("p2-table", tmp_path / "mixed", 1, TINY, methods=TWO, progress=False,
+                  log=lambda s: None, restore=mixed)  # fmt: skip
+    assert not (tmp_path / "mixed").exists()
+    with pytest.raises(BenchError, match=r"no record of suite scaling \(it holds p2-table\)"):
+        run_bench("scaling", tmp_path / "s", 1, TINY, methods=["MARL-MHSA"], progress=False,
+                  log=lambda s: None, restore=records)  # fmt: skip
     bad = tmp_path / "bad.jsonl"
     bad.write_text('{"cell": {"suite": "p2-table"}}\n')
     args = ["bench", "--suite", "p2-table", "--budget", "quick", "--seeds", "1", "--report-only"]
@@ -733,6 +743,16 @@ def test_cells_run_part_trained_first_then_seed_by_seed(monkeypatch, tmp_path):
     ckpt.write_bytes(b"")
     assert [(c.method, c.seed) for c in bench.run_order(attacks, tmp_path)] == [
         ("MARL-MHSA", 1), ("MARL-MHSA", 0), ("voronoi", 0), ("voronoi", 1)
+    ]  # fmt: skip
+    # a finished run keeps its last.pt beside its eval.json: that team (and a finished
+    # attack under the cell's folder) is not part-trained, the order is seed by seed again
+    (ckpt.parent.parent / "eval.json").write_text("{}")
+    attack = cell_dir(tmp_path, attacks[0]) / "attack-s101" / "evader"
+    (attack / "checkpoints").mkdir(parents=True)
+    (attack / "checkpoints" / "last.pt").write_bytes(b"")
+    (attack / "eval.json").write_text("{}")
+    assert [(c.method, c.seed) for c in bench.run_order(attacks, tmp_path)] == [
+        ("MARL-MHSA", 0), ("voronoi", 0), ("MARL-MHSA", 1), ("voronoi", 1)
     ]  # fmt: skip
 
 

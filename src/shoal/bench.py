@@ -584,33 +584,67 @@ def _one_thread_env() -> Any:
 def _worker_start() -> None:
     """A bench worker ignores Ctrl-C except inside its runner's training loop (which stops
     at a loop boundary and saves its checkpoint; the driver also sends SIGTERM): one
-    landing after its cell, while the pool winds down, printed a worker's traceback."""
+    landing after its cell, while the pool winds down, printed a worker's traceback. The
+    worker was started with SIGINT blocked (:func:`_sigint_held`), so one that arrived
+    while it booted is dropped here, not raised in its imports."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 @contextmanager
-def _deaf_while_stopping() -> Any:
+def _sigint_held() -> Any:
+    """SIGINT blocked (held pending) in the main thread while inside: the pool's manager
+    thread, started by the first submit, and every worker process it starts (a worker is
+    replaced after each cell) inherit the mask, so they boot with Ctrl-C held until
+    :func:`_worker_start`. A Ctrl-C to the driver meanwhile lands on leaving."""
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not (
+        threading.main_thread()
+    ):
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+@contextmanager
+def _deaf_while_stopping(exiting: bool) -> Any:
     """Yields a function that makes the driver (main thread only) ignore SIGINT and SIGTERM
     from then on: called once the cells are told to stop, so a held Ctrl-C cannot break the
-    pool's wait for their checkpoints; the previous handlers are restored on the way out."""
+    pool's wait for their checkpoints. On the way out the previous handlers come back,
+    unless ``exiting`` (the command line's process, which only reports and exits after an
+    interrupt) and they were silenced: then they stay ignored to the end."""
     if threading.current_thread() is not threading.main_thread():
         yield lambda: None
         return
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    deaf = False
 
     def deafen() -> None:
+        nonlocal deaf
+        deaf = True
         for s in old:
             signal.signal(s, signal.SIG_IGN)
 
     try:
         yield deafen
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        if deaf and exiting:
+            deafen()  # SIGTERM too: the SIGTERM handler inside was restored on its way out
+        else:
+            for s, h in old.items():
+                signal.signal(s, h)
 
 
 def _run_local(
-    todo: list[Cell], root: str, jobs: int, done: Callable[[Cell, Any, BaseException | None], None]
+    todo: list[Cell],
+    root: str,
+    jobs: int,
+    done: Callable[[Cell, Any, BaseException | None], None],
+    exiting: bool = False,
 ) -> None:
     """Run ``todo`` in fresh spawned processes, ``jobs`` at a time.
 
@@ -618,11 +652,12 @@ def _run_local(
     would start a queued one that an interrupt can no longer cancel). When a cell is
     interrupted (Ctrl-C, or SIGTERM to the driver or to one worker), the other running cells
     are sent SIGTERM too, so each saves its checkpoint and stops, and the driver stops;
-    further Ctrl-C while they do is ignored."""
+    further Ctrl-C while they do is ignored (``exiting``: to the end, see
+    :func:`_deaf_while_stopping`)."""
     ctx = multiprocessing.get_context("spawn")
     cells = iter(todo)
     with (
-        _deaf_while_stopping() as deafen,
+        _deaf_while_stopping(exiting) as deafen,
         _sigterm_as_interrupt(),
         _one_thread_env(),
         ProcessPoolExecutor(
@@ -636,7 +671,8 @@ def _run_local(
             if cell is None:
                 return
             try:
-                running[pool.submit(run_cell, cell, root)] = cell
+                with _sigint_held():  # the workers it starts boot with Ctrl-C held
+                    running[pool.submit(run_cell, cell, root)] = cell
             except BrokenProcessPool as exc:  # a worker died (OOM kill, crash): none can run
                 for rest in (cell, *cells):
                     done(rest, None, exc)
@@ -741,29 +777,41 @@ def restore_records(root: str | Path, cells: list[Cell], source: str | Path) -> 
     """Take the finished cells of ``source`` (the ``records.jsonl`` a suite's outputs hold:
     one cell record per line, e.g. a committed table's) as finished in ``root``: each record
     of a planned cell becomes that cell's cell.json where it has none yet, so the run skips
-    it and the outputs include it. Records of cells not in ``cells`` are passed over.
-    Returns the keys restored; BenchError for a line that is not a cell record or a record
-    of a planned cell with other settings."""
+    it and the outputs include it. Records of other cells are passed over. Every line is
+    checked before anything is written. Returns the keys restored; BenchError for a line
+    that is not a cell record, a record of a planned cell with other settings, or a file
+    with no record of the plan's suite (a p2-table file does not stand in for the scaling
+    suite's 3-pursuer cells, though they share the training: restore each suite's own)."""
     by_key = {(c.suite, c.key): c for c in cells}
-    restored: list[str] = []
     try:
         lines = Path(source).read_text().splitlines()
     except (OSError, UnicodeDecodeError) as exc:
         raise BenchError(f"--restore {source}: cannot be read ({exc})") from None
+    found: list[tuple[Cell, dict[str, Any]]] = []
+    suites: set[str] = set()
     for number, line in enumerate(lines, 1):
         if not line.strip():
             continue
         try:
             record = json.loads(line)
-            where = (record["cell"]["suite"], record["cell"]["key"])
+            where = (str(record["cell"]["suite"]), str(record["cell"]["key"]))
         except (ValueError, KeyError, TypeError) as exc:
             raise BenchError(
                 f"--restore {source}, line {number}: not a cell record ({exc!r})"
             ) from None
+        suites.add(where[0])
         cell = by_key.get(where)
-        if cell is None:
-            continue
-        _same_cell(f"{source} (line {number})", record, cell)
+        if cell is not None:
+            _same_cell(f"{source} (line {number})", record, cell)
+            found.append((cell, record))
+    planned = {c.suite for c in cells}
+    if not suites & planned:
+        raise BenchError(
+            f"--restore {source}: no record of suite {', '.join(sorted(planned))} (it holds "
+            f"{', '.join(sorted(suites)) or 'no record'})"
+        )
+    restored: list[str] = []
+    for cell, record in found:
         path = cell_dir(root, cell) / "cell.json"
         if not path.is_file():
             write_json(path, record, indent=1)
@@ -781,7 +829,13 @@ def run_order(todo: list[Cell], root: str | Path) -> list[Cell]:
         folders = {cell_dir(root, cell), run_dir(root, cell)}
         if cell.attack_seeds and cell.config is not None:
             folders.add(team_dir(root, cell))  # the table's team it attacks
-        return any(any(d.rglob("last.pt")) for d in folders)
+        # a run folder with a checkpoint and no final evaluation (a finished run keeps its
+        # last.pt beside its eval.json; an attack's run lies under the exploit cell's folder)
+        return any(
+            not (ckpt.parent.parent / "eval.json").is_file()
+            for d in folders
+            for ckpt in d.rglob("checkpoints/last.pt")
+        )
 
     return sorted(todo, key=lambda c: (not started(c), c.seed))
 
@@ -800,6 +854,7 @@ def run_bench(
     heldout: str | Path | None = None,
     report_only: bool = False,
     restore: str | Path | None = None,
+    exiting: bool = False,
 ) -> dict[str, Any]:
     """Run (or continue) ``suite`` into ``out`` and write its outputs; returns a summary
     {"ran": [keys], "skipped": [keys], "missing": [keys], "outputs": {name: path}}.
@@ -809,7 +864,9 @@ def run_bench(
     ``report_only``: run nothing; write the outputs of the cells finished so far (a long
     suite's partial tables, each report saying which cells are missing). BenchError when
     none has finished. ``restore``: a suite's ``records.jsonl`` whose cells are taken as
-    finished first (:func:`restore_records`)."""
+    finished first (:func:`restore_records`). ``exiting``: the caller's process exits after
+    this (the command line), so once an interrupt has told the cells to stop, further
+    Ctrl-C and SIGTERM stay ignored to the end (a library caller gets its handlers back)."""
     budget = BUDGETS[budget] if isinstance(budget, str) else budget
     if backend not in BACKENDS:
         raise BenchError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
@@ -835,8 +892,9 @@ def run_bench(
             if c.trains_in and (run_dir(root, c) / "eval.json").is_file():
                 try:
                     records[c.key] = run_cell(c, str(root))
-                except (BenchError, ValueError, OSError) as exc:  # one bad run folder
-                    unreadable[c.key] = f"{c.key} (unreadable: {exc})"
+                except (BenchError, ValueError, OSError, KeyError, TypeError) as exc:
+                    why = str(exc).replace(f"{root}{os.sep}", "") or type(exc).__name__
+                    unreadable[c.key] = f"{c.key} (unreadable: {why})"  # one bad run folder
                     log(f"bench {suite}: {unreadable[c.key]}")
                     continue
                 write_json(cell_dir(root, c) / "cell.json", records[c.key], indent=1)
@@ -845,14 +903,14 @@ def run_bench(
         if not records:
             why = f" ({'; '.join(unreadable.values())})" if unreadable else ""
             raise BenchError(f"--report-only: no finished {suite} cell in {root} yet{why}")
-        missing = [unreadable.get(c.key, c.key) for c in todo]
+        missing = [c.key for c in todo]
         outputs = write_outputs(
             root / suite,
             suite,
             budget,
             [records[c.key] for c in cells if c.key in records],
             PROTOCOL_CONFIG,
-            missing,
+            [unreadable.get(k, k) for k in missing],  # the report says why, where it knows
         )
         log(f"bench {suite}: the outputs of {len(skipped)} of {len(cells)} cells -> {root}")
         return {"ran": [], "skipped": skipped, "missing": missing, "outputs": outputs}
@@ -891,7 +949,7 @@ def run_bench(
     todo = run_order(todo, root)
     try:
         if todo and backend == "local":
-            _run_local(todo, str(root), jobs, done)
+            _run_local(todo, str(root), jobs, done, exiting)
         elif todo:
             _run_ray(todo, str(root), address, done)
     finally:

@@ -767,6 +767,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             heldout=args.heldout,
             report_only=args.report_only,
             restore=args.restore,
+            exiting=getattr(args, "process_exits", False),
         )
     except Interrupted as exc:
         _exiting_after_interrupt(args)

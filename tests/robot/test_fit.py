@@ -1,6 +1,7 @@
 """The dynamics fit (docs/robot.md) and `shoal fit-dynamics`."""
 
 import json
+import pickle
 
 import pytest
 import torch
@@ -32,6 +33,10 @@ def test_weights_loaded_into_the_model_are_the_ones_it_evaluates(assign):
     after = model(f, b)
     assert not torch.allclose(after, before)
     assert torch.equal(after, ForwardModel(model.net)(f, b))
+    # it pickles (env copies do), and a copy refreshes its own layers
+    copy = pickle.loads(pickle.dumps(model))
+    copy.net.load_state_dict(ForwardModel.load().net.state_dict(), assign=assign)
+    assert torch.equal(copy(f, b), before) and torch.equal(model(f, b), after)
 
 
 def test_fit_dynamics_command_reproduces_shipped_weights(tmp_path, capsys):

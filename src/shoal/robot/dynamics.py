@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -93,12 +94,18 @@ class ForwardModel:
         # module call and the ParameterList indexing cost as much as the three products;
         # taken again after a load_state_dict into ``net`` (with assign=True it replaces the
         # parameters these would otherwise still point at)
+        # (a bound method, so the model pickles and a deep copy refreshes its own layers;
+        # the motion model's tables derived from F_s are not rebuilt: a new fit means a new
+        # model, ``ForwardModel.load``)
         self._layers: tuple[tuple[torch.Tensor, torch.Tensor], ...] = ()
         self._take_layers()
-        self.net.register_load_state_dict_post_hook(lambda *_: self._take_layers())
+        self.net.register_load_state_dict_post_hook(self._after_load)
 
     def _take_layers(self) -> None:
         self._layers = tuple(zip(self.net.weights, self.net.biases, strict=True))
+
+    def _after_load(self, module: torch.nn.Module, incompatible_keys: Any) -> None:
+        self._take_layers()
 
     @staticmethod
     def load(path: str | Path | None = None) -> ForwardModel:
