@@ -115,7 +115,7 @@ def test_p2_table_plan_follows_p2s_protocol():
     assert cotrain.total_episodes * (1 - cotrain.live_share) == episodes
 
 
-def test_full_table_meets_every_shipped_and_held_out_evader(tmp_path):
+def test_full_table_meets_every_shipped_and_held_out_evader(tmp_path, monkeypatch):
     shipped = load_experiment("p2_mhsa").eval.evaders
     full = table_evaders("p2-table", FULL)
     assert full[:3] == P2_EVADERS and set(full) == set(P2_EVADERS) | set(shipped)
@@ -128,10 +128,14 @@ def test_full_table_meets_every_shipped_and_held_out_evader(tmp_path):
     for name in ("b.pt", "a.pt", "notes.txt"):
         (folder / name).write_bytes(b"")
     got = table_evaders("p2-table", QUICK, folder)
-    assert got == (*P2_EVADERS, str(folder / "a.pt"), str(folder / "b.pt"))
+    assert got == (*P2_EVADERS, str(folder.resolve() / "a.pt"), str(folder.resolve() / "b.pt"))
     cells = plan("p2-table", 1, QUICK, methods=["MAPPO", "voronoi"], heldout=folder)
     assert all(c.evaders == got for c in cells)
     assert load_experiment(cells[0].config, cells[0].overrides).eval.evaders == list(got)
+    # under the working directory, either spelling of the folder plans the same cells
+    monkeypatch.chdir(tmp_path)
+    for spelling in ("heldout", "./heldout", folder, str(folder.resolve()) + "/"):
+        assert table_evaders("p2-table", QUICK, spelling)[3:] == ("heldout/a.pt", "heldout/b.pt")
 
 
 def test_every_evader_table_has_a_row_per_evader_and_the_worst(tmp_path):

@@ -311,6 +311,10 @@ def table_evaders(suite: str, budget: Budget, heldout: str | Path | None = None)
     flagship's own evaluation list (every shipped learned evader) and every actor file
     (``*.pt``) in ``heldout``, evaders no team trained against.
 
+    The files are named relative to the working directory when they lie under it, else by
+    their absolute path, so ``--heldout benchmarks/heldout_evaders`` and its absolute
+    spelling plan the same cells (a run folder planned one way was refused the other way).
+
     Raises BenchError for a ``heldout`` folder that does not exist or holds no actor file.
     """
     evaders = list(P2_EVADERS)
@@ -321,8 +325,14 @@ def table_evaders(suite: str, budget: Budget, heldout: str | Path | None = None)
         files = sorted(folder.glob("*.pt")) if folder.is_dir() else []
         if not files:
             raise BenchError(f"--heldout {heldout}: not a folder of evader actor files (*.pt)")
-        evaders += [str(f) for f in files]
+        evaders += [_as_planned(f) for f in files]
     return tuple(evaders)
+
+
+def _as_planned(path: Path) -> str:
+    """``path`` relative to the working directory when under it, else absolute."""
+    full, here = path.resolve(), Path.cwd().resolve()
+    return str(full.relative_to(here)) if full.is_relative_to(here) else str(full)
 
 
 def plan(
