@@ -753,6 +753,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         _check_positive("--jobs", args.jobs)
         if args.address and args.backend != "ray":
             raise BadInput("--address joins a Ray cluster: use it with --backend ray")
+        if args.restore is not None and not Path(args.restore).is_file():
+            raise BadInput(f"--restore {args.restore}: no such file (a suite's records.jsonl)")
         methods = _names(args.methods) if args.methods else None
         plan(args.suite, args.seeds, BUDGETS[args.budget], methods, args.heldout)  # every cell
         res = run_bench(
