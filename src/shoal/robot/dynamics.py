@@ -91,11 +91,10 @@ class ForwardModel:
         for p in self.net.parameters():
             p.requires_grad_(False)
         # the frozen layers as plain tensors: the env calls F_s every step, and at one env the
-        # module call and the ParameterList indexing cost as much as the three products;
-        # taken again after a load_state_dict into ``net`` (with assign=True it replaces the
-        # parameters these would otherwise still point at)
-        # (a bound method, so the model pickles and a deep copy refreshes its own layers;
-        # the motion model's tables derived from F_s are not rebuilt: a new fit means a new
+        # module call and the ParameterList indexing cost as much as the three products.
+        # Taken again after a load_state_dict into ``net`` (with assign=True it replaces the
+        # parameters), by a bound-method hook so the model pickles and a copy refreshes its
+        # own; the motion model's tables derived from F_s are not rebuilt (a new fit is a new
         # model, ``ForwardModel.load``)
         self._layers: tuple[tuple[torch.Tensor, torch.Tensor], ...] = ()
         self._take_layers()
