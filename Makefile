@@ -25,7 +25,7 @@ demo: setup
 	OMP_NUM_THREADS=$(THREADS) $(VENV)/bin/shoal train p2_mhsa train.threads=$(THREADS) --out $(OUT)
 	OMP_NUM_THREADS=1 $(VENV)/bin/shoal eval $(OUT) --evader sampling --json $(OUT)/eval_sampling.json
 	OMP_NUM_THREADS=1 $(VENV)/bin/shoal render $(OUT)
-	@echo "report: $(OUT)/eval.json  curves: $(OUT)/learning_curve.png $(OUT)/success_vs_wallclock.png"
+	@echo "report: $(OUT)/eval.json $(OUT)/eval_sampling.json  curves: $(OUT)/learning_curve.png $(OUT)/success_vs_wallclock.png"
 	@echo "pictures: $(OUT)/trajectory.png $(OUT)/episode.gif"
 
 lint: setup
