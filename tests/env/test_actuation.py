@@ -113,6 +113,23 @@ def test_randomised_robots_draw_per_episode_within_the_ranges_and_resume_bitwise
     assert torch.equal(again.actuation, after[2])
 
 
+def test_an_auto_reset_starts_its_robots_at_rest_with_fresh_draws():
+    kw = dict(randomize_speed=[0.8, 1.2], randomize_turn=[0.75, 1.25], randomize_lag_s=[0.1, 0.5])
+    env = make_env("p2", num_envs=4, evader="flee", max_steps=5, **kw)
+    env.reset(seed=0)
+    first = env.actuation.clone()
+    for _ in range(4):
+        env.step(torch.ones(4, 3, 2))
+    assert env.velocity.abs().amax() > 0.1  # the robots are moving before the episodes end
+    _, _, _, trunc, _ = env.step(torch.ones(4, 3, 2))
+    assert trunc.all() and (env.steps == 0).all()  # every env ended and reset inside step
+    assert torch.equal(env.velocity, torch.zeros_like(env.velocity))  # at rest, as a reset
+    assert not torch.equal(env.actuation[..., 0], first[..., 0])  # redrawn per episode
+    a = env.actuation
+    assert (a[..., 0] >= 0.8).all() and (a[..., 0] <= 1.2).all()
+    assert (a[..., 2] >= 0.1).all() and (a[..., 2] <= 0.5).all()
+
+
 def test_one_teams_actuation_leaves_the_other_as_the_model():
     kw = dict(randomize_speed=[0.5, 0.6], command_lag_s=0.3, actuation_team="pursuer")
     env = make_env("p2", num_envs=8, evader="flee", **kw)

@@ -650,3 +650,26 @@ def test_a_batch_of_one_equals_the_first_env_of_a_batch(scenario):
         assert bool(t1[0]) == bool(t5[0]) and bool(u1[0]) == bool(u5[0])
         if bool(t1[0] | u1[0]):
             break
+
+
+def test_a_masked_reset_restarts_those_envs_only():
+    env = make_env("p2", num_envs=3, evader="flee", capture_radius=0.01)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.reset(mask=torch.ones(3, dtype=torch.bool))
+    env.reset(seed=0)
+    for _ in range(2):
+        obs, *_ = env.step(torch.zeros(3, 3, 2))
+    held = {k: v.clone() for k, v in obs.items()}
+    pose = env.pose.clone()
+    new, info = env.reset(mask=torch.tensor([False, True, False]))
+    for k in obs:  # what the last step returned is not rewritten
+        assert torch.equal(obs[k], held[k])
+        assert torch.equal(new[k][[0, 2]], held[k][[0, 2]])
+    assert torch.equal(env.pose[[0, 2]], pose[[0, 2]]) and not torch.equal(env.pose[1], pose[1])
+    assert env.steps.tolist() == [2, 0, 2] and torch.equal(info["pose"], env.pose)
+    assert torch.equal(new["evader"][1:2], env.task.observe(env.pose[1:2])["evader"])
+    assert env.observations() is new
+    with pytest.raises(ValueError, match="bool tensor of shape \\(3,\\)"):
+        env.reset(mask=torch.ones(2, dtype=torch.bool))
+    with pytest.raises(ValueError, match="seed"):
+        env.reset(seed=1, mask=torch.ones(3, dtype=torch.bool))

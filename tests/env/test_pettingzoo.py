@@ -207,6 +207,7 @@ def test_capture_terminates():
     _, rew, term, trunc, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
     assert all(term.values()) and not any(trunc.values())
     assert infos["pursuer_0"]["captured"] is True
+    assert infos["pursuer_0"]["TimeLimit.truncated"] is False  # a capture is a true end
     assert env.agents == []
     assert rew["pursuer_0"] > 0  # p2 capture reward (+10) dominates
 
@@ -224,8 +225,10 @@ def test_truncation_at_max_steps(scenario):
         assert not any(term.values())
         assert all(trunc.values()) == (k == 2)
         assert infos["evader_0"]["steps"] == k + 1
+        assert ("TimeLimit.truncated" in infos["pursuer_0"]) == (k == 2)  # the final step only
     assert env.agents == []
     assert infos["pursuer_0"]["captured"] is False
+    assert all(i["TimeLimit.truncated"] is True for i in infos.values())  # SB3 bootstraps it
 
 
 @pytest.mark.parametrize("evader", MODES)
@@ -241,6 +244,8 @@ def test_discrete_actions(scenario, evader):
     env.step(dict.fromkeys(env.agents, 27 if scenario == "p2" else 14))
     with pytest.raises(ValueError, match="pursuer_0"):
         env.step(dict.fromkeys(env.agents, N_DISCRETE[scenario]))
+    with pytest.raises(ValueError, match="pursuer_0: discrete action must be one integer"):
+        env.step(dict.fromkeys(env.agents, np.inf))
 
 
 def test_custom_callable_evader():
@@ -281,6 +286,10 @@ def test_bad_actions_raise():
         env.step({**good, "pursuer_2": np.zeros(3)})
     with pytest.raises(ValueError, match="finite"):
         env.step({**good, "pursuer_0": np.array([np.nan, 0.0])})
+    with pytest.raises(ValueError, match="pursuer_0: action must be numbers"):
+        env.step({**good, "pursuer_0": np.array(["0.1", "0.2"])})
+    with pytest.raises(ValueError, match="pursuer_0: action must be numbers"):
+        env.step({**good, "pursuer_0": np.array([0.1, 0.2], dtype=object)})
     env.step(good)  # still usable after rejected steps
     assert env.agents == names("p2", "agent")
     scripted = parallel_env("p2")

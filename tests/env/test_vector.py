@@ -107,7 +107,49 @@ def test_continuous_actions_and_bad_input():
         d.step(np.full(6, 0.5))
     with pytest.raises(ValueError, match="one seed"):
         d.reset(seed=[1, 2, 3, 4, 5, 6])
+    with pytest.raises(ValueError, match="2 seeds for 6"):
+        d.reset(seed=[1, 1])
+    with pytest.raises(ValueError, match="numbers"):
+        d.step(np.ones(6, bool))  # not grid index 1
+    with pytest.raises(ValueError, match="'bogus'"):
+        d.reset(options={"bogus": 1})
     with pytest.raises(ValueError, match="name the evader"):
         vector_env("p2", evader="agent")
     with pytest.raises(ValueError, match="pursuers itself"):
         PursuitVectorEnv(make_env("p2", num_envs=2, pursuers="voronoi"))
+
+
+def test_a_reset_mask_restarts_only_the_masked_core_envs():
+    v = vector_env("p2", num_envs=3, actions="discrete", seed=0, capture_radius=0.01)
+    with pytest.raises(RuntimeError, match="before a partial reset"):
+        v.reset(options={"reset_mask": np.ones(9, bool)})
+    first, _ = v.reset()
+    for _ in range(3):
+        obs, *_ = v.step(np.full(9, 5))
+    held = obs.copy()
+    pose = v.core.pose.clone()
+    steps = v.core.steps.clone()
+    mask = np.zeros(9, bool)
+    mask[3:6] = True  # core env 1's three pursuers
+    again, infos = v.reset(options={"reset_mask": mask})
+    assert infos == {} and again.shape == obs.shape
+    assert np.array_equal(again[~mask], held[~mask])  # the others go on untouched
+    assert np.array_equal(obs, held)  # the arrays returned before are not rewritten
+    assert torch.equal(v.core.pose[[0, 2]], pose[[0, 2]])
+    assert not torch.equal(v.core.pose[1], pose[1])  # a new spawn
+    assert v.core.steps.tolist() == [int(steps[0]), 0, int(steps[2])]
+    fresh = v.core.task.observe(v.core.pose[1:2])["pursuer"].reshape(3, -1).numpy()
+    assert np.array_equal(again[3:6], fresh)  # its first observation of the new episode
+    nxt, *_ = v.step(np.full(9, 5))  # and stepping goes on from there
+    assert v.core.steps.tolist() == [int(steps[0]) + 1, 1, int(steps[2]) + 1]
+    with pytest.raises(ValueError, match="core env 0 .*all or none"):
+        v.reset(options={"reset_mask": np.eye(1, 9, 0, dtype=bool)[0]})
+    with pytest.raises(ValueError, match="bool array of shape \\(9,\\)"):
+        v.reset(options={"reset_mask": np.ones(9, int)})
+    with pytest.raises(ValueError, match="cannot go with"):
+        v.reset(seed=1, options={"reset_mask": mask})
+    w = RecordEpisodeStatistics(vector_env("p2", num_envs=2, actions="discrete", seed=0))
+    w.reset()
+    w.step(np.zeros(6, int))
+    w.reset(options={"reset_mask": np.array([True] * 3 + [False] * 3)})
+    assert w.episode_lengths.tolist() == [0, 0, 0, 1, 1, 1]  # the wrapper's books agree

@@ -381,15 +381,47 @@ class PursuitEnv:
 
     # -- core API ---------------------------------------------------------------------------
 
-    def reset(self, seed: int | None = None) -> tuple[dict[str, torch.Tensor], dict]:
-        """Reset every env. Returns (observations, info)."""
+    def reset(
+        self, seed: int | None = None, mask: torch.Tensor | None = None
+    ) -> tuple[dict[str, torch.Tensor], dict]:
+        """Reset every env, or only the envs where ``mask`` [E] bool is True (the others go on
+        with their episodes; the returned observations are every env's). Returns
+        (observations, info {"pose": [E, N, 3]}).
+
+        ``seed`` reseeds the whole batch's random streams, so it cannot go with a ``mask``; a
+        partial reset needs a full one before it. Raises ValueError for a mask of another
+        shape or dtype.
+        """
+        if mask is None:
+            if seed is not None:
+                self._seed_all(seed)
+            all_envs = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+            self._reset_envs(all_envs)
+            self._notify_reset(all_envs)
+            self._obs = self._observe()
+            return self._obs, {"pose": self.pose.clone()}
+        mask = torch.as_tensor(mask, device=self.device)
+        if mask.dtype != torch.bool or tuple(mask.shape) != (self.num_envs,):
+            raise ValueError(
+                f"reset mask: expected a bool tensor of shape ({self.num_envs},), got "
+                f"{mask.dtype} {tuple(mask.shape)}"
+            )
         if seed is not None:
-            self._seed_all(seed)
-        all_envs = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
-        self._reset_envs(all_envs)
-        self._notify_reset(all_envs)
-        self._obs = self._observe()
-        return self._obs, {"pose": self.pose.clone()}
+            raise ValueError(
+                "a seed reseeds every env's random streams: reset with a seed, or with a mask"
+            )
+        if self._obs is None:
+            raise RuntimeError("call reset() before resetting some envs")
+        self._reset_envs(mask)
+        self._notify_reset(mask)
+        idx = mask.nonzero().view(-1)
+        obs = {k: v.clone() for k, v in self._obs.items()}  # the caller may hold the last ones
+        if idx.numel():
+            fresh = self._observe(self.pose.index_select(0, idx))
+            for k in obs:
+                obs[k].index_copy_(0, idx, fresh[k])
+        self._obs = obs
+        return obs, {"pose": self.pose.clone()}
 
     def _notify_reset(self, mask: torch.Tensor) -> None:
         for pol in self.policies.values():
@@ -413,10 +445,15 @@ class PursuitEnv:
             return
         self.pose.index_copy_(0, idx, self.task.spawn(n, self.gen))
         self.steps.masked_fill_(mask, 0)
-        c = self.cfg
-        if c.robots.has_actuation_dynamics:
-            self.velocity.index_fill_(0, idx, 0.0)  # every robot starts an episode at rest
-            self.actuation.index_copy_(0, idx, self._draw_actuation(n))
+        self._restart_actuation(idx)
+
+    def _restart_actuation(self, idx: torch.Tensor) -> None:
+        """The robots of the envs ``idx`` [n] (long) start a new episode: at rest, with fresh
+        per-episode draws (nothing to do without a lag or randomised robots). Called after
+        the envs' spawns are drawn, by a reset and by the auto-reset inside :meth:`step`."""
+        if self.cfg.robots.has_actuation_dynamics:
+            self.velocity.index_fill_(0, idx, 0.0)
+            self.actuation.index_copy_(0, idx, self._draw_actuation(idx.shape[0]))
 
     def _draw_actuation(self, n: int, draw: bool = True) -> torch.Tensor:
         """(speed multiplier, turn multiplier, lag s) [n, N, 3] of n new episodes: uniform in
@@ -581,6 +618,7 @@ class PursuitEnv:
             info["final_state"] = self.state()
             spawn = task.spawn(n, self.gen)
             self.steps.masked_fill_(done, 0)
+            self._restart_actuation(idx)
             fresh = task.observe(spawn)  # only the envs that reset
             if n == self.num_envs:
                 self.pose.copy_(spawn)

@@ -29,9 +29,12 @@ Every agent's info holds ``pose`` = [x m, y m, psi rad] (np.float32, shape (3,))
 step, ``captured`` (bool: some pursuer is within the capture radius), ``left_pool`` (bool: this
 robot's move would have left the pool) and ``steps`` (decisions so far in the episode); the
 final step's infos also hold the episode's outcome, ``episode_captured`` (bool) and
-``episode_steps`` (int). Reset infos hold only ``spawn_pose`` (the pose the episode starts
-from), never a step key: wrappers that merge the reset infos of an auto-reset over the final
-step's infos (SuperSuit's vector envs do) keep the outcome.
+``episode_steps`` (int), and ``TimeLimit.truncated`` (bool: the episode ran out of
+``max_steps`` without a capture; Stable-Baselines3 reads it, through SuperSuit's vector envs,
+to bootstrap such an end from its value function instead of treating it as terminal).
+Reset infos hold only ``spawn_pose`` (the pose the episode starts from), never a step key:
+wrappers that merge the reset infos of an auto-reset over the final step's infos (SuperSuit's
+vector envs do) keep the outcome.
 All agents end together (capture terminates, ``max_steps`` truncates); after that step
 ``agents`` is ``[]`` and the returned observations are the episode's last ones (not the core's
 auto-reset ones). ``state()`` then still reports the last state until the next ``reset``.
@@ -167,9 +170,16 @@ class ShoalParallelEnv(ParallelEnv):
         return out
 
     def _infos(
-        self, pose_np: np.ndarray, captured: bool, left: torch.Tensor, steps: int, done: bool
+        self,
+        pose_np: np.ndarray,
+        captured: bool,
+        left: torch.Tensor,
+        steps: int,
+        done: bool,
+        time_limit: bool,
     ) -> dict:
-        """Step infos per agent; the final step's also carry the episode's outcome."""
+        """Step infos per agent; the final step's also carry the episode's outcome and
+        ``TimeLimit.truncated`` (``time_limit``: ended by ``max_steps``, not by a capture)."""
         left_np = left[0].cpu().numpy()
         out = {}
         for a, i in self._index.items():
@@ -182,6 +192,8 @@ class ShoalParallelEnv(ParallelEnv):
             if done:
                 info["episode_captured"] = captured
                 info["episode_steps"] = steps
+                # the key SB3 reads to bootstrap a time-limit end from the value function
+                info["TimeLimit.truncated"] = time_limit
             out[a] = info
         return out
 
@@ -191,7 +203,8 @@ class ShoalParallelEnv(ParallelEnv):
             arr = np.asarray(a)
             n = self.core.model.n_discrete
             if arr.size != 1 or not np.issubdtype(arr.dtype, np.integer):
-                if arr.size == 1 and np.issubdtype(arr.dtype, np.floating) and arr == arr.round():
+                whole = arr.size == 1 and np.issubdtype(arr.dtype, np.floating)
+                if whole and np.isfinite(arr).all() and arr == arr.round():
                     arr = arr.astype(np.int64)
                 else:
                     raise ValueError(f"{agent}: discrete action must be one integer, got {a!r}")
@@ -199,7 +212,10 @@ class ShoalParallelEnv(ParallelEnv):
             if not 0 <= k < n:
                 raise ValueError(f"{agent}: discrete action {k} outside [0, {n})")
             return k
-        arr = np.asarray(a, dtype=np.float32)
+        raw = np.asarray(a)
+        if raw.dtype == np.bool_ or not np.issubdtype(raw.dtype, np.number):
+            raise ValueError(f"{agent}: action must be numbers, got {a!r}")
+        arr = raw.astype(np.float32)
         want = self.action_spaces[agent].shape
         if arr.shape != want:
             raise ValueError(f"{agent}: action must have shape {want}, got {arr.shape}")
@@ -300,7 +316,9 @@ class ShoalParallelEnv(ParallelEnv):
         done = terminated or truncated
         pose_np = _np32(info["pose"][0])  # [N, 3], after the move (before any auto-reset)
         captured, steps = bool(info["captured"][0]), int(info["steps"][0])
-        all_infos = self._infos(pose_np, captured, info["left_pool"], steps, done)
+        all_infos = self._infos(
+            pose_np, captured, info["left_pool"], steps, done, truncated and not terminated
+        )
         infos = {a: all_infos[a] for a in agents}
         if done:
             self.agents = []

@@ -28,8 +28,9 @@ Layout: sub-env ``k`` is pursuer ``k % P`` of core env ``k // P``.
   one, a pool, as :func:`shoal.make.make_env` accepts).
 * Seeding: ``reset(seed=s)`` reseeds the whole batch (spawns, motion noise, the evader's
   draws); one int seeds it (a list of seeds per sub-env is refused: the batch has one set of
-  random streams). The first unseeded reset uses the constructor's ``seed`` (None: fresh
-  entropy); later unseeded resets continue the streams.
+  random streams). ``reset(options={"reset_mask": m})`` restarts only the masked sub-envs'
+  episodes (the P sub-envs of a core env together). The first unseeded reset uses the
+  constructor's ``seed`` (None: fresh entropy); later unseeded resets continue the streams.
 """
 
 from __future__ import annotations
@@ -91,6 +92,8 @@ class PursuitVectorEnv(VectorEnv):
     def _actions(self, actions: Any) -> torch.Tensor:
         a = np.asarray(actions)
         E, P = self.core.num_envs, self.P
+        if a.dtype == np.bool_ or not np.issubdtype(a.dtype, np.number):
+            raise ValueError(f"actions must be numbers, got an array of {a.dtype}")
         if self.core.discrete:
             if a.shape not in ((self.num_envs,), (self.num_envs, 1)):
                 raise ValueError(
@@ -116,8 +119,20 @@ class PursuitVectorEnv(VectorEnv):
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset every sub-env: observations [K, D] and infos ({})."""
+        """Reset every sub-env, or those of ``options["reset_mask"]`` ([K] bool; a core env's
+        P sub-envs all or none): observations [K, D] and infos ({})."""
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
+        if options:
+            raise ValueError(
+                f"unknown reset option(s) {', '.join(map(repr, options))}; the vector env takes "
+                "'reset_mask'"
+            )
+        if mask is not None:
+            return self._reset_some(mask, seed)
         if isinstance(seed, list | tuple):
+            if len(seed) != self.num_envs:
+                raise ValueError(f"{len(seed)} seeds for {self.num_envs} sub-envs")
             if len({s for s in seed}) != 1:
                 raise ValueError(
                     "one seed seeds the whole batch (it shares one set of random streams); "
@@ -130,6 +145,28 @@ class PursuitVectorEnv(VectorEnv):
         self._first_reset = False
         obs, _ = self.core.reset(seed=seed)
         self._started = True
+        return self._obs(obs), {}
+
+    def _reset_some(self, mask: Any, seed: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        """The partial reset of :meth:`reset` (Gymnasium's ``reset_mask``)."""
+        m = np.asarray(mask)
+        if m.dtype != np.bool_ or m.shape != (self.num_envs,):
+            raise ValueError(
+                f"reset_mask: expected a bool array of shape ({self.num_envs},), got "
+                f"{m.dtype} {m.shape}"
+            )
+        rows = m.reshape(self.core.num_envs, self.P)
+        if not (rows == rows[:, :1]).all():
+            bad = int(np.flatnonzero((rows != rows[:, :1]).any(1))[0])
+            raise ValueError(
+                f"reset_mask: the {self.P} sub-envs of core env {bad} (sub-envs "
+                f"{bad * self.P}..{bad * self.P + self.P - 1}) share one episode; mask all or none"
+            )
+        if seed is not None:
+            raise ValueError("a seed reseeds the whole batch; it cannot go with a reset_mask")
+        if not self._started:
+            raise RuntimeError("call reset() before a partial reset")
+        obs, _ = self.core.reset(mask=torch.as_tensor(rows[:, 0], device=self.core.device))
         return self._obs(obs), {}
 
     def step(
