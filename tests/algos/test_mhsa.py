@@ -225,3 +225,25 @@ def test_critic_attention_weights_are_square_and_regulariser_counts_self_pairs()
         critic.v_proj(e).reshape(B, n, H, -1),
     )
     torch.testing.assert_close(reg, (logits**2).mean())
+
+
+def test_the_continuous_actor_gradient_is_the_score_function():
+    """With a constant advantage the score-function gradient has mean zero (E[grad log pi]
+    = 0); the log pi of the reparameterised sample, differentiated through the sample, has
+    d/d mean = 2 tanh(pre) and misses it by about 1.5 here."""
+    spec, env = spec_for(3, discrete=False)
+    algo = MARLMHSA(spec, MARLMHSA.Config(alpha=0.0), seed=0)
+    algo.baseline_advantage = lambda obs, a: torch.ones(a.shape[:-1])
+    B = 4096
+    out = torch.tensor([1.0, -0.5, -1.0, -1.0]).repeat(B, 3, 1).requires_grad_()
+    g = torch.Generator().manual_seed(0)
+    a, logp_sample, _, _ = algo.actor.sample_from_output(out.detach(), g)
+    obs = torch.zeros(B, 3, spec.obs_dim)
+    loss, logp = algo.continuous_actor_loss(obs, out, a)
+    (grad,) = torch.autograd.grad(loss, out)
+    total = grad.sum((0, 1))  # -E[score] per component: (mean_x, mean_y, log_std x2)
+    assert total.abs().max() < 0.15, total
+    assert torch.allclose(logp.detach(), logp_sample, atol=1e-3)  # the same density
+    z = (torch.atanh(a) - out[..., :2].detach()) / math.exp(-1.0)  # the Gaussian score by hand
+    want = -(z / math.exp(-1.0)) / (B * 3)
+    assert torch.allclose(grad[..., :2], want, atol=1e-4)

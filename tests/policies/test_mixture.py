@@ -93,11 +93,14 @@ def test_prioritized_counts_follow_the_member_and_the_outcome_exactly():
     pur.assignment = torch.tensor([0, 1])
     pur.episode_end(torch.tensor([True, True]), torch.tensor([True, False]))
     assert pur.wins.tolist() == [1.0, 0.0]
-    # uniform pools keep their weights
+    # uniform pools keep their weights, and count (undecayed) for the report only
     uni = MixturePolicy([lambda o: o, lambda o: o], [1, 3], ["x", "y"])
     uni.assignment = torch.tensor([0, 1])
     uni.episode_end(torch.tensor([True, True]), torch.tensor([True, False]))
-    assert torch.allclose(uni.probs, torch.tensor([0.25, 0.75])) and uni.games.sum() == 0
+    uni.episode_end(torch.tensor([True, False]), torch.tensor([False, False]))
+    assert torch.allclose(uni.probs, torch.tensor([0.25, 0.75]))
+    assert uni.games.tolist() == [2.0, 1.0] and uni.wins.tolist() == [1.0, 1.0]
+    assert uni.win_rates().tolist() == [0.5, 0.75]  # (wins + 1/2) / (games + 1)
     with pytest.raises(ValueError, match="floor > 0"):
         uni.prioritize(floor=0.0)
 

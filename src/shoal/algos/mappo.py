@@ -59,15 +59,12 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from shoal.algos.base import Capabilities, RolloutLearner
 from shoal.algos.buffers import RolloutBuffer
 from shoal.algos.nets import gradient_step
 from shoal.env.core import Team
-from shoal.policies.actors import LOG_STD_MAX, LOG_STD_MIN, Actor, mlp
-
-ATANH_EDGE = 1.0 - 1e-6  # stored continuous actions are clamped inside (-1, 1) before atanh
+from shoal.policies.actors import Actor, mlp
 
 
 def gae(
@@ -118,20 +115,8 @@ def log_prob_and_entropy(
     actor: Actor, obs: torch.Tensor, actions: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """log pi(a | o) and the entropy bonus's H [...] of ``actor`` for obs [..., D] and actions
-    [...] (indices) or [..., A] in [-1, 1] (tanh-squashed Gaussian; H before the squash)."""
-    out = actor(obs)
-    if actor.discrete:
-        logp_all = F.log_softmax(out, -1)
-        logp = logp_all.gather(-1, actions.long()[..., None]).squeeze(-1)
-        return logp, -(logp_all.exp() * logp_all).sum(-1)
-    mean, log_std = out.chunk(2, -1)
-    log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-    pre = torch.atanh(actions.clamp(-ATANH_EDGE, ATANH_EDGE))
-    z = (pre - mean) / log_std.exp()
-    logp = (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-    logp = logp - (2 * (math.log(2) - pre - F.softplus(-2 * pre))).sum(-1)
-    entropy = (log_std + 0.5 * (1.0 + math.log(2 * math.pi))).sum(-1)
-    return logp, entropy
+    [...] (indices) or [..., A] in [-1, 1] (:meth:`Actor.log_prob_from_output`)."""
+    return actor.log_prob_from_output(actor(obs), actions)
 
 
 class ValueNorm(nn.Module):

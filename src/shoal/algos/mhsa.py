@@ -322,9 +322,20 @@ class MARLMHSA(ReplayLearner):
             actor_loss = actor_loss + 1e-3 * (logits**2).mean()
             logp = (probs * logp_all).sum(-1)  # -entropy, for logging
         else:
-            adv = self.baseline_advantage(batch.obs, a.detach())
-            actor_loss = (logp * (c.alpha * logp - adv).detach()).mean()
+            actor_loss, logp = self.continuous_actor_loss(batch.obs, out, a.detach())
         return self.finish_update(critic_loss, actor_loss, q, logp, attn_reg=reg.item())
+
+    def continuous_actor_loss(
+        self, obs: torch.Tensor, out: torch.Tensor, a: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the score-function actor loss, log pi [B, n]) for continuous actions ``a``
+        [B, n, A] sampled from the actors' output ``out`` [B, n, 2A] on ``obs``:
+        mean(log pi(a_i | o_i) * (alpha log pi - (Q_i - b_i))), the bracket held fixed and
+        log pi differentiated at the sampled action (the score, not the reparameterised
+        sample's path)."""
+        logp, _ = self.actor.log_prob_from_output(out, a)
+        adv = self.baseline_advantage(obs, a)
+        return (logp * (self.cfg.alpha * logp - adv).detach()).mean(), logp
 
     def finish_update(
         self,

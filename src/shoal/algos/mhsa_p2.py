@@ -138,7 +138,10 @@ class MARLMHSAP2(MARLMHSA):
             self.critic_opt, critic_loss, self.critic.parameters(), c.grad_clip, foreach=True
         )
 
-        a, logp, _, _ = self.actor.sample(batch.obs, self.gen)
+        out = self.actor(batch.obs)
+        a, logp, _, _ = self.actor.sample_from_output(out, self.gen)
+        if not self.actor.discrete:  # the score at the sampled action, not the sample's path
+            logp, _ = self.actor.log_prob_from_output(out, a.detach())
         with torch.no_grad():
             q_pi = self.critic(batch.obs, a.detach())
         actor_loss = -(logp * q_pi).mean()

@@ -21,6 +21,7 @@ from torch.nn import functional as F
 from shoal.env.observations import SELF_DIM, SLOT_DIM, TARGET_DIM, GlobalLayout, LocalLayout
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
+ATANH_EDGE = 1.0 - 1e-6  # continuous actions are clamped inside (-1, 1) before atanh
 
 
 def mlp(sizes: list[int], act: type[nn.Module] = nn.ReLU, out_act: bool = False) -> nn.Sequential:
@@ -143,6 +144,30 @@ class Actor(nn.Module):
         ).sum(-1)
         logp = logp - (2 * (math.log(2) - pre - F.softplus(-2 * pre))).sum(-1)
         return act, logp, None, None
+
+    def log_prob_from_output(
+        self, out: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(log pi(a | o) [...], the entropy bonus's H [...]) of given actions, from a forward
+        output ``out``: indices [...] (discrete) or [..., A] in [-1, 1] (the tanh-squashed
+        Gaussian, clamped to ``ATANH_EDGE`` before atanh; H before the squash).
+
+        Differentiating it with ``actions`` held fixed gives the score function
+        grad log pi(a | o), which the policy-gradient learners need; the log pi that
+        :meth:`sample_from_output` returns goes through the reparameterised sample instead.
+        """
+        if self.discrete:
+            logp_all = F.log_softmax(out, -1)
+            logp = logp_all.gather(-1, actions.long()[..., None]).squeeze(-1)
+            return logp, -(logp_all.exp() * logp_all).sum(-1)
+        mean, log_std = out.chunk(2, -1)
+        log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        pre = torch.atanh(actions.clamp(-ATANH_EDGE, ATANH_EDGE))
+        z = (pre - mean) / log_std.exp()
+        logp = (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = logp - (2 * (math.log(2) - pre - F.softplus(-2 * pre))).sum(-1)
+        entropy = (log_std + 0.5 * (1.0 + math.log(2 * math.pi))).sum(-1)
+        return logp, entropy
 
     def mode(self, obs: torch.Tensor) -> torch.Tensor:
         """The most likely action: argmax index [...] or tanh(mean) [..., A]."""

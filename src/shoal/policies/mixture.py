@@ -221,10 +221,11 @@ class MixturePolicy:
         return (self.wins + 0.5) / (self.games + 1.0)
 
     def episode_end(self, done: torch.Tensor, captured: torch.Tensor) -> None:
-        """Count the finished episodes (done, captured: [E] bool) of each slot's member and,
-        when prioritized, update the draw probabilities. Called by the env before it resets
-        the finished slots (so before :meth:`reset_envs` draws their next members)."""
-        if not self.prioritized or self.assignment is None:
+        """Count the finished episodes (done, captured: [E] bool) of each slot's member (every
+        pool: :meth:`win_rates` reports them; undecayed unless prioritized) and, when
+        prioritized, update the draw probabilities. Called by the env before it resets the
+        finished slots (so before :meth:`reset_envs` draws their next members)."""
+        if self.assignment is None:
             return
         done = done.cpu()
         if not bool(done.any()):
@@ -234,6 +235,8 @@ class MixturePolicy:
         K = len(self.members)
         self.games.mul_(self.decay).add_(torch.bincount(k, minlength=K).double())
         self.wins.mul_(self.decay).add_(torch.bincount(k, weights=won[done].double(), minlength=K))
+        if not self.prioritized:
+            return  # uniform draws: the counts are a report only
         p = self.base.double() * (self.win_rates() + self.floor)
         self.probs = self._with_fixed(p) if self.fixed else (p / p.sum()).float()
 

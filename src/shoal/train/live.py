@@ -147,7 +147,8 @@ class LiveOpponent:
     # -- records --------------------------------------------------------------------------------
 
     def win_rate(self) -> float:
-        """Its decayed win rate against the learning team (1/2 before any game)."""
+        """Its win rate against the learning team (decayed with prioritized draws, over every
+        game with uniform ones; 1/2 before any game)."""
         return float(self.pool.win_rates()[self.index])
 
     def summary(self) -> dict[str, Any]:
