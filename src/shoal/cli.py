@@ -996,7 +996,7 @@ def cmd_dry_run(args: argparse.Namespace) -> int:
             make_env(scenario, **{other: args.evader})
         except (ValueError, CheckpointError) as exc:
             raise BadInput(f"--evader {args.evader}: {_one_line(exc)}") from None
-        _check_range("--speedup", args.speedup, 0.1, 100)
+        _check_range("--speedup", args.speedup, 1, 100)  # the runtime never runs slowed
         _check_range("--lag", args.lag, 0, 5)
         scale = _scale_option(args.scale, list(range(1, scenario.n_pursuers + 2)))
         _check_range("--fault-step", args.fault_step, 0)

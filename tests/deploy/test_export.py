@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import shoal.deploy.export as export_module
 from shoal.cli import main
 from shoal.config import load_scenario
 from shoal.deploy.export import (
@@ -143,3 +144,31 @@ def test_a_policy_json_that_breaks_its_schema_is_refused_on_load(runs, tmp_path)
     with pytest.raises(ExportError, match=r"at dt_s: -0.5 is less than or equal"):
         read_manifest(folder)
     assert read_manifest(exported.out_dir)["version"] == 3
+
+
+def test_a_failed_parity_check_leaves_no_deployable_folder(runs, tmp_path, monkeypatch):
+    """The manifest is written last, only after onnxruntime and torch agree: a failed check
+    (or a graph edited after the export) leaves a folder that deploy and dry-run refuse."""
+    run, exported = runs["discrete"]
+    folder = tmp_path / "again"
+    shutil.copytree(exported.out_dir, folder)  # a previous, good export in the same folder
+    monkeypatch.setattr(export_module, "PARITY_TOLERANCE", -1.0)  # any difference now fails
+    with pytest.raises(ExportError, match="disagree.*no policy.json written"):
+        export_module.export_run(run, folder)
+    assert not (folder / "policy.json").exists()
+    with pytest.raises(ExportError, match="no policy.json"):
+        read_manifest(folder)
+    monkeypatch.undo()
+    good = tmp_path / "good"
+    shutil.copytree(exported.out_dir, good)
+    manifest = json.loads((good / "policy.json").read_text())
+    manifest["parity"]["max_abs_action"] = 0.5  # a manifest claiming a failed check
+    (good / "policy.json").write_text(json.dumps(manifest))
+    with pytest.raises(ExportError, match="parity check failed"):
+        read_manifest(good)
+    shutil.copy(exported.out_dir / "policy.json", good / "policy.json")
+    graph = good / "actor.onnx"
+    graph.write_bytes(graph.read_bytes() + b"\0")  # edited after the export
+    with pytest.raises(ExportError, match="not the graph policy.json was written for"):
+        OnnxBackend(good, read_manifest(good))
+    assert OnnxBackend(exported.out_dir, read_manifest(exported.out_dir)) is not None

@@ -249,6 +249,7 @@ def test_safety_frames_skip_the_robot_budget_but_not_the_link():
     assert link.send(2, 0.0, 0.0, flags=Flags.ESTOP) is not None
     assert link.send(3, 0.0, 0.0, flags=Flags.ESTOP) is None  # the link itself is full
     assert link.dropped == {"rate_limited": 1, "link_busy": 2}
+    assert link.last_drop == "link_busy"  # this frame's reason, not the most frequent one
     link.close()
 
 
@@ -301,6 +302,7 @@ def test_write_failure_is_counted_and_the_next_frame_survives():
     assert link.send(1, 1.0, 0.0) is None
     after = link.send(1, 2.0, 0.0)
     assert link.dropped == {"write_timeout": 1} and after is not None
+    assert link.last_drop == "write_timeout"
     splitter, decoder = FrameSplitter(), command_decoder()
     got = frames_to_packets(splitter.push(port.wire), decoder)
     assert got == [after] and after.seq == 1  # the cut frame spent seq 0

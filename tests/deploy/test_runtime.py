@@ -10,6 +10,7 @@ import signal
 import threading
 import time
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
@@ -19,7 +20,7 @@ from shoal.config import ConfigError
 from shoal.deploy.export import manifest_scenario
 from shoal.deploy.link import UdpSender
 from shoal.deploy.runtime import Runtime
-from shoal.deploy.session_log import read_session_log
+from shoal.deploy.session_log import SessionLogExists, read_session_log
 from shoal.deploy.settings import load_deploy_config
 from shoal.deploy.wire import Flags, FrameSplitter, RobotPose, command_decoder
 from shoal.env.core import PursuitEnv
@@ -286,8 +287,120 @@ def test_sigterm_sends_stop_to_every_robot_then_exits(runs, tmp_path):
         ({"robots": {1: 0}, "serial": "loop://", "stale_pose_s": -1}, "stale_pose_s"),
         ({"robots": {1: 0}, "serial": "loop://", "typo": 1}, "unknown key 'typo'"),
         ({"robots": {1: 0}, "serial": "loop://", "backend": "tf"}, "backend"),
+        ({"robots": {1: 0}, "serial": "loop://", "f_range_hz": [0, 50]}, "CPG's range"),
+        ({"robots": {1: 0}, "serial": "loop://", "b_max_rad": 10}, "offset range"),
+        ({"robots": {1: 0}, "serial": "loop://", "pose_port": 9, "estop_port": 9}, "its own"),
+        ({"robots": {1: 0}, "serial": "loop://", "speed_window_s": 0}, "speed_window_s"),
+        ({"robots": {1: 0}, "serial": "loop://", "speedup": 0.5}, "speedup"),
     ],
 )
 def test_deploy_config_errors_name_the_key(over, needle):
     with pytest.raises(ConfigError, match=needle):
         load_deploy_config(None, over)
+
+
+def test_an_error_in_the_loop_stops_every_robot_writes_the_footer_and_raises(rig):
+    pose = spawn(rig.scenario)
+    rig.send(pose)
+    rig.rt.tick()  # the first decision: the robots run
+    assert any(not f.stopped for f in rig.frames())
+
+    def boom(obs):
+        raise RuntimeError("onnxruntime: boom")
+
+    rig.rt.backend = boom
+    rig.clock.t += 0.6
+    rig.send(pose)
+    with pytest.raises(RuntimeError, match="boom"):
+        rig.rt.run()
+    last = {f.robot_id: f for f in rig.frames()}
+    assert set(last) == {1, 2, 3} and all(f.stopped for f in last.values())
+    session = read_session_log(rig.log)
+    assert session.footer["ended_by"] == "error (RuntimeError)"
+    assert any(e["what"] == "error" and "boom" in e["detail"] for e in session.of("event"))
+
+
+def test_signals_are_held_until_the_robots_are_stopped(rig):
+    seen = []
+    stop_all = rig.rt.stop_all
+
+    def watching(why):
+        seen.append(signal.getsignal(signal.SIGTERM))
+        stop_all(why)
+
+    rig.rt.stop_all = watching
+    rig.rt.run(duration_s=rig.rt.now())  # ends at once, by its duration
+    assert seen == [rig.rt._request_stop]  # a second SIGTERM here only asks again
+
+
+def test_the_slew_limit_holds_between_decisions_with_keepalives(runs, tmp_path):
+    r = Rig(runs["discrete"][1].out_dir, tmp_path, max_df_hz=0.05)
+    try:
+        calls = []
+
+        def alternate(obs):  # the grid's slowest and fastest commands in turn
+            calls.append(1)
+            return np.full((1, 3), 0 if len(calls) % 2 else 27, dtype=np.int64)
+
+        r.rt.backend = alternate
+        pose = spawn(r.scenario)
+        r.send(pose)
+        r.rt.tick()
+        r.advance(3.0, pose, step=0.05)  # 0.5 s decisions, keepalives every 0.2 s between
+        frames = [f for f in r.frames() if f.robot_id == 1]
+        decisions = [f.f_hz for f in frames if f.flags == Flags.NONE]
+        assert any(f.flags & Flags.KEEPALIVE for f in frames) and len(decisions) >= 5
+        steps = [abs(b - a) for a, b in zip(decisions, decisions[1:], strict=False)]
+        assert max(steps) <= 0.05 + 1e-6, decisions
+        # a keepalive never takes the budget of a decision due at the same instant
+        assert r.rt.link.dropped == {} and len(decisions) >= len(calls) - 1
+        # and the radio's burst carries one decision's frame to every commanded robot
+        assert r.rt.link._link.burst >= len(r.rt.commanded) + 1
+    finally:
+        r.close()
+
+
+def test_an_old_capture_is_skipped_and_a_new_time_base_followed(rig):
+    pose = spawn(rig.scenario)
+    rig.send(pose, t_s=100.0)
+    rig.rt.tick()
+    moved = pose.clone()
+    moved[:, 0] += 0.05
+    rig.clock.t += 0.05
+    rig.send(moved, t_s=99.0)  # captured before the pose held: a delayed datagram
+    rig.rt.tick()
+    assert rig.rt.tracks[1].pose[0] == pytest.approx(float(pose[0, 0]))
+    assert rig.rt.old_captures == 4 and rig.rt.summary()["pose_old_captures"] == 4
+    rig.clock.t += 0.05
+    rig.send(moved, t_s=3.0)  # far behind: the tracker restarted its clock
+    rig.rt.tick()
+    assert rig.rt.tracks[1].pose[0] == pytest.approx(float(moved[0, 0]))
+    assert rig.rt.tracks[1].state == "ok"
+
+
+class Closing:
+    """A stand-in transport that records its close."""
+
+    def __init__(self) -> None:
+        self.closed = 0
+        self.fd = None
+
+    def close(self) -> None:
+        self.closed += 1
+
+
+def test_a_failed_start_closes_what_it_opened_and_restores_the_terminal(runs, tmp_path):
+    log = tmp_path / "taken.jsonl"
+    log.write_text("{}\n")  # an existing session log: the runtime refuses to overwrite it
+    cfg = load_deploy_config(
+        None, {"robots": IDS, "serial": "loop://", "pose_port": 0, "estop_port": 0}
+    )
+    link, keys = Closing(), Closing()
+    with pytest.raises(SessionLogExists):
+        Runtime(runs["discrete"][1].out_dir, cfg, link=link, keys=keys, log_path=log)
+    assert link.closed == 1 and keys.closed == 1
+    slow = load_deploy_config(
+        None, {"robots": IDS, "serial": "loop://", "pose_port": 0, "link_rate_hz": 2}
+    )
+    with pytest.raises(ValueError, match="link_rate_hz: 2.0 frames/s .* at least 7.0"):
+        Runtime(runs["discrete"][1].out_dir, slow, log_path=tmp_path / "s.jsonl")

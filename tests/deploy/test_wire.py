@@ -350,11 +350,11 @@ def test_replay_and_out_of_order():
 
 
 def test_sequence_wraps_modulo_2_32():
-    d = estop_decoder()
+    d = pose_decoder()
     for seq in (2**32 - 2, 2**32 - 1, 0, 1):
-        assert d.feed(estop_bytes(seq=seq)) is not None
+        assert d.feed(pose_bytes(seq=seq)) is not None
     assert d.lost == 0
-    assert d.feed(estop_bytes(seq=2**32 - 1)) is None and d.last_reason == "out_of_order"
+    assert d.feed(pose_bytes(seq=2**32 - 1)) is None and d.last_reason == "out_of_order"
 
 
 def test_command_sequences_are_per_robot():
@@ -535,3 +535,18 @@ def test_fuzz_pose_fields_accepted_iff_valid(robots, t_s, reserved):
     assert (packet is not None) == valid
     if packet is not None:
         assert packet.robot_ids() == tuple(ids) and packet.t_s == t_s
+
+
+def test_an_engage_is_acted_on_whatever_its_sequence_number_a_clear_only_in_order():
+    d = estop_decoder()
+    assert d.feed(encode_estop(EStopPacket(seq=500, engage=False))) is not None
+    # the button restarted: its first press must stop the robots, not wait for a resync
+    first = d.feed(encode_estop(EStopPacket(seq=0, engage=True)))
+    assert first is not None and first.engage and d.honoured == 1
+    assert d.feed(encode_estop(EStopPacket(seq=0, engage=True))) is not None  # a replay too
+    assert d.feed(encode_estop(EStopPacket(seq=1, engage=False))) is None  # a clear waits
+    assert d.last_reason == "out_of_order" and d.honoured == 2
+    assert d.feed(encode_estop(EStopPacket(seq=501, engage=False))) is not None  # in order
+    plain = pose_decoder()  # every other stream keeps its order strictly
+    plain.feed(pose_bytes(seq=10))
+    assert plain.feed(pose_bytes(seq=3)) is None and plain.honoured == 0

@@ -515,11 +515,22 @@ def export_run(
         "parity": check,
     }
     check_manifest(manifest)
-    write_json(out_dir / MANIFEST_FILE, manifest)
-    bad = max(check["max_abs_action"], check["max_abs_raw"]) > PARITY_TOLERANCE
-    if bad or check["same_argmax"] is False:
-        raise ExportError(f"{out_dir}: onnxruntime and torch disagree: {check}")
+    if not parity_holds(check):
+        # no manifest: the folder is not deployable (a previous export's policy.json would
+        # name the graph just replaced)
+        (out_dir / MANIFEST_FILE).unlink(missing_ok=True)
+        raise ExportError(
+            f"{out_dir}: onnxruntime and torch disagree: {check}; no {MANIFEST_FILE} written"
+        )
+    write_json(out_dir / MANIFEST_FILE, manifest)  # last: only a verified export has one
     return ExportResult(out_dir, manifest)
+
+
+def parity_holds(check: dict[str, Any]) -> bool:
+    """Whether parity figures (:func:`parity`'s) are within :data:`PARITY_TOLERANCE` with the
+    same discrete choices."""
+    worst = max(float(check["max_abs_action"]), float(check["max_abs_raw"]))
+    return worst <= PARITY_TOLERANCE and check.get("same_argmax") is not False
 
 
 # -- reading an export --------------------------------------------------------------------------
@@ -568,7 +579,27 @@ def read_manifest(export_dir: str | Path) -> dict[str, Any]:
         missing = [k for k in ("scenario", "team", "onnx", "torch") if k not in manifest]
         if missing:
             raise ExportError(f"{path}: no {missing[0]!r} (format version {manifest['version']})")
+    check = manifest.get("parity")
+    if isinstance(check, dict) and not parity_holds(check):
+        raise ExportError(f"{path}: its parity check failed at export ({check}); export again")
     return manifest
+
+
+def verify_graph(export_dir: str | Path, manifest: dict[str, Any]) -> Path:
+    """The ONNX file of an export, checked against the sha256 its manifest records (a graph
+    replaced or cut since the export is refused with ExportError); its path."""
+    path = Path(export_dir) / manifest["onnx"]["file"]
+    want = manifest["onnx"].get("sha256")
+    try:
+        got = hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError as exc:
+        raise ExportError(f"{path}: unreadable ({exc})") from None
+    if want is not None and got != want:
+        raise ExportError(
+            f"{path}: not the graph {MANIFEST_FILE} was written for (sha256 {got[:12]}..., "
+            f"recorded {want[:12]}...); export again"
+        )
+    return path
 
 
 def manifest_scenario(manifest: dict[str, Any]) -> ScenarioConfig:
@@ -601,7 +632,9 @@ __all__ = [
     "observation_layout",
     "onnx_session",
     "parity",
+    "parity_holds",
     "policy_schema",
     "read_manifest",
     "sample_observations",
+    "verify_graph",
 ]

@@ -283,7 +283,9 @@ class SerialCommandLink:
     (``write_timeout``, ``write_error``); the next frame is then sent after an extra 0x00 so
     the receiver discards the cut frame and loses nothing else.
 
-    Sequence numbers are per robot, counted by the link, advanced only by frames written.
+    Sequence numbers are per robot, counted by the link, advanced by every frame handed to
+    the port (a failed write leaves a gap, which the receiver counts as lost). ``last_drop``
+    is the reason of the latest dropped frame.
     """
 
     def __init__(
@@ -311,6 +313,7 @@ class SerialCommandLink:
         self.sent = 0
         self.bytes_sent = 0
         self.dropped: Counter[str] = Counter()
+        self.last_drop: str | None = None
 
     def send(
         self,
@@ -342,11 +345,9 @@ class SerialCommandLink:
         if bucket is None:
             bucket = self._robots[robot_id] = TokenBucket(self.rate_hz, self.burst, now)
         if not frame.stopped and bucket.available(now) < 1.0 - _EPS:
-            self.dropped["rate_limited"] += 1
-            return None
+            return self._drop("rate_limited")
         if not self._link.take(now, reserve=0.0 if frame.stopped else 1.0):
-            self.dropped["link_busy"] += 1
-            return None
+            return self._drop("link_busy")
         bucket.take(now)  # a safety frame spends one if there is one
         self._seq[robot_id] = (frame.seq + 1) % (1 << 32)
         if self._flush:
@@ -364,8 +365,12 @@ class SerialCommandLink:
         self.bytes_sent += len(data)
         return frame
 
-    def _failed(self, reason: str) -> None:
+    def _drop(self, reason: str) -> None:
         self.dropped[reason] += 1
+        self.last_drop = reason
+
+    def _failed(self, reason: str) -> None:
+        self._drop(reason)
         self._flush = True
 
     def close(self) -> None:

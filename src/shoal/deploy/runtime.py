@@ -48,7 +48,13 @@ import numpy as np
 import torch
 
 from shoal.config import to_dict
-from shoal.deploy.export import load_exported_actor, manifest_scenario, onnx_session, read_manifest
+from shoal.deploy.export import (
+    load_exported_actor,
+    manifest_scenario,
+    onnx_session,
+    read_manifest,
+    verify_graph,
+)
 from shoal.deploy.link import (
     SerialCommandLink,
     UdpEStopListener,
@@ -86,7 +92,7 @@ class OnnxBackend:
     name = "onnx"
 
     def __init__(self, export_dir: str | Path, manifest: dict[str, Any]) -> None:
-        self.session = onnx_session(Path(export_dir) / manifest["onnx"]["file"])
+        self.session = onnx_session(verify_graph(export_dir, manifest))
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """obs [B, n, D] -> actions [B, n] int64 or [B, n, A] float32."""
@@ -237,6 +243,7 @@ class Runtime:
                 f"({self.scenario.n_pursuers} pursuers and the evader): give each its id"
             )
         self.dt = cfg.decision_dt_s or float(self.manifest["dt_s"])
+        cfg.check_link_rate(self.dt)
         self.pool = cfg.pool or tuple(self.scenario.pool)
         self._clock = clock
         self.t0 = clock()
@@ -252,6 +259,31 @@ class Runtime:
         self.by_slot = sorted(self.tracks.values(), key=lambda t: t.slot)
         self.commanded = [t for t in self.by_slot if t.commanded]
         ids = set(self.tracks)
+        self.keys = keys
+        self.link: Any = None  # set by _open; None where opening stopped before it
+        self.poses: Any = None
+        self.estop_rx: UdpEStopListener | None = None
+        self.live: LiveView | None = None
+        self._released = False
+        try:
+            self._open(export_dir, cfg, backend, link, poses, estop, log_path, status_stream, ids)
+        except BaseException:  # a port in use, a device missing, a log that exists
+            self._release()  # what was opened, the terminal's mode included
+            raise
+
+    def _open(
+        self,
+        export_dir: str | Path,
+        cfg: DeployConfig,
+        backend: Backend | None,
+        link: SerialCommandLink | None,
+        poses: UdpPoseListener | None,
+        estop: UdpEStopListener | None,
+        log_path: str | Path | None,
+        status_stream: IO[str] | None,
+        ids: set[int],
+    ) -> None:
+        """The backend, the transports, the live view and the session log (``__init__``)."""
         self.backend = backend or BACKENDS[cfg.backend](export_dir, self.manifest)
         self.link = link or SerialCommandLink(
             cfg.serial,
@@ -261,13 +293,15 @@ class Runtime:
             # the radio's capacity (80 % of what the baud rate carries) in session time, as
             # every other rate: a sped-up dry run keeps the real link's headroom
             link_rate_hz=radio_capacity_hz(cfg.baudrate) * cfg.speedup,
+            # one decision's frames to every commanded robot at once, and the spare a safety
+            # frame may take (the link's default of 4 would drop a fourth robot's command)
+            link_burst=max(4.0, len(self.commanded) + 2.0),
             clock=self._clock,  # the link's rate budget runs on the runtime's own clock
         )
         self.poses = poses or UdpPoseListener(cfg.pose_port, cfg.pose_host, known_ids=ids)
         self.estop_rx = estop
         if estop is None and cfg.estop:
             self.estop_rx = UdpEStopListener(cfg.estop_port, cfg.estop_host)
-        self.keys = keys
         self.status = StatusBoard(status_stream or sys.stdout, len(self.tracks))
         self.status.enabled = self.status.enabled and cfg.status
         self.estop = False
@@ -281,18 +315,23 @@ class Runtime:
         self.pose_age_ms: list[float] = []
         self.events: Counter[str] = Counter()
         self.pose_packets = 0
+        self.old_captures = 0  # robot poses older than the one held, skipped
         path = log_path or cfg.log or Path("sessions") / time.strftime("deploy-%Y%m%d-%H%M%S.jsonl")
-        self.live: LiveView | None = None
         if cfg.live is not None:
             pool = tuple(cfg.pool) if cfg.pool is not None else tuple(self.scenario.pool)
             self.live = LiveView(*parse_live(cfg.live), pool=pool)
-        try:
-            mirror = self.live.publish if self.live is not None else None
-            self.log = SessionLog(path, self._header(), mirror=mirror)
-        except BaseException:
-            if self.live is not None:
-                self.live.close()
-            raise
+        mirror = self.live.publish if self.live is not None else None
+        self.log = SessionLog(path, self._header(), mirror=mirror)
+
+    def _release(self) -> None:
+        """Close the live view, the transports and the key reader, once (any not opened is
+        skipped), restoring the terminal."""
+        if self._released:
+            return
+        self._released = True
+        for what in (self.live, self.link, self.poses, self.estop_rx, self.keys):
+            if what is not None:
+                what.close()
 
     # -- time and logging ----------------------------------------------------------------------
 
@@ -367,6 +406,16 @@ class Runtime:
                 why = "non-finite"
             elif abs(r.x) > hw or abs(r.y) > hh:
                 why = f"outside the pool ({r.x:.2f}, {r.y:.2f}) m"
+            elif (
+                track.pose_ts is not None
+                and -10 * self.cfg.feed_loss_s < packet.t_s - track.pose_ts < 0
+            ):
+                # captured before the pose held: a datagram delayed past newer ones, or one
+                # from before a tracker restart that the sequence numbers let through. It
+                # tells nothing new: skipped and counted (a jump further back is a restarted
+                # tracker's new time base, and is followed)
+                self.old_captures += 1
+                continue
             elif track.pose is not None and track.pose_t is not None:
                 span = now - track.pose_t
                 if (
@@ -408,6 +457,9 @@ class Runtime:
         now = self.now()
         raw = {t.id: self._state(t, now) for t in self.by_slot}
         target_lost = any(not t.commanded and raw[t.id] != "ok" for t in self.by_slot)
+        # a decision due now sends every robot a frame: a keepalive first would spend the
+        # link's budget of this instant and drop the decision's frames
+        deciding = self.next_decision is not None and now >= self.next_decision
         for t in self.by_slot:
             new = raw[t.id]
             if t.commanded and new == "ok" and target_lost:
@@ -422,6 +474,7 @@ class Runtime:
             elif (
                 t.commanded
                 and new == "ok"
+                and not deciding
                 and t.last_cmd is not None
                 and t.last_cmd[2] & (Flags.STOP | Flags.ESTOP) == 0
                 and now - t.last_cmd_t >= self.cfg.keepalive_s
@@ -441,7 +494,7 @@ class Runtime:
     def _send(self, t: Track, f: float, b: float, flags: Flags, now: float) -> Any:
         frame = self.link.send(t.id, f, b, flags=flags)
         if frame is None:
-            reason = max(self.link.dropped, key=self.link.dropped.get) if self.link.dropped else "?"
+            reason = getattr(self.link, "last_drop", None) or "?"  # this frame's reason
             self.log.write("dropped", now, id=t.id, f=f, b=b, flags=int(flags), reason=reason)
             return None
         t.last_cmd, t.last_cmd_t = (frame.f_hz, frame.b_rad, int(flags)), now
@@ -491,7 +544,8 @@ class Runtime:
             if t.state != "ok":
                 continue
             fk, bk = float(f[k]), float(b[k])
-            if t.last_cmd is not None and t.last_cmd[2] == 0:
+            if t.last_cmd is not None and t.last_cmd[2] & (Flags.STOP | Flags.ESTOP) == 0:
+                # from the running command (a decision's or its keepalive); after a STOP free
                 if self.cfg.max_df_hz is not None:
                     fk = min(
                         max(fk, t.last_cmd[0] - self.cfg.max_df_hz),
@@ -587,18 +641,25 @@ class Runtime:
             handlers = {
                 s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)
             }
-        try:
-            while self.stop_requested is None:
-                self.tick()
-                if duration_s is not None and self.now() >= duration_s:
-                    self.stop_requested = "duration"
-                    break
-                if self.stop_requested is None:
-                    self.wait()
+        try:  # the handlers stay until the robots are stopped and the footer written
+            try:
+                while self.stop_requested is None:
+                    self.tick()
+                    if duration_s is not None and self.now() >= duration_s:
+                        self.stop_requested = "duration"
+                        break
+                    if self.stop_requested is None:
+                        self.wait()
+            except BaseException as exc:  # the policy, the ONNX session, a socket: stop first
+                try:
+                    self._event("error", detail=f"{type(exc).__name__}: {exc}")
+                finally:
+                    self.close(f"error ({type(exc).__name__})")
+                raise
+            return self.close(self.stop_requested or "stopped")
         finally:
             for s, h in handlers.items():
                 signal.signal(s, h)
-        return self.close(self.stop_requested or "stopped")
 
     def summary(self) -> dict[str, Any]:
         """The session's counters."""
@@ -611,6 +672,7 @@ class Runtime:
             "pose_packets": self.pose_packets,
             "pose_datagrams": self.poses.datagrams,
             "pose_rejected": dict(self.poses.rejected),
+            "pose_old_captures": self.old_captures,
             "estop_rejected": dict(self.estop_rx.rejected) if self.estop_rx else {},
             "events": dict(self.events),
             "latency_ms": percentiles(self.latency_ms),
@@ -629,17 +691,12 @@ class Runtime:
                 self.stop_all(why)
             finally:
                 summary = self.summary()
-                self.log.write("footer", self.now(), **summary)
-                self.log.close()
-                if self.live is not None:
-                    self.live.close()
-                self.link.close()
-                self.poses.close()
-                if self.estop_rx is not None:
-                    self.estop_rx.close()
-                if self.keys is not None:
-                    self.keys.close()
-                self._draw(force=True)
+                try:
+                    self.log.write("footer", self.now(), **summary)
+                    self.log.close()
+                finally:
+                    self._release()
+                    self._draw(force=True)
             return summary
         return self.summary()
 
@@ -664,7 +721,12 @@ def deploy(
     export_dir: str | Path, cfg: DeployConfig, *, duration_s: float | None = None
 ) -> dict[str, Any]:
     """Run a deploy session (the ``shoal deploy`` command): the summary when it ends."""
-    runtime = Runtime(export_dir, cfg, keys=KeyReader())
+    keys = KeyReader()
+    try:
+        runtime = Runtime(export_dir, cfg, keys=keys)
+    except BaseException:
+        keys.close()  # the terminal back to its mode (the runtime's own failures close it too)
+        raise
     return runtime.run(duration_s)
 
 

@@ -124,7 +124,7 @@ class DeployConfig(Record):
         "pool_margin_m": NON_NEGATIVE,
         "max_speed_m_s": POSITIVE,
         "speed_margin": Range(1.0),
-        "speed_window_s": NON_NEGATIVE,
+        "speed_window_s": POSITIVE,
         "stop_repeat_s": POSITIVE,
         "keepalive_s": POSITIVE,
         "link_rate_hz": POSITIVE,
@@ -134,7 +134,9 @@ class DeployConfig(Record):
         "max_df_hz": POSITIVE,
         "max_db_rad": POSITIVE,
         "max_steps": Range(1),
-        "speedup": Range(0.01, 1000.0),
+        # never slower than real time: the robots' own watchdog runs on the wall clock, and a
+        # slowed session would stretch every stop bound past it
+        "speedup": Range(1.0, 1000.0),
     }
 
     def __post_init__(self) -> None:
@@ -165,6 +167,33 @@ class DeployConfig(Record):
         lo, hi = self.f_range_hz
         if not lo < hi:
             raise ValueError(f"f_range_hz: expected (low, high) with low < high, got {lo, hi}")
+        if lo < F_RANGE_HZ[0] or hi > F_RANGE_HZ[1]:
+            raise ValueError(
+                f"f_range_hz: {lo, hi} reaches outside the CPG's range {F_RANGE_HZ} Hz; the "
+                "clamp may narrow it, not widen it"
+            )
+        b_top = math.radians(B_RANGE_DEG[1])
+        if self.b_max_rad > b_top + 1e-9:
+            raise ValueError(
+                f"b_max_rad: {self.b_max_rad} is beyond the CPG's offset range "
+                f"({b_top:.4f} rad, {B_RANGE_DEG[1]} deg); the clamp may narrow it, not widen it"
+            )
+        if self.estop and self.estop_port != 0 and self.estop_port == self.pose_port:
+            raise ValueError(
+                f"estop_port: {self.estop_port} is the pose port too; give the e-stop its own"
+            )
+
+    def check_link_rate(self, dt: float) -> None:
+        """ValueError when ``link_rate_hz`` cannot carry a robot's frames: a decision every
+        ``dt`` s and, between decisions, a keepalive every ``keepalive_s`` (rate-limited
+        keepalives would let the robots' own watchdog stop them on a healthy link)."""
+        need = 1.0 / self.keepalive_s + 1.0 / dt
+        if self.link_rate_hz < need:
+            raise ValueError(
+                f"link_rate_hz: {self.link_rate_hz} frames/s per robot cannot carry a decision "
+                f"every {dt} s and a keepalive every {self.keepalive_s} s; give at least "
+                f"{need:.1f}"
+            )
 
     def scaled(self, seconds: float) -> float:
         """A duration in session seconds on the wall clock (divided by ``speedup``)."""

@@ -421,6 +421,10 @@ class Decoder(Generic[P]):
     packets whose numbers each follow the previous one by exactly 1, the last of them is
     accepted and the stream re-based (``resyncs`` += 1); 0 disables this, and ``reset()``
     forgets a stream on demand. Isolated late or repeated packets never form such a run.
+
+    ``honour(packet)`` True accepts a packet whatever its sequence number (counted in
+    ``honoured``, the stream left as it was): the e-stop's engage, which must never wait for
+    a restarted button's stream to resynchronise.
     """
 
     def __init__(
@@ -429,14 +433,17 @@ class Decoder(Generic[P]):
         *,
         known_ids: Iterable[int] | None = None,
         resync_after: int = 8,
+        honour: Callable[[P], bool] | None = None,
     ) -> None:
         self._decode = decode
+        self._honour = honour  # packets accepted whatever their sequence number
         self.known_ids = None if known_ids is None else frozenset(known_ids)
         self.resync_after = resync_after
         self.rejected: Counter[str] = Counter()
         self.accepted = 0
         self.lost = 0  # packets skipped by sequence gaps (lost or still in flight)
         self.resyncs = 0
+        self.honoured = 0
         self.last_reason: str | None = None
         self._last: dict[int | None, int] = {}
         self._run: dict[int | None, tuple[int, int]] = {}  # source -> (last rejected, run)
@@ -449,7 +456,12 @@ class Decoder(Generic[P]):
                 for rid in packet.robot_ids():
                     if rid not in self.known_ids:
                         raise WireError("unknown_robot", f"robot {rid}")
-            self._sequence(packet.source(), packet.seq)
+            try:
+                self._sequence(packet.source(), packet.seq)
+            except WireError:
+                if self._honour is None or not self._honour(packet):
+                    raise
+                self.honoured += 1  # out of order, replayed or restarted: acted on anyway
         except WireError as e:
             return self._reject(e.reason)
         except Exception:  # the receive loop must survive anything: count it, go on
@@ -508,8 +520,10 @@ def command_decoder(
 
 
 def estop_decoder(*, resync_after: int = 8) -> Decoder[EStopPacket]:
-    """A :class:`Decoder` of e-stop datagrams."""
-    return Decoder[EStopPacket](decode_estop, resync_after=resync_after)
+    """A :class:`Decoder` of e-stop datagrams: an engage is acted on whatever its sequence
+    number (a restarted button stops the robots at its first press; a late engage after a
+    clear errs on the safe side), a clear only in order."""
+    return Decoder[EStopPacket](decode_estop, resync_after=resync_after, honour=lambda p: p.engage)
 
 
 class FrameSplitter:
