@@ -536,8 +536,9 @@ class RewardConfig(Record):
 
 @dataclass(frozen=True)
 class SpawnConfig(Record):
-    """Where episodes start: every pair of robots at least ``min_separation`` (m) apart, every
-    robot at least ``wall_margin`` (m) from the walls (redrawn until it holds)."""
+    """Where episodes start: the evader at least ``min_separation`` (m) from every pursuer,
+    every robot at least ``wall_margin`` (m) from the walls (an env redrawn up to 16 times
+    until it holds; docs/environment.md describes the fallback)."""
 
     RANGES: ClassVar[dict[str, Range]] = {
         "min_separation": NON_NEGATIVE,

@@ -59,7 +59,8 @@ def pronav(
             n = vel.norm(dim=-1, keepdim=True)
             vel = torch.where(n > max_speed, torch.zeros_like(vel), vel)
         state["prev"] = evader.clone()
-        # solve |r + v t| = s t for the smallest t >= 0
+        # solve |r + v t| = s t for the smallest t >= 0; without a real root (the evader
+        # outruns s) the time of closest approach -b / 2a; else the distance over s
         r = evader - own[..., :2]
         a = (vel**2).sum(-1) - speed**2
         b = 2 * (r * vel).sum(-1)
@@ -159,8 +160,8 @@ def encircle(
 
     The circle's radius follows the team (``shrink`` x the mean distance to the evader), so the
     ring closes in; the slot ring is rotated so that one slot sits on the evader's escape side
-    (away from the team's centroid). Assignment uses the team's shared picture, taken from
-    pursuer 0's observation of its teammates.
+    (away from the team's centroid). Assignment uses every pursuer's own position (as a
+    tracking system gives them), whether or not its teammates see it.
     """
 
     def act(obs: torch.Tensor) -> torch.Tensor:
