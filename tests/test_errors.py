@@ -83,6 +83,7 @@ def ws(tmp_path_factory):
     root = tmp_path_factory.mktemp("errors")
     (root / "empty.yaml").write_text("")
     (root / "comments.yaml").write_text("# only a comment\n")
+    (root / "binary.md").write_bytes(b"\x80\x81")  # not UTF-8
     (root / "dup.yaml").write_text("name: x\ntrain:\n  num_envs: 2\n  num_envs: 3\n")
     (root / "dup_scenario.yaml").write_text("name: mine\ndt: 0.5\nmax_steps: 50\ndt: 1.0\n")
     (root / "tiny.yaml").write_text(TINY_YAML)
@@ -214,6 +215,7 @@ CLI_CASES = [
     C("export-evader {run}", "the following arguments are required: --out", id="export-no-out"),
     # -- calibrate, fit-dynamics
     C("calibrate --out {ws}/adir", "--out {ws}/adir: is a folder", id="calibrate-out-folder"),
+    C("calibrate --out {ws}/binary.md", "binary.md: not a readable text file", id="calibrate-bin"),
     C("calibrate --out {ws}/afile/c.md", "afile is a file, not a folder", id="calibrate-under"),
     C("fit-dynamics --data {ws}/same.csv", "only 1 distinct (f_hz, b_deg)", id="fit-7-same-rows"),
     C("fit-dynamics --iters 0", "--iters must be >= 1, got 0", id="fit-iters-0"),

@@ -71,7 +71,7 @@ from shoal.train.selfplay import (
     crossplay,
     exploit_seeds,
     selfplay,
-    team_scenario,
+    team_task,
 )
 from shoal.viz import animate_episode, plot_crossplay, plot_trajectory
 
@@ -229,6 +229,13 @@ def _check_fresh(run_dir: Path) -> None:
         raise BadInput(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
 
 
+def _budget(t: Any) -> str:
+    """A training budget in words: episodes, env steps, or both (whichever ends first)."""
+    if t.total_env_steps is None:
+        return f"{t.total_episodes} episodes"
+    return f"{t.total_env_steps} env steps or {t.total_episodes} episodes, whichever first"
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     """Train a team (or resume a run), evaluate it, write its run folder. The run folder is
     locked from before the first write to the end of the final evaluation."""
@@ -246,14 +253,17 @@ def cmd_train(args: argparse.Namespace) -> int:
                 f"(stage {runner.curriculum.name})"
             )
         else:
-            over = _overrides(args.overrides)
+            config, words = args.config, list(args.overrides)
+            if config is not None and "=" in config and not Path(config).exists():
+                config, words = None, [config, *words]  # `shoal train seed=1`: the default
+            over = _overrides(words)
             if args.time_limit is not None:
                 if not math.isfinite(args.time_limit) or args.time_limit <= 0:
                     raise BadInput(
                         f"--time-limit must be a positive number of seconds, got {args.time_limit}"
                     )
                 over["train.time_limit_s"] = args.time_limit
-            cfg = load_experiment(args.config, over)
+            cfg = load_experiment(config, over)
             run_dir = Path(args.out) if args.out else new_run_dir(cfg)
             _writable_target(run_dir, "--out", is_dir=True)
             _check_fresh(run_dir)
@@ -305,7 +315,7 @@ def _train(runner: Runner, args: argparse.Namespace) -> int:
     if summary["status"] == "time limit":
         print(
             f"stopped by the time limit (train.time_limit_s={runner.cfg.train.time_limit_s}) "
-            f"before the budget of {runner.cfg.train.total_episodes} episodes: the team is "
+            f"before its budget ({_budget(runner.cfg.train)}): the team is "
             "less trained than the recipe's; eval.json records it"
         )
     if results is None:  # interrupted
@@ -500,6 +510,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     try:
         _writable_target(out, "--out", is_dir=False)
         _check_positive("--episodes", args.episodes)
+        try:  # the file the section goes into, read before any work
+            old = out.read_text() if out.is_file() else ""
+        except (OSError, UnicodeDecodeError) as exc:
+            raise BadInput(f"--out {out}: not a readable text file ({exc})") from None
         overrides = _overrides(args.overrides)
         load_scenario(args.scenario, overrides)  # the scenario and overrides, before any work
         heading = args.scenario + (f" ({_format_overrides(args.overrides)})" if overrides else "")
@@ -519,7 +533,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         )
     except (BadInput, ConfigError, ValueError) as exc:
         return _fail(_one_line(exc))
-    old = out.read_text() if out.is_file() else ""
     atomic_write(out, lambda p: p.write_text(replace_section(old, heading, section)))
     print(section, end="")
     print(f"calibrated {cells} cells x {args.episodes} episodes -> {out}")
@@ -684,15 +697,13 @@ def cmd_exploit(args: argparse.Namespace) -> int:
                     f"team {m!r}: not a run folder nor a scripted or pretrained team "
                     f"({', '.join(team_names())})"
                 )
-        team_scenario(members)  # an ensemble's run folders share one scenario
+        name, base = team_task(members)  # an ensemble's run folders share one scenario
         try:
             attacker = load_experiment(args.attacker, {"train.opponent_run": "voronoi"})
         except ConfigError as exc:
             raise BadInput(f"--attacker: {_one_line(exc)}") from None
         overrides = _overrides(args.overrides)
-        load_scenario(
-            attacker.scenario, merge_scenario_overrides(team_scenario(members), overrides)
-        )
+        load_scenario(name or attacker.scenario, merge_scenario_overrides(base, overrides))
         if attacker.train.team != "evader":
             raise BadInput(
                 f"--attacker {args.attacker}: trains the {attacker.train.team} team; a best "

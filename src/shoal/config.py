@@ -908,7 +908,8 @@ RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]{0,99}")
 def _experiment_data(path: str | Path | None, seen: tuple[str, ...] = ()) -> tuple[dict, str]:
     """An experiment YAML's data with its ``base`` resolved, and its source label.
 
-    ``base: NAME`` (an experiment name or YAML path) makes a config a variant of another: the
+    ``base: NAME`` (an experiment name or YAML path, a relative one read next to the file
+    that names it) makes a config a variant of another: the
     base's data, then this file's keys merged over it (nested sections key by key), except
     ``algo``, which a variant that gives one replaces whole (another learner has other
     params)."""
@@ -917,8 +918,8 @@ def _experiment_data(path: str | Path | None, seen: tuple[str, ...] = ()) -> tup
         data = load_yaml(Path(str(CONFIG_DIR / "experiments" / "p2_mhsa.yaml")), source)
     else:
         p = Path(path)
-        if not p.exists() and (CONFIG_DIR / "experiments" / f"{path}.yaml").is_file():
-            p = Path(str(CONFIG_DIR / "experiments" / f"{path}.yaml"))
+        if not p.is_file() and (CONFIG_DIR / "experiments" / f"{path}.yaml").is_file():
+            p = Path(str(CONFIG_DIR / "experiments" / f"{path}.yaml"))  # (not a run folder)
         data, source = load_yaml(p), str(path)
     base = data.pop("base", None) if isinstance(data, dict) else None
     if base is None:
@@ -927,19 +928,36 @@ def _experiment_data(path: str | Path | None, seen: tuple[str, ...] = ()) -> tup
         raise ConfigError(f"{source}: base: expected an experiment name or path, got {base!r}")
     if base in seen or base == str(path):
         raise ConfigError(f"{source}: base: {base!r} extends itself (through {list(seen)})")
+    if path is not None and Path(path).is_file() and not Path(base).is_absolute():
+        beside = Path(path).parent / base  # a base path is read next to the file naming it
+        if beside.is_file():
+            base = str(beside)
     parent, _ = _experiment_data(base, (*seen, str(path)))
     if "algo" in data:
         parent = {k: v for k, v in parent.items() if k != "algo"}
     return _merge_experiment(parent, data), source
 
 
+# experiment fields whose value is one opponent spec, a weighted pool {spec: weight} included:
+# a later layer's value replaces the earlier one whole (a pool is one value, not a section)
+WHOLE_VALUES = (("evader",), ("train", "opponent_run"))
+
+
 def _merge_experiment(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
-    """Experiment data ``top`` over ``base``: sections key by key, and the two layers'
-    ``scenario_overrides`` field by field (:func:`merge_scenario_overrides`)."""
+    """Experiment data ``top`` over ``base``: sections key by key, the two layers'
+    ``scenario_overrides`` field by field (:func:`merge_scenario_overrides`), and an opponent
+    (``evader``, ``train.opponent_run``) replaced whole, a weighted pool too."""
     out = deep_merge(base, top)
     lower, upper = base.get("scenario_overrides"), top.get("scenario_overrides")
     if isinstance(lower, dict) and isinstance(upper, dict):
         out["scenario_overrides"] = merge_scenario_overrides(lower, upper)
+    for *sections, key in WHOLE_VALUES:
+        src, dst = top, out
+        for sec in sections:
+            src = src.get(sec) if isinstance(src, dict) else None
+            dst = dst.get(sec) if isinstance(dst, dict) else None
+        if isinstance(src, dict) and key in src and isinstance(dst, dict):
+            dst[key] = src[key]
     return out
 
 
@@ -952,5 +970,10 @@ def load_experiment(
         data = _merge_experiment(data, nest(overrides))
         source = f"{source} (with overrides)"
     cfg = from_dict(ExperimentConfig, data, source)
-    load_scenario(cfg.scenario, cfg.scenario_overrides)  # validate the scenario part now
+    try:  # validate the scenario part now, naming this experiment and the group
+        load_scenario(cfg.scenario, cfg.scenario_overrides)
+    except ConfigError as exc:
+        if not cfg.scenario_overrides:
+            raise
+        raise ConfigError(f"{source}: scenario_overrides (on {cfg.scenario}): {exc}") from None
     return cfg

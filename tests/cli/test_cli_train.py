@@ -162,3 +162,18 @@ def test_a_team_plays_other_team_sizes(run_dir, tmp_path):
         assert main(argv) == 0
         summary = json.loads(out.read_text())
         assert summary["overrides"] == {"n_pursuers": n} and summary["episodes"] == 8
+
+
+def test_train_with_overrides_only_takes_the_default_config(tmp_path):
+    out = tmp_path / "dflt"
+    assert main(["train", "seed=3", *TINY, "--out", str(out)]) == 0  # no config named
+    cfg = load_experiment(out / "config.yaml")
+    assert cfg.name == "p2_mhsa" and cfg.seed == 3
+
+
+def test_a_missing_checkpoint_of_a_run_is_named_as_such(run_dir, tmp_path, capsys):
+    assert (
+        main(["export", str(run_dir), "--out", str(tmp_path / "e"), "--checkpoint", "no.pt"]) == 2
+    )
+    err = capsys.readouterr().err
+    assert "no checkpoints/no.pt: the run has no no.pt" in err

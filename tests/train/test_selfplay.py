@@ -20,6 +20,7 @@ from shoal.train.selfplay import (
     exploit_seeds,
     selfplay,
     team_scenario,
+    team_task,
 )
 
 TINY = {
@@ -224,3 +225,15 @@ def test_crossplay_command_writes_the_matrix(tmp_path):
     assert rates[0][0] == 1.0  # every scripted team catches a stationary evader
     assert rates[0][0] >= rates[1][0]
     assert (out / "crossplay.png").stat().st_size > 0
+
+
+def test_a_best_response_plays_the_team_s_own_scenario_p1_too(tmp_path):
+    """A p1 team (global observations, P1's rewards) is attacked on p1: the attacker takes
+    the team's scenario name, not only its overrides."""
+    p1 = {**{k: v for k, v in TINY.items() if k != "algo.params.heads"}, **SCEN}
+    run = tmp_path / "p1run"
+    Runner(load_experiment("p1_maddpg", p1), run, progress=False).run()
+    assert team_task(str(run))[0] == "p1" and team_task("voronoi") == (None, {})
+    res = exploit(str(run), tmp_path / "ex", budget_steps=64, seed=0, episodes=4)
+    cfg = load_experiment(tmp_path / "ex" / "evader" / "config.yaml")
+    assert cfg.scenario == "p1" and 0.0 <= res["success_rate"] <= 1.0

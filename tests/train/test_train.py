@@ -257,3 +257,37 @@ def test_a_config_may_extend_another_by_base(tmp_path):
     loop.write_text(f"base: {loop}\nname: loop\n")
     with pytest.raises(ConfigError, match="extends itself"):
         load_experiment(loop)
+
+
+def test_a_pool_or_opponent_run_of_a_later_layer_replaces_the_earlier_whole(tmp_path):
+    """A weighted pool {spec: weight} is one value: an override or a variant's pool replaces
+    the base's, never adds to it; a relative base path is read next to the file naming it."""
+    sub = tmp_path / "cfgs"
+    sub.mkdir()
+    (sub / "pool.yaml").write_text(
+        "base: p2_mhsa\nname: pool\nevader: {flee: 1.0, sampling: 3.0}\n"
+    )
+    assert load_experiment(sub / "pool.yaml").evader == {"flee": 1.0, "sampling": 3.0}
+    over = load_experiment(sub / "pool.yaml", {"evader": {"adversarial": 1.0}})
+    assert over.evader == {"adversarial": 1.0}
+    (sub / "child.yaml").write_text("base: pool.yaml\nname: child\nevader: {flee: 2.0}\n")
+    assert load_experiment(sub / "child.yaml").evader == {"flee": 2.0}  # from any folder
+    runs = {"train.opponent_run": {"voronoi": 1.0, "pronav": 1.0}}
+    ev = load_experiment("p2_evader", runs)
+    again = load_experiment("p2_evader", {**runs, "train.opponent_run": {"encircle": 1.0}})
+    assert ev.train.opponent_run == {"voronoi": 1.0, "pronav": 1.0}
+    assert again.train.opponent_run == {"encircle": 1.0}
+    (sub / "bad.yaml").write_text("base: p2_mhsa\nname: bad\nscenario_overrides: {n_pursuer: 2}\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: scenario_overrides \(on p2\): .*n_pursuer"):
+        load_experiment(sub / "bad.yaml")
+
+
+def test_a_run_stopped_by_its_time_limit_trains_on_when_resumed(tmp_path):
+    cfg = tiny(train={"time_limit_s": 1e-6})  # stops at the first loop boundary
+    first = Runner(cfg, tmp_path / "run", progress=False)
+    first.run()
+    assert first.stop_status == "time limit"
+    before = first.env_steps
+    again = resume_runner(tmp_path / "run")
+    again.run()
+    assert again.stop_status == "time limit" and again.env_steps > before  # it trained on

@@ -218,7 +218,12 @@ def load_policy(run_dir: str | Path, checkpoint: str | None = None) -> TrainedTe
         checkpoint = policy_checkpoint(run_dir)
     path = run_dir / "checkpoints" / str(checkpoint) if run_dir.is_dir() else run_dir
     if run_dir.is_dir() and not path.is_file():
-        raise CheckpointError(f"{run_dir}: no checkpoints/{checkpoint}: not a training run folder")
+        what = (
+            "not a training run folder"
+            if not (run_dir / "checkpoints").is_dir()
+            else f"the run has no {checkpoint}"
+        )
+        raise CheckpointError(f"{run_dir}: no checkpoints/{checkpoint}: {what}")
     blob = load_checkpoint(path)
     try:
         cfg = from_dict(ExperimentConfig, blob["config"], str(path))

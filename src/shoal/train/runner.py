@@ -109,6 +109,7 @@ class Runner:
         self.episodes = 0
         self.env_steps = 0
         self.wall_s = 0.0
+        self.limit_from_s = 0.0  # train.time_limit_s counts from here: 0, or where it resumed
         self.success_window: list[float] = []
         self.best = -1.0
         self.last_losses: dict[str, float] = {}
@@ -232,6 +233,7 @@ class Runner:
         c = blob["counters"]
         self.episodes, self.env_steps = int(c["episodes"]), int(c["env_steps"])
         self.wall_s, self.best = float(c["wall_s"]), float(c["best"])
+        self.limit_from_s = self.wall_s  # a resumed run gets its time limit again
         self.stop_status = c.get("stop_status")
         self.success_window = [float(x) for x in blob["success_window"]]
         torch.set_rng_state(blob["torch_rng"])
@@ -282,7 +284,7 @@ class Runner:
         t = self.cfg.train
         if self.stop_requested:
             return "interrupted"
-        if t.time_limit_s is not None and self.wall_s >= t.time_limit_s:
+        if t.time_limit_s is not None and self.wall_s - self.limit_from_s >= t.time_limit_s:
             return "time limit"
         if max_iterations is not None and iterations >= max_iterations:
             return "paused"
@@ -334,7 +336,8 @@ class Runner:
         took = self.lock()  # before anything is written
         try:
             self._tidy()
-            (self.run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+            text = yaml.safe_dump(to_dict(cfg), sort_keys=False)  # atomic: a resume reads it
+            atomic_write(self.run_dir / "config.yaml", lambda p: p.write_text(text))
             return self._loop(max_iterations)
         finally:
             if took:

@@ -109,12 +109,15 @@ def _pursuer_cfg(plan: SelfPlayPlan, k: int, pool: list[str]) -> ExperimentConfi
     return load_experiment(plan.pursuer_config, over)
 
 
-def _evader_cfg(plan: SelfPlayPlan, k: int, pursuers: Path, scenario: dict) -> ExperimentConfig:
+def _evader_cfg(
+    plan: SelfPlayPlan, k: int, pursuers: Path, name: str, scenario: dict
+) -> ExperimentConfig:
     over = {
         "train.time_limit_s": None,
         **plan.evader_overrides,
         "seed": plan.seed + 100 * k + 1,
-        "scenario_overrides": scenario,
+        "scenario": name,  # the pursuers' task (p1 as well as p2), their actions too
+        "scenario_overrides": with_actions(name, scenario),
         "train.opponent_run": str(pursuers),
     }
     return load_experiment(plan.evader_config, over)
@@ -172,7 +175,9 @@ def selfplay(plan: SelfPlayPlan, out: Path, progress: bool = True, log: Callable
         pcfg = _pursuer_cfg(plan, k, pool)
         run_phase(pcfg, pdir, progress, log)
         log(f"round {k}: best-response evader against {pdir}")
-        run_phase(_evader_cfg(plan, k, pdir, pcfg.scenario_overrides), edir, progress, log)
+        run_phase(
+            _evader_cfg(plan, k, pdir, pcfg.scenario, pcfg.scenario_overrides), edir, progress, log
+        )
         pool.append(str(edir))
         gens.append((f"round{k}", pdir, edir))
         result = _write_crossplay(plan, pcfg, gens, out)
@@ -205,8 +210,15 @@ def team_scenario(team: str | Sequence[str]) -> dict[str, Any]:
 
     Raises ValueError when two run folders of an ensemble were trained on other scenarios.
     """
+    return team_task(team)[1]
+
+
+def team_task(team: str | Sequence[str]) -> tuple[str | None, dict[str, Any]]:
+    """(the scenario name, its overrides) a team or ensemble plays on (as
+    :func:`team_scenario`; the name None for scripted teams only, which play the caller's)."""
     members = [team] if isinstance(team, str | Path) else list(team)
     found: dict[str, Any] | None = None
+    name: str | None = None
     first = ""
     for m in members:
         run = Path(m)
@@ -218,14 +230,24 @@ def team_scenario(team: str | Sequence[str]) -> dict[str, Any]:
             continue
         base = json.loads(json.dumps(to_dict(cfg)))["scenario_overrides"]
         task = to_dict(load_scenario(cfg.scenario, base))  # the same task in either key form
+        base = with_actions(cfg.scenario, base)
         if found is None:
-            found, first, first_task = base, str(run), task
+            found, first, first_task, name = base, str(run), task, cfg.scenario
         elif task != first_task:
             raise ValueError(
                 f"team ensemble: {run} was trained with scenario {base}, {first} with {found}; "
                 "an ensemble's members must share one scenario"
             )
-    return dict(found or {})
+    return name, dict(found or {})
+
+
+def with_actions(scenario: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    """``overrides`` with the action encoding they give on ``scenario`` named explicitly:
+    both teams of an env share it, so an attacker config's own ``actions`` must not win
+    over the team's (a p1 team plays continuous actions, p2_evader's default is discrete)."""
+    if "actions" in overrides:
+        return dict(overrides)
+    return {**overrides, "actions": load_scenario(scenario, overrides).actions}
 
 
 def team_label(team: str | Sequence[str]) -> str:
@@ -257,10 +279,12 @@ def exploit(
         team = [str(m) for m in team]
         if len(team) == 1:
             team = team[0]
-    scenario = merge_scenario_overrides(team_scenario(team), overrides)
+    name, base = team_task(team)
+    scenario = merge_scenario_overrides(base, overrides)
     cfg = load_experiment(
         evader_config,
         {
+            **({"scenario": name} if name is not None else {}),  # the team's task, p1 too
             "seed": seed,
             "scenario_overrides": scenario,
             "train.opponent_run": team,
