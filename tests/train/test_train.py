@@ -115,6 +115,17 @@ def test_episodes_to_convergence():
     # S_final = (0.86 + 0.9 + 0.88) / 3 = 0.88; every eval from 400 on is >= 0.83
     assert episodes_to_convergence(rows) == 400
     assert episodes_to_convergence([]) is None
+    # a rate exactly on the threshold qualifies, whatever the float rounding of S_final - tol
+    edge = [
+        {"episodes": e, "success_rate": s}
+        for e, s in [(100, 0.3), (200, 0.71), (300, 0.8), (400, 0.76), (500, 0.76), (600, 0.76)]
+    ]
+    assert episodes_to_convergence(edge) == 200
+    # an evader run converges on its escapes: capture falling to 0.1 from 0.95
+    caught = [0.95, 0.9, 0.7, 0.45, 0.3, 0.12, 0.1, 0.1]
+    ev = [{"episodes": 500 * (k + 1), "success_rate": c} for k, c in enumerate(caught)]
+    assert episodes_to_convergence(ev, team="evader") == 3000
+    assert episodes_to_convergence(ev) == 500  # (read as a pursuer team's: at once)
 
 
 @pytest.mark.slow

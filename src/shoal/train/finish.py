@@ -24,17 +24,22 @@ if TYPE_CHECKING:
 FINAL_EVAL_SEED = 20_000  # the final evaluation's seed (periodic evaluations use others)
 
 
-def episodes_to_convergence(rows: list[dict[str, float]], tol: float = 0.05) -> int | None:
+def episodes_to_convergence(
+    rows: list[dict[str, float]], tol: float = 0.05, team: str = "pursuer"
+) -> int | None:
     """Episodes to convergence (docs/bench.md): with S_final the mean success of the last
     three evaluations, the smallest training-episode count E such that every evaluation at or
-    after E has success >= S_final - tol. None without evaluations."""
+    after E has success >= S_final - tol (up to float rounding: a rate exactly on the
+    threshold qualifies). Success is the team's own: capture for the pursuers, escape
+    (1 - capture) for an evader run. None without evaluations."""
     rows = [r for r in rows if "success_rate" in r]
     if not rows:
         return None
-    s_final = sum(r["success_rate"] for r in rows[-3:]) / len(rows[-3:])
+    own = [r["success_rate"] if team == "pursuer" else 1.0 - r["success_rate"] for r in rows]
+    s_final = sum(own[-3:]) / len(own[-3:])
     conv = int(rows[-1]["episodes"])
-    for r in reversed(rows):
-        if r["success_rate"] >= s_final - tol:
+    for r, rate in zip(reversed(rows), reversed(own), strict=True):
+        if rate >= s_final - tol - 1e-9:
             conv = int(r["episodes"])
         else:
             break
@@ -96,7 +101,7 @@ def _finish(runner: Runner, episodes: int | None) -> dict:
         runner.live.export(runner.run_dir / LIVE_FILE, str(runner.run_dir))
         results["live_opponent"] = runner.live.summary()
     rows = read_metrics(runner.run_dir)
-    results["episodes_to_convergence"] = episodes_to_convergence(rows)
+    results["episodes_to_convergence"] = episodes_to_convergence(rows, team=runner.team.name)
     write_json(runner.run_dir / "eval.json", results)
     if rows:
         plot_learning_curve(
