@@ -849,7 +849,7 @@ def test_a_held_ctrl_c_stops_the_bench_with_checkpoints_and_no_traceback(tmp_pat
         os.killpg(proc.pid, signal.SIGKILL)
     stdout = proc.communicate(timeout=30)[0]
     stderr = (tmp_path / "held.stderr").read_text()
-    assert proc.returncode == 0, stderr
+    assert proc.returncode == 130, stderr  # saved, resumable, and not a success
     assert "Traceback" not in stdout + stderr
     assert "interrupted in" in stdout and "it resumes" in stdout
     for run in runs:  # each saved where it stopped, and the suite resumes from there

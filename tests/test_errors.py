@@ -717,8 +717,9 @@ def test_two_quick_ctrl_c_stop_with_a_checkpoint_and_no_traceback(ws, tmp_path):
     lines = proc.stdout.readlines()
     stderr = (tmp_path / "ctrlc.stderr").read_text()
     # after the stop every Ctrl-C is ignored: the run stopped at a loop boundary, saved its
-    # checkpoint, reported and exited normally, with no traceback
-    assert proc.returncode == 0, stderr
+    # checkpoint, reported and exited with the interrupted status (130), with no traceback
+    assert proc.returncode == 130, stderr
+    assert "interrupted" not in stderr  # not a KeyboardInterrupt caught by main()
     assert "Traceback" not in "".join(lines) + stderr
     assert any(line.startswith("checkpoint saved") for line in lines), lines
     assert (out / "checkpoints" / "last.pt").is_file()

@@ -166,6 +166,11 @@ def _seed(text: str) -> int:
     return value
 
 
+# the exit status of a command stopped by Ctrl-C or SIGTERM after saving its state (the shell's
+# 128 + SIGINT): not a success, so `make` and `cmd && next` stop, and a job scheduler sees it
+INTERRUPTED = 130
+
+
 def _overrides(items: list[str] | None) -> dict[str, Any]:
     try:
         return parse_overrides(items)
@@ -320,7 +325,7 @@ def _train(runner: Runner, args: argparse.Namespace) -> int:
         )
     if results is None:  # interrupted
         print(f"checkpoint saved; continue with: shoal train --resume {runner.run_dir}")
-        return 0
+        return INTERRUPTED
     table = results.get("evaders", results.get("pursuers", {}))
     for name, s in table.items():
         if "error" in s:
@@ -664,7 +669,7 @@ def cmd_selfplay(args: argparse.Namespace) -> int:
     except Interrupted as exc:
         _exiting_after_interrupt(args)
         print(f"interrupted in {exc}; continue with the same command (it resumes)")
-        return 0
+        return INTERRUPTED
     except (BadInput, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
         return _fail(_one_line(exc))
     width = max(len(n) for n in result["pursuers"])
@@ -722,7 +727,7 @@ def cmd_exploit(args: argparse.Namespace) -> int:
     except Interrupted as exc:
         _exiting_after_interrupt(args)
         print(f"interrupted in {exc}; continue with the same command (it resumes)")
-        return 0
+        return INTERRUPTED
     except (BadInput, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
         return _fail(_one_line(exc))
     for r in res.get("per_seed", [res]):
@@ -785,7 +790,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     except Interrupted as exc:
         _exiting_after_interrupt(args)
         print(f"interrupted in {exc}; continue with the same command (it resumes)")
-        return 0
+        return INTERRUPTED
     except (BadInput, BenchError, ConfigError, CheckpointError, RunFolderBusy, ValueError) as exc:
         return _fail(_one_line(exc))
     print(f"{len(res['ran'])} cell(s) run, {len(res['skipped'])} already done")
