@@ -3,6 +3,7 @@ watchdog halt them, poses go out as the tracker's, traffic faults are injected a
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import select
@@ -13,8 +14,9 @@ import torch
 
 from shoal.config import load_scenario
 from shoal.deploy.link import SerialCommandLink, UdpPoseListener
+from shoal.deploy.session_log import read_session_log, trajectory_from_log
 from shoal.deploy.virtual_robot import Faults, PtyPort, VirtualRobots
-from shoal.deploy.wire import ROBOT_WATCHDOG_S, Flags
+from shoal.deploy.wire import ROBOT_WATCHDOG_S, CommandFrame, Flags
 from shoal.robot.motion import DataDrivenModel, unicycle
 
 IDS = {1: 0, 2: 1, 3: 2, 4: 3}
@@ -170,3 +172,33 @@ def test_an_error_in_the_loop_still_closes_the_port(tmp_path, monkeypatch):
     finally:
         link.close()
         listener.close()
+
+
+def test_a_decision_record_holds_the_commands_of_its_own_round(tmp_path):
+    """The commanded robots' frames of a round arrive just after the round starts: the
+    round's decision record is written once they have, so a replay of the robots' log plays
+    each command at its own step (it played them one step late)."""
+    t = [0.0]
+    log = tmp_path / "robots.jsonl"
+    world = VirtualRobots(
+        load_scenario("p2"), {1: 0, 2: 1, 3: 2, 4: 3}, ("127.0.0.1", 9), "loop://",
+        clock=lambda: t[0], log_path=log,
+    )  # fmt: skip
+    sent = [(1.0, 0.1), (0.5, -0.3), (1.2, 0.2)]
+    for step, (f, b) in enumerate(sent):
+        t[0] = 0.5 * step
+        for rid in (1, 2, 3):
+            frame = CommandFrame(robot_id=rid, seq=step, t_s=t[0], f_hz=f, b_rad=b)
+            world._on_frame(frame, world.now())
+    t[0] = 1.5
+    world.tick()
+    world.close()
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    decisions = [r for r in records if r["kind"] == "decision"]
+    assert [d["step"] for d in decisions[:3]] == [0, 1, 2]
+    for d, (f, b) in zip(decisions, sent, strict=False):
+        robot1 = next(c for c in d["commands"] if c[0] == 1)
+        assert robot1[1] == pytest.approx(f) and robot1[2] == pytest.approx(b) and robot1[3] == 0
+    replay = trajectory_from_log(read_session_log(log))
+    first = DataDrivenModel.command_to_action(torch.tensor(1.0), torch.tensor(math.degrees(0.1)))
+    assert torch.allclose(replay.actions[0, 0], first)

@@ -26,7 +26,7 @@ def test_tracked_poses_match_the_truth_of_a_simulated_episode():
     rng = np.random.default_rng(1)
     first = vision.render_overhead(poses[0], range(4), BIG, SMALL, rng)
     cal = vision.calibrate(first, BIG)
-    assert cal.rms_m < 0.005
+    assert cal.rms_m < 0.05 * BIG.side_m  # the mapped markers' sides against the printed
     tracker = vision.Tracker(BIG, cal)
     pos, head = [], []
     for k, pose in enumerate(poses):
@@ -120,3 +120,26 @@ def test_the_filter_follows_steady_motion_without_lag():
         r0 = tracker.update(frame, k / 20)[0]
         errors.append(r0.x - x)
     assert abs(np.mean(errors[-10:])) < 0.004
+
+
+def test_a_layout_that_does_not_match_the_image_is_refused_and_alpha_is_checked():
+    """Four centres fit any homography exactly, so the residual is the mapped markers' sides
+    against the printed side: small for the right layout, refused for two ids swapped (which
+    put robots metres off). alpha 0 would freeze every track: refused; a frame no newer than
+    a robot's last is skipped for it."""
+    pose = np.array([[0.0, 0.0, 0.3], [1.0, 1.0, 0.0], [-1.0, 0.5, 2.0], [1.5, -1.0, -1.0]])
+    frame = vision.render_overhead(pose, range(4), BIG, SMALL, np.random.default_rng(0))
+    cal = vision.calibrate(frame, BIG)
+    assert cal.rms_m < 0.05 * BIG.side_m
+    ids = list(BIG.corners)
+    swapped = dict(BIG.corners) | {ids[0]: BIG.corners[ids[1]], ids[1]: BIG.corners[ids[0]]}
+    wrong = vision.MarkerLayout(robots=BIG.robots, corners=swapped, side_m=BIG.side_m)
+    with pytest.raises(ValueError, match="do not match the image"):
+        vision.calibrate(frame, wrong)
+    with pytest.raises(ValueError, match="alpha must lie in \\(0, 1\\]"):
+        vision.Tracker(BIG, cal, alpha=0.0)
+    tracker = vision.Tracker(BIG, cal)
+    assert len(tracker.update(frame, 1.0)) == 4
+    assert tracker.update(frame, 1.0) == []  # the same time again: nothing to divide by
+    assert len(tracker.update(frame, 1.05)) == 4
+    assert all(np.all(np.abs(t.v) < 1.0) for t in tracker.tracks.values())

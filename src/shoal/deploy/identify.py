@@ -40,6 +40,7 @@ import torch
 
 from shoal.config import ScenarioConfig, from_dict
 from shoal.deploy.session_log import Session, commands_and_tracks
+from shoal.robot.dynamics import ForwardModel, default_forward_model
 from shoal.robot.motion import build_model
 
 LAG_GRID_S = np.concatenate([[0.0], np.geomspace(0.01, 1.0, 60)])  # candidate lags (s)
@@ -186,6 +187,14 @@ def identify(session: Session, boot: int = 200, seed: int = 0) -> dict[str, Any]
         return float(LAG_GRID_S[j]), math.sqrt(dv / dof), math.sqrt(dw / dof)
 
     everyone = np.arange(len(ivs))
+    moved = max(float(np.ptp(iv.psi)) + float(iv.path[-1] - iv.path[0]) for iv in ivs)
+    if moved < 1e-6:
+        # no heading change nor distance in any interval: every lag fits to round-off, and
+        # the lag is not identifiable from the log
+        raise ValueError(
+            "the logged robots do not move: their lag cannot be identified (a session with "
+            "the robots swimming is needed)"
+        )
     lag, sigma_v, sigma_w = estimate(everyone)
     if math.isnan(sigma_v):
         raise ValueError("no command repeats in the log: sigma needs a grid policy's repeats")
@@ -214,6 +223,15 @@ def identify(session: Session, boot: int = 200, seed: int = 0) -> dict[str, Any]
     }
 
 
+def fish_forward(model: Any) -> ForwardModel:
+    """The F_s a motion model's fish swims by: the data-driven model's own, the tracked
+    model's robot's, a tail-beat model's named ``dynamics_weights`` or else the shipped fit
+    (P1's scenarios command the same CPG fish)."""
+    robot = getattr(model, "robot", None)
+    forward = getattr(robot if robot is not None else model, "forward", None)
+    return forward if forward is not None else default_forward_model()
+
+
 def _robot_scales(
     session: Session,
     ivs: list[_Interval],
@@ -228,11 +246,11 @@ def _robot_scales(
     commands, with a percentile bootstrap interval over its intervals."""
     scen = session.header.get("scenario")
     scenario = from_dict(ScenarioConfig, scen, "session header") if scen else ScenarioConfig()
-    model = build_model(scenario.robots, scenario.dt)
+    forward = fish_forward(build_model(scenario.robots, scenario.dt))
     f = torch.tensor([iv.key[0] for iv in ivs], dtype=torch.float32)
     b = torch.rad2deg(torch.tensor([iv.key[1] for iv in ivs], dtype=torch.float32))
     with torch.no_grad():
-        pred = model.forward(f, b).double().numpy()  # [I, 2] nominal F_s (v, omega)
+        pred = forward(f, b).double().numpy()  # [I, 2] nominal F_s (v, omega)
     pred = pred * np.array([iv.factors for iv in ivs])
     fit = np.stack([speed, omega], 1)
     robots = np.array([iv.robot for iv in ivs])

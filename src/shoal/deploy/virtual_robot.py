@@ -232,8 +232,11 @@ class VirtualRobots:
         self.model = (
             model
             if isinstance(model, DataDrivenModel)
-            else DataDrivenModel(
-                dt=self.dt, sigma_v=scenario.robots.sigma_v, sigma_omega=scenario.robots.sigma_omega
+            else DataDrivenModel(  # a tail-beat scenario's fish: its own F_s, if it names one
+                dt=self.dt,
+                sigma_v=scenario.robots.sigma_v,
+                sigma_omega=scenario.robots.sigma_omega,
+                forward=getattr(model, "forward", None),
             )
         )
         self.gen = torch.Generator().manual_seed(seed * 1_000_003 + episode)
@@ -289,6 +292,10 @@ class VirtualRobots:
         self.seq = 0
         self.next_publish = 0.0
         self.round_t: float | None = None
+        # the decision record of the round under way, written once every commanded robot has
+        # its command of the round (or when the next round starts or the episode ends)
+        self._pending: dict[str, Any] | None = None
+        self._heard: set[int] = set()
         self.steps = 0
         self.captured = False
         self.done_t: float | None = None
@@ -470,6 +477,9 @@ class VirtualRobots:
         self.f[k], self.b[k] = frame.f_hz, frame.b_rad
         self.stopped[k] = False
         self._restart(rows, now)
+        self._heard.add(rid)
+        if self._pending is not None and self._heard >= set(self.commanded):
+            self._write_decision(now)
 
     def _halt(self, k: int, now: float, why: str) -> None:
         rows = torch.zeros(self.N, dtype=torch.bool)
@@ -499,6 +509,7 @@ class VirtualRobots:
                 return self._end(now, "capture")
             if self.steps >= self.max_steps:
                 return self._end(now, "max_steps")
+        self._write_decision(now)  # the last round's, if a robot never got its command
         self.round_t = now
         if self.plan.kind != "none" and self.steps == self.plan.at_step and self.fault_t is None:
             self.fault_t = now + 0.25 * self.dt
@@ -512,22 +523,28 @@ class VirtualRobots:
         rows = torch.zeros(self.N, dtype=torch.bool)
         rows[sl] = True
         self._restart(rows, now, pose)
+        self._pending = {"step": self.steps, "poses": pose.tolist()}
+        self._heard = set()
+
+    def _write_decision(self, now: float) -> None:
+        """The pending round's decision record: its poses at the round's start and the
+        commands every robot plays in it (the world team's, and the commanded robots' frames
+        of the round, which arrive just after the round starts)."""
+        if self._pending is None:
+            return
+        rec, self._pending = self._pending, None
         if self.log is not None:
-            self.log.write(
-                "decision",
-                now,
-                step=self.steps,
-                poses=pose.tolist(),
-                commands=[
-                    [self.ids[k], float(self.f[k]), float(self.b[k]), int(bool(self.stopped[k]))]
-                    for k in range(self.N)
-                ],
-            )
+            commands = [
+                [self.ids[k], float(self.f[k]), float(self.b[k]), int(bool(self.stopped[k]))]
+                for k in range(self.N)
+            ]
+            self.log.write("decision", now, step=rec["step"], poses=rec["poses"], commands=commands)
 
     def _observe(self, pose: torch.Tensor) -> dict[str, torch.Tensor]:
         return observe(self.scenario, pose[None])  # the env's own observation code
 
     def _end(self, now: float, why: str) -> None:
+        self._write_decision(now)
         self.done_t = now
         self.ended_by = why
         self.captured = why == "capture"

@@ -10,8 +10,8 @@ frame, maps each marker's four corners to the pool, and gives the robot's pose:
 * position: the mean of the four mapped corners (m);
 * heading psi: the direction of the marker's top edge, left to right (the marker's +x axis is
   glued along the robot's nose; rad, as the environment's);
-* a constant-velocity alpha-beta filter per robot smooths both (``alpha``, ``beta``; 0
-  disables it);
+* a constant-velocity alpha-beta filter per robot smooths both (``alpha`` in (0, 1],
+  ``beta`` in [0, 1]; ``alpha`` 1 disables it: the measured pose as it is);
 * a robot whose marker is not seen in a frame is left out of that frame's packet, so its last
   pose ages in the runtime and goes stale there (the runtime's watchdog then stops the
   robots); after ``lost_s`` without a fix its filter restarts from the next detection.
@@ -160,7 +160,7 @@ class Calibration:
     """The homography from image pixels to pool metres (3 x 3, row-major) and its fit."""
 
     H: tuple[tuple[float, ...], ...]
-    rms_m: float  # residual at the calibration markers (m)
+    rms_m: float  # the calibration markers' mapped sides against the printed side (RMS, m)
 
     def to_pool(self, px: np.ndarray) -> np.ndarray:
         """Pixels [K, 2] -> pool metres [K, 2]."""
@@ -185,9 +185,15 @@ class Calibration:
         return cls(H=tuple(tuple(float(v) for v in r) for r in H), rms_m=rms)
 
 
+# a calibration whose markers' mapped sides differ from the printed side by more than this
+# share (RMS) is refused: the layout does not describe the image
+MAX_SIDE_ERROR = 0.1
+
+
 def calibrate(gray: np.ndarray, layout: MarkerLayout) -> Calibration:
     """The pixel -> pool homography from the calibration markers seen in one frame
-    (ValueError naming the missing ones when fewer than four are seen)."""
+    (ValueError naming the missing ones when fewer than four are seen, or when the mapped
+    markers' sides disagree with ``side_m``: ``rms_m`` is that residual, m)."""
     cv2 = cv2_module()
     seen = detect(gray, layout)
     found = [k for k in layout.corners if k in seen]
@@ -202,8 +208,20 @@ def calibrate(gray: np.ndarray, layout: MarkerLayout) -> Calibration:
     if H is None:
         raise ValueError("calibration: the calibration markers are degenerate (collinear?)")
     cal = Calibration(H=tuple(tuple(float(v) for v in r) for r in H), rms_m=0.0)
-    err = np.linalg.norm(cal.to_pool(px) - pool, axis=1)
-    return Calibration(H=cal.H, rms_m=float(np.sqrt((err**2).mean())))
+    # the residual, independent of the fit (four centres are fitted exactly): each marker's
+    # four corners mapped into the pool, their sides against the printed side
+    sides = []
+    for k in found:
+        c = cal.to_pool(seen[k])
+        sides += [float(np.linalg.norm(c[(i + 1) % 4] - c[i])) for i in range(4)]
+    rms = float(np.sqrt(np.mean((np.asarray(sides) - layout.side_m) ** 2)))
+    if rms > MAX_SIDE_ERROR * layout.side_m:
+        raise ValueError(
+            f"calibration: the calibration markers' sides map to {min(sides):.3f}-"
+            f"{max(sides):.3f} m against the printed {layout.side_m} m: the layout's marker "
+            "positions do not match the image (ids swapped, a wrong layout file?)"
+        )
+    return Calibration(H=cal.H, rms_m=rms)
 
 
 def marker_pose(corners_m: np.ndarray) -> tuple[float, float, float]:
@@ -236,8 +254,11 @@ class Tracker:
     fixes: dict[int, int] = field(default_factory=dict)  # robot id -> frames it was seen
 
     def __post_init__(self) -> None:
-        if not (0.0 <= self.alpha <= 1.0 and 0.0 <= self.beta <= 1.0):
-            raise ValueError("tracker: alpha and beta must lie in [0, 1]")
+        if not (0.0 < self.alpha <= 1.0 and 0.0 <= self.beta <= 1.0):
+            raise ValueError(
+                "tracker: alpha must lie in (0, 1] (1: no filter; 0 would freeze every track "
+                "on its prediction) and beta in [0, 1]"
+            )
 
     def update(self, gray: np.ndarray, t_s: float) -> list[RobotPose]:
         """The robots seen in ``gray`` at time ``t_s`` (s), filtered: one :class:`RobotPose`
@@ -251,10 +272,12 @@ class Tracker:
             z = np.array(marker_pose(self.calibration.to_pool(seen[mid])))
             self.fixes[rid] = self.fixes.get(rid, 0) + 1
             tr = self.tracks.get(rid)
+            if tr is not None and t_s <= tr.t:
+                continue  # a frame no newer than the track's last: it would divide by ~0
             if tr is None or t_s - tr.t > self.lost_s or self.alpha >= 1.0:
                 tr = _Track(x=z.copy(), v=np.zeros(3), t=t_s)
             else:
-                dt = max(t_s - tr.t, 1e-6)
+                dt = t_s - tr.t
                 pred = tr.x + tr.v * dt
                 z[2] = pred[2] + math.remainder(z[2] - pred[2], 2 * math.pi)  # nearest turn
                 r = z - pred
