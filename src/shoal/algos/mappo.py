@@ -132,7 +132,8 @@ class ValueNorm(nn.Module):
         self.register_buffer("debias", torch.zeros(()))
 
     def stats(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(mean, std) of the targets seen so far (0, 1 before any)."""
+        """(mean, std) of the targets seen so far: std at least 0.1 (the variance floored at
+        1e-2, as the reference MAPPO), so (0, 0.1) before any target."""
         d = self.debias.clamp(min=self.eps)
         mean = self.mean / d
         var = (self.mean_sq / d - mean**2).clamp(min=1e-2)
