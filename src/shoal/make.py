@@ -7,7 +7,8 @@ A policy spec is one of:
 * a shipped learned evader: ``adversarial`` and the others in ``policies/data``
   (:func:`~shoal.policies.learned.shipped_evaders`); a shipped pretrained pursuer team:
   ``p2_mhsa`` (:func:`~shoal.policies.learned.shipped_teams`);
-* a training run folder (its ``checkpoints/last.pt``) or an exported actor file (``.pt``);
+* a training run folder (the run's policy checkpoint, ``best.pt`` or ``last.pt`` as its config's
+  ``train.policy_checkpoint`` says) or an exported actor file (``.pt``);
 * any callable from the team's observations [E, n, D] to its actions;
 * a pool of them, ``{spec: weight, ...}`` or ``[spec, ...]`` (equal weights): one member is
   drawn per episode per env slot (:class:`~shoal.policies.mixture.MixturePolicy`);

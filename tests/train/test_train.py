@@ -4,14 +4,16 @@ import math
 import signal
 import subprocess
 import sys
+import types
 
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from helpers import params, tiny
 from shoal.checkpoint import CheckpointError, load_checkpoint
-from shoal.config import ConfigError, load_experiment
+from shoal.config import ConfigError, load_experiment, to_dict
 from shoal.env.pettingzoo import parallel_env
 from shoal.evaluate import env_factory, run_episodes
 from shoal.policies import make_pursuers
@@ -302,3 +304,36 @@ def test_a_run_stopped_by_its_time_limit_trains_on_when_resumed(tmp_path):
     again = resume_runner(tmp_path / "run")
     again.run()
     assert again.stop_status == "time limit" and again.env_steps > before  # it trained on
+
+
+def test_a_new_best_is_in_last_pt_so_a_crash_and_resume_keep_it(tmp_path, monkeypatch):
+    """last.pt written at an evaluation that set a new best records that best: a run killed
+    there (kill -9, before any later save) and resumed must not let a worse evaluation
+    replace best.pt."""
+    cfg = tiny(train={"curriculum": False, "policy_checkpoint": "best"})
+    scores = iter([0.8, 0.5])
+
+    def fake_eval(self, opp, n, seed=0, record=False, actor=None):
+        return types.SimpleNamespace(
+            success_rate=next(scores), success_rate_ci=(0.0, 1.0), mean_success_steps=1.0,
+            mean_episode_steps=1.0,
+        )  # fmt: skip
+
+    class Log:
+        def log(self, row, episodes):
+            pass
+
+    run = tmp_path / "run"
+    first = Runner(cfg, run, progress=False)
+    monkeypatch.setattr(Runner, "evaluate", fake_eval)
+    first.lock()
+    first._periodic_eval(Log())  # 0.8: a new best
+    first.unlock()
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["counters"]["best"] == 0.8
+    (run / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    again = resume_runner(run, progress=False)  # killed right after that evaluation
+    assert again.best == 0.8
+    again.lock()
+    again._periodic_eval(Log())  # 0.5: worse, best.pt keeps the 0.8 policy
+    again.unlock()
+    assert load_checkpoint(run / "checkpoints" / "best.pt")["counters"]["best"] == 0.8

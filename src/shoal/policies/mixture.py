@@ -16,7 +16,8 @@ Learned members with the same network (:class:`~shoal.policies.learned.LearnedPo
 actor architecture) act together: their weights are stacked (``torch.func.stack_module_state``)
 and one vmapped forward gives every such member's actions on every env slot, of which each
 slot keeps its own member's (:class:`StackedActors`). Fourteen learned pool members then cost
-one call per step instead of fourteen.
+one call per step instead of fourteen, on scenarios of the members' own action encoding (the
+flagship's discrete one); grid members playing a continuous scenario act one by one.
 """
 
 from __future__ import annotations

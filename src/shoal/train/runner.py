@@ -422,10 +422,12 @@ class Runner:
             **{k: round(v, 5) for k, v in self.last_losses.items() if k in METRIC_FIELDS},
         }
         logger.log(row, self.episodes)
-        self.save()
         score = self.score(res)
-        if self.curriculum.final and score >= self.best:
-            self.best = score
+        better = self.curriculum.final and score >= self.best
+        if better:
+            self.best = score  # before last.pt is written: a resume must know this best
+        self.save()
+        if better:
             self.save("best.pt")
 
 
