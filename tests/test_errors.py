@@ -584,6 +584,20 @@ API_CASES = [
         id="api-act-nan",
     ),
     C(
+        lambda c: load_policy(c.p1).act({f"pursuer_{k}": np.zeros(7, np.float32) for k in (1, 2)}),
+        ValueError,
+        "one network per agent: give exactly pursuer_0 .. pursuer_1, got pursuer_1, pursuer_2",
+        id="api-act-maddpg-agents",
+    ),
+    C(
+        lambda c: load_policy(c.run).act(
+            {k: np.zeros(_obs_dim(c), np.float32) for k in ("pursuer_1", "pursuer_01")}
+        ),
+        ValueError,
+        "agent index given twice",
+        id="api-act-index-twice",
+    ),
+    C(
         lambda c: local_observations(torch.zeros(2, 4, 3, requires_grad=True), 3, 2.5),
         ValueError,
         "poses that require grad",

@@ -152,7 +152,8 @@ class TrainedTeam:
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray | int]:
         """{agent: observation [D]} -> {agent: action} for this team's agents present ({} for
         no observations). ValueError for observations of the other team only, of another
-        length, or not finite."""
+        length, or not finite, for an agent index given twice, and for a per-agent actor
+        (MADDPG's) given other agents than exactly ``pursuer_0 .. pursuer_{n-1}``."""
         prefix = f"{self.team_name}_"
         names = [k for k in observations if k.startswith(prefix)]
         try:
@@ -169,6 +170,15 @@ class TrainedTeam:
                     f"only {', '.join(sorted(observations))} (no {prefix}<index> agent)"
                 )
             return {}
+        index = [int(k[len(prefix) :]) for k in names]
+        if len(set(index)) != len(index):
+            raise ValueError(f"agent index given twice in {', '.join(names)}")
+        n = int(self.team["n_agents"])
+        if self.record["kind"] not in RESIZABLE and index != list(range(n)):
+            raise ValueError(  # one network per agent: row k is agent k's
+                f"this policy has one network per agent: give exactly {prefix}0 .. "
+                f"{prefix}{n - 1}, got {', '.join(names)}"
+            )
         obs = torch.as_tensor(np.stack([observations[k] for k in names]), dtype=torch.float32)
         if obs.shape[-1] != self.team["obs_dim"]:
             raise ValueError(
