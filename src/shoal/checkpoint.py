@@ -34,8 +34,10 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:
     """Create or replace ``path`` atomically: ``write(tmp)`` fills a temp file, then os.replace.
 
     The temp file lives in the same folder (created if missing), so the replace is atomic:
-    readers see the old file or the new one, never a partial write. If ``write`` raises, the
-    temp file is removed and ``path`` is left as it was. The new file is mode 0644.
+    readers see the old file or the new one, never a partial write. The temp file's data is
+    flushed to the disk (fsync) before the replace and the folder's entry after it, so a power
+    cut leaves the old file or the whole new one too. If ``write`` raises, the temp file is
+    removed and ``path`` is left as it was. The new file is mode 0644.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -45,10 +47,28 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:
     try:
         write(tmp)
         os.chmod(tmp, 0o644)
+        with open(tmp, "rb") as f:  # the data on the disk before the name points at it
+            os.fsync(f.fileno())
         os.replace(tmp, path)
+        _sync_folder(path.parent)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def _sync_folder(folder: Path) -> None:
+    """fsync a folder's entries (the rename just made); a no-op where folders cannot be
+    opened (Windows)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some file systems refuse fsync on a folder: the rename is still atomic
+    finally:
+        os.close(fd)
 
 
 def write_json(path: str | Path, data: Any, indent: int = 2) -> None:
