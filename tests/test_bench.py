@@ -153,7 +153,7 @@ def test_every_evader_table_has_a_row_per_evader_and_the_worst(tmp_path):
 def test_scaling_and_p1_plans():
     cells = plan("scaling", seeds=1, budget=QUICK)
     assert sorted({(c.method, c.n_pursuers) for c in cells}) == sorted(
-        (m, n) for m in ("MARL-MHSA", "AC", "MADDPG") for n in (3, 5, 8)
+        (m, n) for m in ("MARL-MHSA", "AC", "MAPPO", "MADDPG") for n in (3, 5, 8)
     )
     assert "mhsa-n8-s0" in {c.key for c in cells}
     p1 = plan("p1-scripted", seeds=1, budget=QUICK)
@@ -172,7 +172,7 @@ def test_scaling_shares_the_tables_cells_at_its_team_size():
     cells = plan("scaling", 2, FULL, heldout=heldout)
     shared = [c for c in cells if c.trains_in]
     assert sorted(c.key for c in shared) == sorted(
-        f"{m}-n3-s{s}" for m in ("mhsa", "ac", "maddpg") for s in (0, 1)
+        f"{m}-n3-s{s}" for m in ("mhsa", "ac", "mappo", "maddpg") for s in (0, 1)
     )
     for c in shared:
         twin = table[c.trains_in.removeprefix("p2-table/")]

@@ -8,7 +8,7 @@ Suites
   with P2's protocol, against the adversarial evader pool of ``configs/experiments/p2_mhsa.yaml``
   (read from that config), and evaluated against ``adversarial``, ``sampling`` and ``flee``;
   the scripted ``voronoi`` and ``pronav`` teams are reference rows (evaluated, not trained).
-* ``scaling``: MARL-MHSA, AC and MADDPG at 3, 5 and 8 pursuers, the same protocol.
+* ``scaling``: MARL-MHSA, AC, MAPPO and MADDPG at 3, 5 and 8 pursuers, the same protocol.
 * ``p2-exploit``: exploitability as a curve for the p2-table's teams (by default MARL-MHSA,
   co-trained MARL-MHSA, MAPPO, QMIX and the scripted ``voronoi``): each team seed's trained
   cell (the p2-table's own run folder, ``DIR/cells/p2-table/<method>-s<seed>``, trained here
@@ -95,7 +95,9 @@ P2_SCRIPTED = ("voronoi", "pronav")
 EXPLOIT_DEFAULT = ("MARL-MHSA", "MARL-MHSA (co-trained)", "MAPPO", "QMIX", "voronoi")
 EXPLOIT_ATTACK_SEEDS = (101, 102)
 QUICK_POOL = ("adversarial", "sampling", "flee")  # the quick budget's training pool
-SCALING_METHODS = ("MARL-MHSA", "AC", "MADDPG")
+# MAPPO: the best baseline of the FULL p2-table; MADDPG: the best of the earlier table the
+# suite was first planned on (its cells kept, so both baselines stand beside AC)
+SCALING_METHODS = ("MARL-MHSA", "AC", "MAPPO", "MADDPG")
 SCALING_SIZES = (3, 5, 8)
 P1_METHODS = {"MADDPG": ("maddpg", "p1_maddpg"), "MAPPO": ("mappo", "p1_mappo")}
 P1_REFERENCE_CONFIG = "p1_maddpg"
