@@ -26,7 +26,7 @@ from shoal.deploy.export import (
 from shoal.deploy.runtime import OnnxBackend, TorchBackend
 from shoal.env.core import PursuitEnv
 from shoal.make import make_env, make_env_for
-from shoal.policies.learned import load_policy
+from shoal.policies.learned import export_actor, load_actor_file, load_policy
 
 
 @pytest.mark.parametrize("kind", ["discrete", "continuous", "maddpg"])
@@ -107,7 +107,7 @@ def test_export_command_and_its_errors(runs, tmp_path, capsys):
         read_manifest(tmp_path)
 
 
-def test_make_env_for_builds_the_env_a_run_was_trained_for(runs):
+def test_make_env_for_builds_the_env_a_run_was_trained_for(runs, tmp_path):
     """A continuous-action run refuses a discrete env with a message that names the fix;
     make_env_for gives each run its own env, where it plays."""
     cont = load_policy(runs["continuous"][0])
@@ -115,6 +115,15 @@ def test_make_env_for_builds_the_env_a_run_was_trained_for(runs):
     with pytest.raises(ValueError, match=r"set actions=continuous .*make_env_for"):
         cont.policy_for(grid_env.team("pursuer"))
     assert not make_env_for(cont).discrete
+    # P1's waypoint actions on the same observations: the (f, b) policy would play nonsense
+    waypoint = make_env("p2", num_envs=2, model="tailbeat").team("pursuer")
+    assert (waypoint.obs_dim, waypoint.n_actions) == (grid_env.team("pursuer").obs_dim, 2)
+    with pytest.raises(ValueError, match=r"datadriven motion model.*reads waypoint .*model="):
+        cont.policy_for(waypoint)
+    exported = export_actor(runs["continuous"][0], tmp_path / "actor.pt")
+    with pytest.raises(ValueError, match=r"datadriven motion model"):
+        load_actor_file(exported, waypoint)
+    load_actor_file(exported, make_env("p2", num_envs=2).team("pursuer"))  # its own plays
     run = runs["discrete"][0]
     team = load_policy(run)
     env = make_env_for(run, num_envs=3)

@@ -20,6 +20,7 @@ from shoal.checkpoint import CheckpointError, inside_package, load_checkpoint, s
 from shoal.config import ConfigError, ExperimentConfig, from_dict, load_experiment, to_dict
 from shoal.env.core import Team
 from shoal.policies.actors import RESIZABLE, Actor, build_actor
+from shoal.robot.motion import ACTION_ENCODING
 
 DATA_DIR = Path(str(resources.files("shoal.policies") / "data"))
 ADVERSARIAL = DATA_DIR / "adversarial.pt"
@@ -69,14 +70,30 @@ def _policy(actor: nn.Module, record: dict[str, Any], team: Team, name: str) -> 
     return LearnedPolicy(actor, name=name, grid=grid)
 
 
-def fit_actor_to_team(record: dict[str, Any], weights: dict, team: Team, source: str) -> nn.Module:
+def fit_actor_to_team(
+    record: dict[str, Any],
+    weights: dict,
+    team: Team,
+    source: str,
+    trained_model: str | None = None,
+) -> nn.Module:
     """Rebuild an actor for ``team``; a mean-embedding actor adapts to the team size, and a
     grid (discrete) actor may play a continuous-action scenario through the model's grid.
+    ``trained_model``: the motion model's name the actor was trained on (its checkpoint's
+    ``team["model"]``; None where the file does not record it).
 
-    Raises ValueError when the actor cannot play this team (other observation kind or
-    action encoding, or a fixed-size actor at another team size).
+    Raises ValueError when the actor cannot play this team (other observation kind, action
+    encoding or motion model's action meaning, e.g. a (f, b) policy on P1's waypoint
+    actions, or a fixed-size actor at another team size).
     """
     kw = record["kwargs"]
+    trained_as = ACTION_ENCODING.get(trained_model or "")
+    if trained_as is not None and trained_as != team.model.action_encoding:
+        raise ValueError(
+            f"{source}: the policy was trained on the {trained_model} motion model, whose "
+            f"actions are {trained_as} commands; this scenario's {team.model.name} model "
+            f"reads {team.model.action_encoding} ones: set model={trained_model} to match"
+        )
     if kw["obs_kind"] != team.obs_kind:
         raise ValueError(
             f"{source}: the policy reads {kw['obs_kind']} observations; this scenario gives "
@@ -145,7 +162,9 @@ class TrainedTeam:
             raise ValueError(
                 f"{self.source} trained the {self.team_name} team; it cannot play {team.name}"
             )
-        actor = fit_actor_to_team(self.record, self.weights, team, self.source)
+        actor = fit_actor_to_team(
+            self.record, self.weights, team, self.source, self.team.get("model")
+        )
         return _policy(actor, self.record, team, f"run:{self.cfg.name}")
 
     @torch.no_grad()
@@ -301,7 +320,7 @@ def load_actor_file(path: str | Path, team: Team) -> LearnedPolicy:
     try:
         if "actor_record" in blob:
             record, weights = blob["actor_record"], blob["actor"]
-            trained_as = blob["team"]["name"]
+            trained_as, model = blob["team"]["name"], blob["team"].get("model")
         else:  # the first shipped format: a mean-embedding evader actor and its sizes
             record = {
                 "kind": "Actor",
@@ -314,12 +333,12 @@ def load_actor_file(path: str | Path, team: Team) -> LearnedPolicy:
                     discrete=bool(blob["discrete"]),
                 ),
             }
-            weights, trained_as = blob["actor"], "evader"
+            weights, trained_as, model = blob["actor"], "evader", None
     except (KeyError, TypeError) as exc:
         raise CheckpointError(f"{src}: not an exported actor file ({exc})") from exc
     if trained_as != team.name:
         raise ValueError(f"{src} holds a {trained_as} actor; it cannot play the {team.name} team")
-    actor = fit_actor_to_team(record, weights, team, str(src))
+    actor = fit_actor_to_team(record, weights, team, str(src), model)
     return _policy(actor, record, team, src.stem)
 
 

@@ -103,7 +103,10 @@ class MotionModel(Protocol):
     discrete actions [..., N] long grid indices in [0, n_discrete); ``limits`` per robot [N].
     """
 
-    name: ClassVar[str]  # "datadriven" or "tailbeat", for records and messages only
+    name: ClassVar[str]  # "datadriven", "tailbeat" or "tracked", for records and messages
+    # what an action means: "cpg" (f, b) commands, or "waypoint" (turn, step) ones; a
+    # policy plays only models of its own encoding
+    action_encoding: ClassVar[str]
     action_dim: ClassVar[int]  # size of a continuous action
     n_discrete: ClassVar[int]  # size of the command grid
     fast_indices: ClassVar[tuple[int, ...]]  # grid indices at top speed, one per steering
@@ -208,6 +211,7 @@ class TailBeatModel:
         default=None, init=False, repr=False, compare=False
     )
     name: ClassVar[str] = "tailbeat"
+    action_encoding: ClassVar[str] = "waypoint"
     n_discrete: ClassVar[int] = 15
     action_dim: ClassVar[int] = 2
     fast_indices: ClassVar[tuple[int, ...]] = (2, 5, 8, 11, 14)  # full length, every turn
@@ -324,6 +328,7 @@ class DataDrivenModel:
     sigma_omega: float = 0.05
     forward: ForwardModel | None = None
     name: ClassVar[str] = "datadriven"
+    action_encoding: ClassVar[str] = "cpg"
     n_discrete: ClassVar[int] = 28
     action_dim: ClassVar[int] = 2
     fast_indices: ClassVar[tuple[int, ...]] = (14, 15, 16, 17, 18, 19, 20)  # 1.0 Hz, every b
@@ -593,6 +598,7 @@ class TrackedTailBeatModel:
     sigma_omega: float = 0.05
     forward: ForwardModel | None = None
     name: ClassVar[str] = "tracked"
+    action_encoding: ClassVar[str] = TailBeatModel.action_encoding  # P1's, on P2's robot
     n_discrete: ClassVar[int] = TailBeatModel.n_discrete
     action_dim: ClassVar[int] = TailBeatModel.action_dim
     fast_indices: ClassVar[tuple[int, ...]] = TailBeatModel.fast_indices
@@ -674,6 +680,12 @@ class TrackedTailBeatModel:
 # --------------------------------------------------------------------------------------------
 # name -> model
 # --------------------------------------------------------------------------------------------
+
+# model name -> what its actions mean (``action_encoding``): a policy trained on one model
+# plays another only where this agrees (tailbeat and tracked share P1's waypoint actions)
+ACTION_ENCODING: dict[str, str] = {
+    m.name: m.action_encoding for m in (DataDrivenModel, TailBeatModel, TrackedTailBeatModel)
+}
 
 
 def build_model(cfg: ModelSettings, dt: float) -> MotionModel:
