@@ -673,3 +673,14 @@ def test_a_masked_reset_restarts_those_envs_only():
         env.reset(mask=torch.ones(2, dtype=torch.bool))
     with pytest.raises(ValueError, match="seed"):
         env.reset(seed=1, mask=torch.ones(3, dtype=torch.bool))
+
+
+def test_a_spawn_that_cannot_meet_the_separation_keeps_the_farthest_candidate():
+    # 4 m from all three pursuers is rarely possible in the 5 x 4 m pool: most envs fall back
+    env = make_env("p2", num_envs=2048, spawn={"min_separation": 4.0})
+    env.reset(seed=0)
+    P = env.n_pursuers
+    d = (env.pose[:, :P, :2] - env.pose[:, P:, :2]).norm(dim=-1).amin(1)
+    # the farthest of 32 candidates is about 2.5 m from its nearest pursuer on average; a
+    # candidate chosen by another draw's distances (the old fallback) about 1.3 m
+    assert float(d.mean()) > 2.0

@@ -70,6 +70,9 @@ class PursuitTask:
             pose[bad] = redraw.mul_(2).sub_(1).mul_(scale)
             again = torch.rand(nb, k, 2, generator=gen, device=device)
             cand[bad] = again.mul_(2).sub_(1).mul_(span)
+        else:  # the last round redrew some envs: their candidates' distances are new
+            dist = torch.cdist(cand, pose[:, :P, :2], compute_mode="donot_use_mm_for_euclid_dist")
+            dmin = dist.amin(-1)
         first = dmin.masked_fill_(dmin >= c.spawn.min_separation, float("inf")).argmax(1)
         pose[:, P, :2] = cand[torch.arange(n, device=device), first]
         return pose
