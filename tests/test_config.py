@@ -69,6 +69,12 @@ def test_a_field_given_both_ways_with_two_values_is_one_error():
     assert scenario_tree({"alpha": 0.2, "reward": {"alpha": 0.2}}) == {"reward": {"alpha": 0.2}}
     c = load_scenario({"reward": {"alpha": 0.3}}, {"alpha": 0.2})
     assert c.reward.alpha == 0.2
+    # the preset's name and reward.kind in one layer of overrides (both orders): one error,
+    # not the last one silently kept; the same kind twice holds
+    for layer in ({"reward": "p1", "reward.kind": "p2"}, {"reward.kind": "p2", "reward": "p1"}):
+        with pytest.raises(ConfigError, match=r"reward='p1' and reward\.kind='p2' name two"):
+            load_scenario("p2", layer)
+    assert load_scenario("p2", {"reward": "p1", "reward.kind": "p1"}).reward.kind == "p1"
 
 
 def test_the_flat_layout_of_a_saved_scenario_still_loads():
