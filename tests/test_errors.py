@@ -100,10 +100,13 @@ def ws(tmp_path_factory):
     mixed = root / "mixed"  # a p2 run folder holding a p1 checkpoint
     shutil.copytree(run, mixed)
     shutil.copy(p1 / "checkpoints" / "last.pt", mixed / "checkpoints" / "last.pt")
+    bare = root / "bare"  # a checkpoint alone, without the run's config.yaml
+    (bare / "checkpoints").mkdir(parents=True)
+    shutil.copy(run / "checkpoints" / "last.pt", bare / "checkpoints" / "last.pt")
     readonly = root / "readonly"
     readonly.mkdir()
     readonly.chmod(0o555)
-    yield SimpleNamespace(root=root, run=run, p1=p1, mixed=mixed, readonly=readonly)
+    yield SimpleNamespace(root=root, run=run, p1=p1, mixed=mixed, bare=bare, readonly=readonly)
     readonly.chmod(0o755)
 
 
@@ -159,6 +162,7 @@ CLI_CASES = [
     C("train p2_mhsa --out {readonly}/run", "is not writable", id="train-out-ro"),
     C("train p2_mhsa --out {run}", "already holds a run; use --resume", id="train-out-taken"),
     C("train --resume {mixed}", "belongs to another run", id="resume-mismatched-checkpoint"),
+    C("train --resume {bare}", "has no config.yaml, so it is not a run folder", id="resume-bare"),
     C("train --resume {ws}/nowhere", "checkpoint not found", id="resume-missing"),
     C("train --resume {run} seed=1", "--resume takes no config", id="resume-with-overrides"),
     # -- simulate: scenario values (the same messages as the API cases)
@@ -281,7 +285,10 @@ CLI_CASES = [
 def test_cli_bad_input_is_one_line_exit_2_and_writes_nothing(ws, argv, needle, capsys, monkeypatch):
     if "{readonly}" in argv and ROOT:
         pytest.skip("root can write into a read-only folder")
-    fill = {"ws": ws.root, "run": ws.run, "mixed": ws.mixed, "pkg": PKG, "readonly": ws.readonly}
+    fill = {
+        "ws": ws.root, "run": ws.run, "mixed": ws.mixed, "bare": ws.bare, "pkg": PKG,
+        "readonly": ws.readonly,
+    }  # fmt: skip
     args = [w.format(**fill) for w in argv.split()]
     monkeypatch.chdir(ws.root)  # default outputs (runs/..., ./fs_weights.pt) land in ws
     package = _shipped()
@@ -562,6 +569,7 @@ API_CASES = [
         "belongs to another run: its config has name='p1_maddpg'",
         id="api-resume-mismatched-checkpoint",
     ),
+    C(lambda c: resume_runner(c.bare), CheckpointError, "has no config.yaml", id="api-resume-bare"),
     C(_two_runners, RunFolderBusy, "another training is using this run folder", id="api-lock"),
     C(
         lambda c: make_env("p2", evader={"flee": True}),

@@ -89,10 +89,15 @@ def first_difference(a: Any, b: Any, key: str = "") -> tuple[str, Any, Any] | No
 
 def check_same_run(run_dir: Path, blob: dict[str, Any], source: str) -> None:
     """CheckpointError unless the checkpoint's config is the run folder's config.yaml (a
-    checkpoint copied in from another run must not take the folder over)."""
+    checkpoint copied in from another run must not take the folder over). A training writes
+    config.yaml before its first checkpoint, so a folder without one is not a run folder."""
     path = run_dir / "config.yaml"
     if not path.is_file():
-        return
+        raise CheckpointError(
+            f"{source}: {run_dir} has no config.yaml, so it is not a run folder a training "
+            "wrote (a checkpoint copied in does not make one); copy the run's config.yaml "
+            "with it, or resume the run in its own folder (nothing was written)"
+        )
     try:
         folder = load_yaml(path)
     except ConfigError as exc:
