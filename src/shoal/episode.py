@@ -4,9 +4,13 @@ pictures (:mod:`shoal.viz`) draw. Units are SI: m, rad, s."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from shoal.robot.spec import Limits
 
 __all__ = ["Trajectory"]
 
@@ -26,6 +30,9 @@ class Trajectory:
         capture_radius: R_c, m.
         model: the motion model's name (``"datadriven"``, ``"tailbeat"``, ``"tracked"``); the
             fish drawing reads the actions through it.
+        limits: the N robots' agility (:class:`~shoal.robot.spec.Limits`, [N] each) that
+            P1's waypoint actions are bounded by, so the drawing plays each robot's own
+            command; None: the default scenario's robots.
     """
 
     poses: torch.Tensor | np.ndarray
@@ -36,3 +43,4 @@ class Trajectory:
     pool: tuple[float, float]
     capture_radius: float
     model: str
+    limits: Limits | None = None

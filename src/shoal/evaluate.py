@@ -144,6 +144,7 @@ def run_episodes(
                     tuple(env.cfg.pool),
                     env.cfg.capture_radius,
                     env.cfg.robots.model,
+                    env.limits.to("cpu"),
                 )
             successes += int(succ.sum())
             steps_sum += int(steps[succ].sum())

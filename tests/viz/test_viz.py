@@ -201,6 +201,28 @@ def test_tail_commands_per_model():
         tail_commands(tb)
 
 
+def test_a_recorded_p1_episode_draws_each_robot_with_its_own_agility():
+    """The evader's tail plays its own bounds (P1's evader is no faster than a pursuer, P2's
+    1.2x), not the default scenario's: the recorded trajectory carries the env's limits."""
+    traj = run_episodes(
+        lambda n: make_env("p1", num_envs=n, evader="flee"),
+        lambda env: make_pursuers("pure-pursuit", env.team("pursuer")),
+        episodes=1,
+        progress=False,
+    ).trajectory
+    env = make_env("p1", num_envs=1)
+    assert torch.equal(traj.limits.speed_factor, env.limits.speed_factor)
+    f, off = tail_commands(traj)
+    want_f, want_b = TailBeatModel(dt=traj.dt).cpg_command(
+        torch.as_tensor(traj.actions), env.limits
+    )
+    assert np.allclose(f, want_f.numpy()) and np.allclose(off, want_b.numpy())
+    default = Limits.of_scenario(ScenarioConfig(), traj.n_pursuers)
+    assert not torch.equal(default.speed_factor, env.limits.speed_factor)  # the old drawing's
+    old_f, _ = TailBeatModel(dt=traj.dt).cpg_command(torch.as_tensor(traj.actions), default)
+    assert not np.allclose(f[:, -1], old_f.numpy()[:, -1])
+
+
 def test_tail_angles_undulate_around_offset():
     T, dt = 8, 0.5
     f = np.full((T, 2), 1.0)

@@ -6,7 +6,7 @@ hard-codes them. Units are SI (m, kg, s, rad) unless a field name says otherwise
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import torch
@@ -72,3 +72,7 @@ class Limits:
         team = cfg.robots
         P = cfg.n_pursuers if n_pursuers is None else n_pursuers
         return Limits.from_agilities([team.pursuer] * P + [team.evader], device)
+
+    def to(self, device: str | torch.device) -> Limits:
+        """These limits on ``device``."""
+        return Limits(*(getattr(self, f.name).to(device) for f in fields(self)))

@@ -47,9 +47,11 @@ def tail_commands(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
     check_trajectory(traj)
     a = torch.as_tensor(traj.actions).detach().cpu()
     model = build_model(ModelChoice(traj.model), traj.dt)
-    # a record keeps no agility: the default scenario's robots (the tail-beat waypoints'
-    # bounds, which its commands depend on)
-    limits = Limits.of_scenario(ScenarioConfig(), traj.n_pursuers)
+    # the robots' own agility (the tail-beat waypoints' bounds, which the commands depend
+    # on); a record without it: the default scenario's robots
+    limits = traj.limits
+    if limits is None:
+        limits = Limits.of_scenario(ScenarioConfig(), traj.n_pursuers)
     f, offset = model.cpg_command(a, limits, discrete=not a.is_floating_point())
     return f.numpy(), offset.numpy()
 
