@@ -1,5 +1,7 @@
 """The shipped learned evader ("adversarial") works wherever an evader is named."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -50,3 +52,14 @@ def test_adversarial_in_pettingzoo_and_clear_errors():
     p1 = make_env("p1", evader="random")
     with pytest.raises(ValueError, match="observations"):
         load_adversarial(p1.team("evader"))
+
+
+def test_a_learned_policy_lives_on_its_envs_device():
+    """The actor moves to the team's device (CUDA envs here on the meta device, which every
+    build has): observations on the device meet weights there, not on the CPU."""
+    team = make_env("p2", num_envs=2).team("evader")
+    assert team.device == torch.device("cpu")
+    on_meta = replace(team, limits=team.limits.to("meta"))
+    policy = load_adversarial(on_meta)
+    assert {p.device.type for p in policy.actor.parameters()} == {"meta"}
+    assert {p.device.type for p in load_adversarial(team).actor.parameters()} == {"cpu"}

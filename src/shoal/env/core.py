@@ -128,6 +128,11 @@ class Team:
     capture_radius: float
 
     @property
+    def device(self) -> torch.device:
+        """The env's device (where its observations and its limits live)."""
+        return self.limits.omega_max.device
+
+    @property
     def agents(self) -> slice:
         """This team's slice of the env's agent axis."""
         return slice(self.first, self.first + self.n_agents)

@@ -66,8 +66,10 @@ class LearnedPolicy:
 
 
 def _policy(actor: nn.Module, record: dict[str, Any], team: Team, name: str) -> LearnedPolicy:
+    """The policy of ``actor`` for ``team``, on the team's env device (a CUDA env's
+    observations meet weights on CUDA; a pool stacks its members from there)."""
     grid = team.model if record["kwargs"]["discrete"] and not team.discrete else None
-    return LearnedPolicy(actor, name=name, grid=grid)
+    return LearnedPolicy(actor.to(team.device), name=name, grid=grid)
 
 
 def fit_actor_to_team(
