@@ -89,13 +89,6 @@ def fit_actor_to_team(
     actions, or a fixed-size actor at another team size).
     """
     kw = record["kwargs"]
-    trained_as = ACTION_ENCODING.get(trained_model or "")
-    if trained_as is not None and trained_as != team.model.action_encoding:
-        raise ValueError(
-            f"{source}: the policy was trained on the {trained_model} motion model, whose "
-            f"actions are {trained_as} commands; this scenario's {team.model.name} model "
-            f"reads {team.model.action_encoding} ones: set model={trained_model} to match"
-        )
     if kw["obs_kind"] != team.obs_kind:
         raise ValueError(
             f"{source}: the policy reads {kw['obs_kind']} observations; this scenario gives "
@@ -112,6 +105,13 @@ def fit_actor_to_team(
             f"{source}: the policy plays {enc} actions ({kw['n_actions']}); this scenario "
             f"needs {'discrete' if team.discrete else 'continuous'} ({team.n_actions}): "
             f"set actions={enc} to match (shoal.make.make_env_for(RUN) builds the run's env)"
+        )
+    trained_as = ACTION_ENCODING.get(trained_model or "")
+    if trained_as is not None and trained_as != team.model.action_encoding:
+        raise ValueError(
+            f"{source}: the policy was trained on the {trained_model} motion model, whose "
+            f"actions are {trained_as} commands; this scenario's {team.model.name} model "
+            f"reads {team.model.action_encoding} ones: set model={trained_model} to match"
         )
     changes: dict[str, Any] = {}
     if record["kind"] in RESIZABLE and team.obs_kind == "local":
