@@ -195,7 +195,12 @@ def test_scaling_figure_has_a_point_per_method_and_size(tmp_path):
                           suite="scaling", conv=1000 * n + seed, steps=10.0 * n + seed)  # fmt: skip
             recs.append(rec)
     recs.append(_record("AC", 0, "p2_ac", dict.fromkeys(P2_EVADERS, 0.2), n=3, suite="scaling"))
-    success, steps, conv = bench_report.scaling_panels(recs)
+    recs[0]["evaders"]["flee"]["success_rate"] = 0.1  # seed 0 at 3 pursuers: its worst evader
+    success, worst, steps, conv = bench_report.scaling_panels(recs)
+    assert worst[0] == "success rate vs the worst evader (per seed)"
+    assert worst[1]["MARL-MHSA"][0]["value"] == pytest.approx((0.1 + 1.0 + 0.95) / 3)
+    assert worst[1]["MARL-MHSA"][1]["value"] == pytest.approx(0.6)
+    assert success[1]["MARL-MHSA"][0]["value"] == pytest.approx((0.9 + 1.0 + 0.95) / 3)
     assert [r["n_pursuers"] for r in success[1]["MARL-MHSA"]] == [3, 5]
     mean, lo, hi = t_interval([0.5, 0.7, 0.6])
     five = success[1]["MARL-MHSA"][1]

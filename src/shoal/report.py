@@ -355,8 +355,10 @@ def _interval_row(n: int, values: list[float], top: float | None = None) -> dict
 def scaling_panels(
     records: list[dict[str, Any]], evader: str = "adversarial"
 ) -> list[tuple[str, dict[str, list[dict[str, Any]]]]]:
-    """The scaling figure's data: success rate and mean success steps against ``evader``,
-    and episodes to convergence, per method against team size; each point the mean over
+    """The scaling figure's data: success rate against ``evader``, each seed's lowest
+    success rate over every evader its cell was evaluated against (the worst evader, a
+    robustness measure), mean success steps against ``evader`` and episodes to convergence,
+    per method against team size; each point the mean over
     seeds with its 95 % t-interval (``value``, ``value_lo``, ``value_hi``; no interval with
     one seed, None where no seed has a value, e.g. no capture at all; clipped to the
     quantity's range: a rate to [0, 1], the others to >= 0)."""
@@ -364,6 +366,11 @@ def scaling_panels(
     panels: list[tuple[str, dict[str, list[dict[str, Any]]]]] = []
     for label, values, top in (
         (f"success rate vs {evader}", lambda rs: _values(rs, evader, "success_rate"), 1.0),
+        (
+            "success rate vs the worst evader (per seed)",
+            lambda rs: [min(float(e["success_rate"]) for e in r["evaders"].values()) for r in rs],
+            1.0,
+        ),
         (
             f"mean success steps vs {evader}",
             lambda rs: _values(rs, evader, "mean_success_steps"),
@@ -415,8 +422,10 @@ def report_scaling(
         "",
         "## Against team size",
         "",
-        "Success and mean success steps against `adversarial`, and episodes to convergence, "
-        "per method against the number of pursuers: mean over seeds with its 95 % t-interval.",
+        "Success against `adversarial` and against each seed's worst evader (its lowest "
+        "success over the evaders above), mean success steps against `adversarial`, and "
+        "episodes to convergence, per method against the number of pursuers: mean over seeds "
+        "with its 95 % t-interval.",
         "",
         f"![against team size]({SCALING_FIGURE})",
         "",
