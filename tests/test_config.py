@@ -75,6 +75,14 @@ def test_a_field_given_both_ways_with_two_values_is_one_error():
         with pytest.raises(ConfigError, match=r"reward='p1' and reward\.kind='p2' name two"):
             load_scenario("p2", layer)
     assert load_scenario("p2", {"reward": "p1", "reward.kind": "p1"}).reward.kind == "p1"
+    # a group given as a mapping beside a dotted key of the same field: one error too
+    for layer in ({"reward": {"kind": "p1"}, "reward.kind": "p2"},
+                  {"reward.kind": "p2", "reward": {"kind": "p1"}}):  # fmt: skip
+        with pytest.raises(ConfigError, match=r"reward\.kind' given twice"):
+            load_scenario("p2", layer)
+    group = {"kind": "p1"}
+    c = load_scenario("p2", {"reward": group, "reward.alpha": 0.3})  # two fields: both hold
+    assert (c.reward.kind, c.reward.alpha, group) == ("p1", 0.3, {"kind": "p1"})  # not changed
 
 
 def test_the_flat_layout_of_a_saved_scenario_still_loads():

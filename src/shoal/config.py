@@ -192,8 +192,28 @@ def parse_overrides(items: list[str] | None) -> dict[str, Any]:
 
 
 def nest(flat: dict[str, Any]) -> dict[str, Any]:
-    """Turn dotted keys into nested dicts."""
+    """Turn dotted keys into nested dicts (a copy: the caller's mappings are not changed).
+
+    ConfigError where two keys set one field to two values (``reward: {kind: p1}`` beside
+    ``reward.kind: p2``), or a key below a value that is not a section."""
     out: dict[str, Any] = {}
+
+    def put(node: dict[str, Any], key: str, value: Any, where: str) -> None:
+        old = node.get(key)
+        if isinstance(old, dict) and isinstance(value, dict):
+            for k, v in value.items():
+                put(old, k, v, f"{where}.{k}")
+        elif isinstance(old, dict):
+            raise ConfigError(
+                f"override {where!r}: {where!r} is a section (a key below it is given)"
+            )
+        elif key in node and old != value:
+            raise ConfigError(
+                f"override {where!r} given twice ({old!r} and {value!r}); give it once"
+            )
+        else:
+            node[key] = copy.deepcopy(value)
+
     for key, value in flat.items():
         node = out
         parts = key.split(".")
@@ -201,9 +221,7 @@ def nest(flat: dict[str, Any]) -> dict[str, Any]:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"override {key!r}: {p!r} is not a section")
-        if isinstance(node.get(parts[-1]), dict) and not isinstance(value, dict):
-            raise ConfigError(f"override {key!r}: {key!r} is a section (a key below it is given)")
-        node[parts[-1]] = value
+        put(node, parts[-1], value, key)
     return out
 
 

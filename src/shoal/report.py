@@ -368,7 +368,11 @@ def scaling_panels(
         (f"success rate vs {evader}", lambda rs: _values(rs, evader, "success_rate"), 1.0),
         (
             "success rate vs the worst evader (per seed)",
-            lambda rs: [min(float(e["success_rate"]) for e in r["evaders"].values()) for r in rs],
+            lambda rs: [
+                min(float(r["evaders"][e]["success_rate"]) for e in r["cell"]["evaders"])
+                for r in rs
+                if r["cell"]["evaders"]
+            ],
             1.0,
         ),
         (
