@@ -4,13 +4,10 @@ pictures (:mod:`shoal.viz`) draw. Units are SI: m, rad, s."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 import torch
-
-if TYPE_CHECKING:
-    from shoal.robot.spec import Limits
 
 __all__ = ["Trajectory"]
 
@@ -43,4 +40,4 @@ class Trajectory:
     pool: tuple[float, float]
     capture_radius: float
     model: str
-    limits: Limits | None = None
+    limits: Any = None  # a shoal.robot.spec.Limits (this module sits below robot/)
