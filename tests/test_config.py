@@ -72,7 +72,7 @@ def test_a_field_given_both_ways_with_two_values_is_one_error():
     # the preset's name and reward.kind in one layer of overrides (both orders): one error,
     # not the last one silently kept; the same kind twice holds
     for layer in ({"reward": "p1", "reward.kind": "p2"}, {"reward.kind": "p2", "reward": "p1"}):
-        with pytest.raises(ConfigError, match=r"reward='p1' and reward\.kind='p2' name two"):
+        with pytest.raises(ConfigError, match=r"reward\.kind' given twice"):
             load_scenario("p2", layer)
     assert load_scenario("p2", {"reward": "p1", "reward.kind": "p1"}).reward.kind == "p1"
     # a group given as a mapping beside a dotted key of the same field: one error too

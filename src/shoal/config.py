@@ -724,19 +724,12 @@ def _leaves(tree: dict[str, Any], prefix: tuple[str, ...] = ()) -> set[tuple[str
 
 def _layer(data: dict[str, Any]) -> dict[str, Any]:
     """One layer of scenario overrides as nested data: dotted keys nested, records as
-    mappings, and a flat ``reward: <preset>`` read as ``reward.kind`` (so that it and a
-    ``reward.<field>`` key of the same layer both hold; ConfigError where the layer also
-    gives ``reward.kind`` another value)."""
-    flat: dict[str, Any] = {}
-    for k, v in data.items():
-        key = "reward.kind" if k == "reward" and isinstance(v, str) else k
-        value = to_dict(v) if is_dataclass(v) else v
-        if key in flat and flat[key] != value:
-            raise ConfigError(
-                f"overrides: reward={data['reward']!r} and reward.kind={data['reward.kind']!r} "
-                "name two reward kinds; give one"
-            )
-        flat[key] = value
+    mappings, and a flat ``reward: <preset>`` read as ``reward: {kind: <preset>}`` (so that
+    it and a ``reward.<field>`` key of the same layer both hold, and :func:`nest` refuses a
+    ``reward.kind`` of the same layer with another value)."""
+    flat = {k: to_dict(v) if is_dataclass(v) else v for k, v in data.items()}
+    if isinstance(flat.get("reward"), str):
+        flat["reward"] = {"kind": flat["reward"]}
     return nest(flat)
 
 
